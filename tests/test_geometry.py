@@ -1,0 +1,352 @@
+"""fmat_jax.geometry against float64 NumPy/OpenCV references (kornia-style: a class per function)."""
+
+from __future__ import annotations
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+from _scenes import np_fundamental, project_scene, random_camera_pair, same_up_to_scale
+from fmat_jax import geometry as g
+
+
+@pytest.fixture(autouse=True)
+def _float64_strict():
+    with jax.enable_x64(True), jax.numpy_rank_promotion("raise"):
+        yield
+
+
+def _residual(F, pts1, pts2):
+    x1 = np.c_[pts1, np.ones(len(pts1))]
+    x2 = np.c_[pts2, np.ones(len(pts2))]
+    return np.einsum("ni,ij,nj->n", x2, np.asarray(F) / np.abs(F).max(), x1)
+
+
+class TestSkew:
+    def test_cross_product(self):
+        rng = np.random.default_rng(0)
+        v, u = rng.normal(size=3), rng.normal(size=3)
+        np.testing.assert_allclose(np.asarray(g.skew(v)) @ u, np.cross(v, u), rtol=1e-12)
+        np.testing.assert_allclose(np.asarray(g.skew(v)), -np.asarray(g.skew(v)).T)
+
+    def test_bad_shape(self):
+        with pytest.raises(ValueError, match=r"v: expected shape \(3\), got \(4,\)"):
+            g.skew(jnp.zeros(4))
+
+
+class TestFundamentalFromPose:
+    def test_matches_numpy_reference_and_points(self):
+        rng = np.random.default_rng(1)
+        for _ in range(5):
+            K1, K2, R, t = random_camera_pair(rng)
+            F = np.asarray(g.normalize_maxabs(g.fundamental_from_pose(K1, K2, R, t)))
+            assert same_up_to_scale(F, np_fundamental(K1, K2, R, t)) < 1e-12
+            pts1, pts2, _ = project_scene(rng, K1, K2, R, t)
+            assert np.abs(_residual(F, pts1, pts2)).max() < 1e-10
+
+    def test_agrees_with_projections(self):
+        rng = np.random.default_rng(2)
+        for forward in (False, True):
+            K1, K2, R, t = random_camera_pair(rng, forward=forward)
+            P1 = K1 @ np.c_[np.eye(3), np.zeros(3)]
+            P2 = K2 @ np.c_[R, t]
+            Fa = g.fundamental_from_pose(K1, K2, R, t)
+            Fb = g.fundamental_from_projections(P1, P2)
+            assert same_up_to_scale(Fa, Fb) < 1e-10
+            # independent reference: [e2]x P2 P1^+ with e2 = P2 C1 (H&Z eq. 9.1)
+            C1 = np.linalg.svd(P1)[2][-1]
+            e2 = P2 @ C1
+            ex = np.array([[0, -e2[2], e2[1]], [e2[2], 0, -e2[0]], [-e2[1], e2[0], 0]])
+            assert same_up_to_scale(Fb, ex @ P2 @ np.linalg.pinv(P1)) < 1e-10
+            pts1, pts2, _ = project_scene(rng, K1, K2, R, t)
+            assert np.abs(_residual(np.asarray(Fb), pts1, pts2)).max() < 1e-10
+
+    def test_general_projections(self):
+        # cameras not of the form K[I|0]: both formulas still agree
+        rng = np.random.default_rng(3)
+        P1, P2 = rng.normal(size=(3, 4)), rng.normal(size=(3, 4))
+        X = np.c_[rng.normal(size=(20, 3)), np.ones(20)]
+        x1 = X @ P1.T
+        x2 = X @ P2.T
+        F = np.asarray(g.fundamental_from_projections(P1, P2))
+        r = np.einsum("ni,ij,nj->n", x2 / np.linalg.norm(x2, axis=1, keepdims=True), F / np.abs(F).max(),
+                      x1 / np.linalg.norm(x1, axis=1, keepdims=True))
+        assert np.abs(r).max() < 1e-10
+
+    def test_bad_shapes(self):
+        with pytest.raises(ValueError, match="t: expected shape"):
+            g.fundamental_from_pose(np.eye(3), np.eye(3), np.eye(3), np.zeros((3, 1)))
+        with pytest.raises(ValueError, match="P2: expected shape"):
+            g.fundamental_from_projections(np.zeros((3, 4)), np.zeros((4, 4)))
+
+
+class TestNormalize:
+    def test_maxabs_and_frobenius(self):
+        F = np.array([[1.0, -4.0, 2.0], [0.5, 0.0, 3.0], [1.0, 1.0, -2.0]])
+        np.testing.assert_allclose(np.asarray(g.normalize_maxabs(F)), F / 4.0)
+        np.testing.assert_allclose(np.asarray(g.normalize_frobenius(F)), F / np.linalg.norm(F))
+
+    def test_zero_is_finite(self):
+        z = jnp.zeros((3, 3))
+        assert np.all(np.asarray(g.normalize_maxabs(z)) == 0)
+        assert np.all(np.asarray(g.normalize_frobenius(z)) == 0)
+        gr = jax.grad(lambda F: g.normalize_frobenius(F).sum())(z)
+        assert np.all(np.isfinite(np.asarray(gr)))
+
+    def test_align_sign(self):
+        F = np.arange(9.0).reshape(3, 3)
+        np.testing.assert_allclose(np.asarray(g.align_sign(-F, F)), F)
+        np.testing.assert_allclose(np.asarray(g.align_sign(F, F)), F)
+
+
+class TestReconstructRank2:
+    def test_columns_and_rank(self):
+        rng = np.random.default_rng(4)
+        for _ in range(10):
+            p = rng.normal(size=8)
+            F = np.asarray(g.reconstruct_rank2(p))
+            np.testing.assert_allclose(F[:, 0], p[0:3])
+            np.testing.assert_allclose(F[:, 1], p[3:6])
+            np.testing.assert_allclose(F[:, 2], p[6] * p[0:3] + p[7] * p[3:6], rtol=1e-12)
+            s = np.linalg.svd(F, compute_uv=False)
+            assert s[2] / s[0] < 1e-12
+
+    def test_gradients(self):
+        p = jnp.asarray(np.random.default_rng(5).normal(size=8))
+        check_grads(g.reconstruct_rank2, (p,), order=2, modes=("fwd", "rev"))
+
+    def test_bad_shape(self):
+        with pytest.raises(ValueError, match=r"params: expected shape \(8\)"):
+            g.reconstruct_rank2(jnp.zeros(9))
+
+
+class TestEnforceRank2:
+    def test_matches_svd_projection(self):
+        rng = np.random.default_rng(6)
+        for _ in range(10):
+            F = rng.normal(size=(3, 3))
+            U, s, Vt = np.linalg.svd(F)
+            ref = U @ np.diag([s[0], s[1], 0.0]) @ Vt
+            np.testing.assert_allclose(np.asarray(g.enforce_rank2(F)), ref, atol=1e-12)
+
+    def test_rank2_input_unchanged_and_finite_grad(self):
+        F = np.asarray(g.reconstruct_rank2(jnp.asarray(np.random.default_rng(7).normal(size=8))))
+        np.testing.assert_allclose(np.asarray(g.enforce_rank2(F)), F, atol=1e-12)
+        # repeated singular values (identity, zero): plain SVD gradients are NaN here
+        for M in (np.eye(3), np.zeros((3, 3)), np.diag([1.0, 1.0, 0.0])):
+            gr = jax.grad(lambda A: jnp.sum(g.enforce_rank2(A) ** 2))(jnp.asarray(M))
+            assert np.all(np.isfinite(np.asarray(gr)))
+
+    def test_gradients_generic(self):
+        F = jnp.asarray(np.random.default_rng(8).normal(size=(3, 3)))
+        check_grads(g.enforce_rank2, (F,), order=1, modes=("fwd", "rev"), atol=1e-5, rtol=1e-5)
+
+
+class TestSmallestEigenvector:
+    def test_value_and_gradient(self):
+        rng = np.random.default_rng(9)
+        B = rng.normal(size=(5, 5))
+        A = jnp.asarray(B @ B.T)
+        v = np.asarray(g.smallest_eigenvector(A))
+        w, V = np.linalg.eigh(np.asarray(A))
+        assert same_up_to_scale(v, V[:, 0]) < 1e-10
+        check_grads(g.smallest_eigenvector, (A,), order=1, modes=("fwd", "rev"), atol=1e-5, rtol=1e-5)
+
+    def test_repeated_eigenvalues_finite_gradient(self):
+        for A in (jnp.eye(4), jnp.zeros((4, 4)), jnp.diag(jnp.array([0.0, 0.0, 1.0, 2.0]))):
+            gr = jax.grad(lambda M: g.smallest_eigenvector(M)[0])(A)
+            assert np.all(np.isfinite(np.asarray(gr)))
+
+
+class TestHartleyNormalize:
+    def test_unweighted_properties(self):
+        rng = np.random.default_rng(10)
+        pts = rng.uniform(0, 640, (50, 2))
+        pn, T = g.hartley_normalize(pts)
+        pn = np.asarray(pn)
+        np.testing.assert_allclose(pn.mean(0), 0.0, atol=1e-10)
+        np.testing.assert_allclose(np.linalg.norm(pn, axis=1).mean(), np.sqrt(2), rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(g.transform_points(T, pts)), pn, atol=1e-10)
+
+    def test_weights_select_points(self):
+        rng = np.random.default_rng(11)
+        pts = rng.uniform(0, 640, (20, 2))
+        w = np.r_[np.ones(10), np.zeros(10)]
+        _, Tw = g.hartley_normalize(pts, w)
+        _, Tsub = g.hartley_normalize(pts[:10])
+        np.testing.assert_allclose(np.asarray(Tw), np.asarray(Tsub), rtol=1e-6)
+
+    def test_degenerate_finite(self):
+        pts = np.full((8, 2), 3.0)
+        for w in (np.ones(8), np.zeros(8)):
+            pn, T = g.hartley_normalize(pts, w)
+            assert np.all(np.isfinite(np.asarray(T))) and np.all(np.isfinite(np.asarray(pn)))
+
+    def test_bad_shapes(self):
+        with pytest.raises(ValueError, match="pts: expected shape"):
+            g.hartley_normalize(jnp.zeros((5, 3)))
+        with pytest.raises(ValueError, match="same number of points"):
+            g.hartley_normalize(jnp.zeros((5, 2)), jnp.ones(4))
+
+
+class TestWeightedEightPoint:
+    def test_noiseless_recovers_gt(self):
+        rng = np.random.default_rng(12)
+        for forward in (False, True):
+            K1, K2, R, t = random_camera_pair(rng, forward=forward)
+            pts1, pts2, _ = project_scene(rng, K1, K2, R, t, n=40)
+            F = g.weighted_eight_point(pts1, pts2, np.ones(40))
+            assert same_up_to_scale(F, np_fundamental(K1, K2, R, t)) < 1e-8
+            assert abs(np.abs(np.asarray(F)).max() - 1.0) < 1e-12
+
+    def test_agrees_with_opencv_on_noisy_points(self):
+        rng = np.random.default_rng(13)
+        for _ in range(3):
+            K1, K2, R, t = random_camera_pair(rng)
+            pts1, pts2, _ = project_scene(rng, K1, K2, R, t, n=100, noise=0.5)
+            F = np.asarray(g.weighted_eight_point(pts1, pts2, np.ones(100)))
+            Fcv, _ = cv2.findFundamentalMat(pts1, pts2, cv2.FM_8POINT)
+            assert same_up_to_scale(F, Fcv) < 1e-6
+            assert np.linalg.svd(F, compute_uv=False)[2] < 1e-10
+
+    def test_weights_ignore_outliers(self):
+        rng = np.random.default_rng(14)
+        K1, K2, R, t = random_camera_pair(rng)
+        pts1, pts2, _ = project_scene(rng, K1, K2, R, t, n=60)
+        pts2_bad = pts2.copy()
+        pts2_bad[40:] = rng.uniform(0, 640, (20, 2))
+        w = np.r_[np.ones(40), np.zeros(20)]
+        F = g.weighted_eight_point(pts1, pts2_bad, w)
+        assert same_up_to_scale(F, np_fundamental(K1, K2, R, t)) < 1e-8
+        F_bad = g.weighted_eight_point(pts1, pts2_bad, np.ones(60))
+        assert same_up_to_scale(F_bad, np_fundamental(K1, K2, R, t)) > 1e-3
+        # scaling all weights changes nothing
+        F2 = g.weighted_eight_point(pts1, pts2_bad, 7.5 * w)
+        np.testing.assert_allclose(np.asarray(F2), np.asarray(F), atol=1e-10)
+
+    def test_rank2_switch(self):
+        rng = np.random.default_rng(15)
+        K1, K2, R, t = random_camera_pair(rng)
+        pts1, pts2, _ = project_scene(rng, K1, K2, R, t, n=30, noise=1.0)
+        F = np.asarray(g.weighted_eight_point(pts1, pts2, np.ones(30), rank2=False))
+        assert np.linalg.svd(F, compute_uv=False)[2] > 1e-8
+
+    def test_jit_equals_eager_and_vmap_equals_loop(self):
+        rng = np.random.default_rng(16)
+        data = []
+        for _ in range(3):
+            K1, K2, R, t = random_camera_pair(rng)
+            p1, p2, _ = project_scene(rng, K1, K2, R, t, n=32, noise=0.3)
+            data.append((p1, p2, rng.uniform(0.1, 1.0, 32)))
+        P1, P2, W = (np.stack(x) for x in zip(*data))
+        batched = np.asarray(jax.vmap(g.weighted_eight_point)(P1, P2, W))
+        jitted = jax.jit(g.weighted_eight_point)
+        for i, (p1, p2, w) in enumerate(data):
+            eager = np.asarray(g.weighted_eight_point(p1, p2, w))
+            np.testing.assert_allclose(np.asarray(jitted(p1, p2, w)), eager, atol=1e-10)
+            np.testing.assert_allclose(batched[i], eager, atol=1e-10)
+
+    def test_gradients(self):
+        rng = np.random.default_rng(17)
+        K1, K2, R, t = random_camera_pair(rng)
+        p1, p2, _ = project_scene(rng, K1, K2, R, t, n=16, noise=0.5)
+        w = rng.uniform(0.2, 1.0, 16)
+        f = lambda w_: g.weighted_eight_point(jnp.asarray(p1), jnp.asarray(p2), w_)
+        check_grads(f, (jnp.asarray(w),), order=1, modes=("fwd", "rev"), atol=1e-4, rtol=1e-4)
+        f2 = lambda q: g.weighted_eight_point(jnp.asarray(p1), q, jnp.asarray(w))
+        check_grads(f2, (jnp.asarray(p2),), order=1, modes=("fwd", "rev"), atol=1e-4, rtol=1e-4)
+
+    @pytest.mark.parametrize("case", ["zero_weights", "few_weights", "collinear", "duplicated", "single_point"])
+    def test_degenerate_finite_value_and_gradient(self, case):
+        rng = np.random.default_rng(18)
+        K1, K2, R, t = random_camera_pair(rng)
+        p1, p2, _ = project_scene(rng, K1, K2, R, t, n=20)
+        w = np.ones(20)
+        if case == "zero_weights":
+            w = np.zeros(20)
+        elif case == "few_weights":
+            w = np.r_[np.ones(5), np.zeros(15)]
+        elif case == "collinear":
+            s = np.linspace(0, 1, 20)[:, None]
+            p1 = np.array([10.0, 20.0]) + s * np.array([300.0, 100.0])
+            p2 = np.array([15.0, 25.0]) + s * np.array([280.0, 90.0])
+        elif case == "duplicated":
+            p1 = np.repeat(p1[:1], 20, axis=0)
+            p2 = np.repeat(p2[:1], 20, axis=0)
+        elif case == "single_point":
+            w = np.r_[1.0, np.zeros(19)]
+
+        def loss(p1_, p2_, w_):
+            return jnp.sum(g.weighted_eight_point(p1_, p2_, w_) ** 2)
+
+        val = loss(p1, p2, w)
+        grads = jax.grad(loss, argnums=(0, 1, 2))(jnp.asarray(p1), jnp.asarray(p2), jnp.asarray(w))
+        assert np.isfinite(float(val))
+        for gr in grads:
+            assert np.all(np.isfinite(np.asarray(gr))), case
+
+    def test_float32_finite(self):
+        with jax.enable_x64(False):
+            rng = np.random.default_rng(19)
+            K1, K2, R, t = random_camera_pair(rng)
+            p1, p2, _ = project_scene(rng, K1, K2, R, t, n=40, noise=0.5)
+            p1, p2 = p1.astype(np.float32), p2.astype(np.float32)
+            F = g.weighted_eight_point(p1, p2, np.ones(40, np.float32))
+            assert F.dtype == jnp.float32
+            assert same_up_to_scale(F, np_fundamental(K1, K2, R, t)) < 0.05
+
+    def test_bad_shapes(self):
+        with pytest.raises(ValueError, match="weights: expected shape"):
+            g.weighted_eight_point(jnp.zeros((8, 2)), jnp.zeros((8, 2)), jnp.ones((8, 1)))
+        with pytest.raises(ValueError, match="pts1 and pts2 must have the same number"):
+            g.weighted_eight_point(jnp.zeros((8, 2)), jnp.zeros((9, 2)), jnp.ones(8))
+
+
+class TestEpipolarLinesAndRescale:
+    def test_lines_contain_points(self):
+        rng = np.random.default_rng(20)
+        K1, K2, R, t = random_camera_pair(rng)
+        F = np.asarray(g.fundamental_from_pose(K1, K2, R, t))
+        p1, p2, _ = project_scene(rng, K1, K2, R, t, n=10)
+        l2 = np.asarray(g.epipolar_lines(F, p1))
+        l1 = np.asarray(g.epipolar_lines(F.T, p2))
+        d2 = np.abs(np.sum(l2 * np.c_[p2, np.ones(10)], 1)) / np.linalg.norm(l2[:, :2], axis=1)
+        d1 = np.abs(np.sum(l1 * np.c_[p1, np.ones(10)], 1)) / np.linalg.norm(l1[:, :2], axis=1)
+        assert d2.max() < 1e-8 and d1.max() < 1e-8
+
+    def test_resize_matrix_matches_cv2_pixel_centres(self):
+        S = np.asarray(g.resize_matrix((640, 480), (320, 120)))
+        # pixel (0,0) of the small image covers the centre of the 2x4 block of the big one
+        np.testing.assert_allclose(S @ np.array([0.5, 1.5, 1.0]), [0.0, 0.0, 1.0], atol=1e-12)
+        img = np.zeros((480, 640), np.float32)
+        img[200:204, 300:302] = 1.0  # a blob centred at (300.5, 201.5)
+        small = cv2.resize(img, (320, 120), interpolation=cv2.INTER_AREA)
+        ys, xs = np.nonzero(small)
+        c = np.array([np.average(xs, weights=small[ys, xs]), np.average(ys, weights=small[ys, xs])])
+        np.testing.assert_allclose(c, (S @ np.array([300.5, 201.5, 1.0]))[:2], atol=1e-6)
+
+    def test_rescale_keeps_correspondences(self):
+        rng = np.random.default_rng(21)
+        K1, K2, R, t = random_camera_pair(rng)
+        F = np.asarray(g.fundamental_from_pose(K1, K2, R, t))
+        p1, p2, _ = project_scene(rng, K1, K2, R, t, n=15)
+        S1 = np.asarray(g.resize_matrix((640, 480), (416, 128)))
+        S2 = np.asarray(g.resize_matrix((640, 480), (200, 100)))
+        Fs = np.asarray(g.rescale_fundamental(F, S1, S2))
+        q1 = np.asarray(g.transform_points(S1, p1))
+        q2 = np.asarray(g.transform_points(S2, p2))
+        assert np.abs(_residual(Fs, q1, q2)).max() < 1e-10
+        # and the rescaled F equals the F of the rescaled intrinsics (pure scaling part)
+        back = np.asarray(g.rescale_fundamental(Fs, np.linalg.inv(S1), np.linalg.inv(S2)))
+        assert same_up_to_scale(back, F) < 1e-12
+
+    def test_essential(self):
+        rng = np.random.default_rng(22)
+        K1, K2, R, t = random_camera_pair(rng)
+        F = g.fundamental_from_pose(K1, K2, R, t)
+        E = np.asarray(g.essential_from_fundamental(F, K1, K2))
+        tx = np.asarray(g.skew(t))
+        assert same_up_to_scale(E, tx @ R) < 1e-10
