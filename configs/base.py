@@ -1,0 +1,106 @@
+"""Defaults shared by every config; the other files start from ``base.get_config()``.
+
+Every field can be overridden on the command line, e.g.
+``python train.py --config configs/quickstart.py --config.train.num_steps=100``;
+a misspelt field is an error (the config is locked).
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+from fmat_jax.losses import LOSS_FIELDS
+from fmat_jax.models import default_model_config
+
+
+def get_config(model: str = "e2e") -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+    # seed of parameter init, data order and dropout-free training noise
+    c.seed = 0
+
+    d = c.data = ml_collections.ConfigDict()
+    # "synthetic" (embedded default) | "manifest" | "kitti_raw" | "fmbench"
+    d.source = "synthetic"
+    # synthetic preset: kitti_stereo | kitti_odometry | tum_indoor
+    d.preset = "kitti_stereo"
+    # seed of the rendered world (train/val/test use distinct derived seeds and textures)
+    d.seed = 0
+    # pairs per split (the paper's 1600/200/200)
+    d.num_train = 1600
+    d.num_val = 200
+    d.num_test = 200
+    # synthetic render scale relative to the preset's native size (1.0 = 1242x375 for KITTI)
+    d.image_scale = 1.0
+    # where rendered sets and GT-match caches live
+    d.cache_dir = "data_cache"
+    # model input (H, W): images are resized to this, F/K/points rescaled consistently
+    d.image_size = (128, 416)
+    # GT inlier correspondences per pair (the paper's N = 40 for metrics and l_e)
+    d.num_points = 40
+    # dense matcher targets per pair for training (synthetic data only; 0 = grid keypoints)
+    d.num_query = 0
+    # also load SIFT ratio-test matches (the SIFT+PointCN model's input)
+    d.sift_matches = False
+    d.num_sift = 512
+    # keep decoded, resized examples in memory (MB)
+    d.memory_cache_mb = 2048
+    # manifest source: paths of pairs.jsonl per split ("" = empty split)
+    d.manifest_train = ""
+    d.manifest_val = ""
+    d.manifest_test = ""
+    # kitti_raw / fmbench sources (see fmat_jax/data/sources.py)
+    d.root = ""
+    d.date = ""
+    d.drives = ()
+    d.mode = "stereo"
+    d.step = 1
+    d.dataset = ""
+    d.split_fractions = (0.8, 0.1, 0.1)
+    # GT matches for real data: squared symmetric epipolar threshold (px^2) and count
+    d.gt_threshold = 0.1
+    d.gt_num = 40
+
+    c.model = default_model_config(model)
+
+    c.loss = ml_collections.ConfigDict(dict(LOSS_FIELDS))
+
+    o = c.optim = ml_collections.ConfigDict()
+    # adamw with linear warmup then cosine decay, global-norm gradient clipping
+    o.learning_rate = 1e-3
+    o.weight_decay = 1e-4
+    o.warmup_steps = 100
+    o.end_lr_fraction = 0.05
+    o.clip_norm = 1.0
+
+    t = c.train = ml_collections.ConfigDict()
+    # global batch (split over jax.devices() and processes)
+    t.batch_size = 8
+    t.num_steps = 2000
+    t.log_every = 25
+    # validation (M_ED, M_EA, NSGD on the first num_val_pairs val pairs) and checkpoint cadence
+    t.eval_every = 250
+    t.num_val_pairs = 64
+    t.checkpoint_every = 250
+    t.keep_checkpoints = 3
+    # best checkpoint by this validation metric (lower is better)
+    t.best_metric = "val/M_ED_median"
+    # multi-host: call jax.distributed.initialize() (env: coordinator address, process count/id)
+    t.distributed = False
+    # show a progress bar
+    t.progress = True
+
+    e = c.eval = ml_collections.ConfigDict()
+    # classical rows of the table (fmat_jax.baselines.METHODS)
+    e.classical = ("sift_8point", "sift_ransac", "sift_magsac", "poselib")
+    # extra trained runs to evaluate beside --workdir: "name=path" entries
+    e.checkpoints = ()
+    # split to evaluate ("test" by default)
+    e.split = "test"
+    # pairs to evaluate (0 = all of the split)
+    e.num_pairs = 0
+    # pairs drawn with epipolar-line pictures
+    e.num_pictures = 4
+    # RANSAC-family settings of the classical rows
+    e.ransac_threshold = 1.0
+    e.max_iters = 10000
+    return c

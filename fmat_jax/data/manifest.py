@@ -1,0 +1,297 @@
+"""The plain pair manifest (``pairs.jsonl``) and the pair record every data source produces.
+
+Format (``docs/ARCHITECTURE.md``, "The plain manifest"): one JSON object per line with
+``image1``, ``image2`` (paths relative to the manifest file), ``F`` (3×3 nested list, with
+``x2ᵀ F x1 = 0`` in pixels of the stored images), optional ``K1``, ``K2``, ``R`` (3×3) and
+``t`` (3) with ``X_cam2 = R X_cam1 + t``, optional ``matches`` (relative path of an ``.npz``
+holding float arrays ``points1``, ``points2`` of shape (N, 2)), and any extra keys, which are
+kept in :attr:`PairRecord.extra`.
+
+Reading validates every line and names the manifest, the line number and the field in every
+error; writing is atomic (temporary file, then ``os.replace``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import tempfile
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["PairRecord", "read_manifest", "write_manifest", "load_matches", "atomic_write_bytes"]
+
+#: keys of a manifest line with a meaning of their own; all others go to ``PairRecord.extra``
+RESERVED_KEYS = ("image1", "image2", "F", "K1", "K2", "R", "t", "matches")
+
+
+def _as_matrix(value: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
+    """``value`` as a finite float64 array of ``shape``; ``ValueError`` naming ``name`` otherwise."""
+    try:
+        arr = np.array(value, dtype=np.float64)  # a copy: records never alias caller arrays
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{name}: expected a numeric array of shape {shape}, got {value!r} ({e})") from None
+    if shape == (3,) and arr.shape == (3, 1):
+        arr = arr.reshape(3)
+    if arr.shape != shape:
+        raise ValueError(f"{name}: expected shape {shape}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: expected finite values, got {arr.tolist()}")
+    return arr
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class PairRecord:
+    """One image pair with its ground-truth geometry.
+
+    Attributes:
+      image1, image2: paths of the two images (absolute once read from a manifest).
+      F: ``(3, 3)`` float64 fundamental matrix, ``x2ᵀ F x1 = 0`` in pixels of the stored images.
+      K1, K2: optional ``(3, 3)`` intrinsics; R: optional ``(3, 3)``; t: optional ``(3,)``
+        with ``X_cam2 = R X_cam1 + t``.
+      matches: optional path of an ``.npz`` of GT correspondences (see :func:`load_matches`).
+      extra: any other fields (dataset name, frame numbers, ...), JSON-serializable.
+
+    Arrays are converted to float64 and checked on construction (``ValueError`` naming the
+    field). Records compare by identity (``eq=False``: they hold arrays); use
+    ``dataclasses.replace`` to derive a modified copy.
+    """
+
+    image1: Path
+    image2: Path
+    F: np.ndarray
+    K1: np.ndarray | None = None
+    K2: np.ndarray | None = None
+    R: np.ndarray | None = None
+    t: np.ndarray | None = None
+    matches: Path | None = None
+    extra: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        set_(self, "image1", Path(self.image1))
+        set_(self, "image2", Path(self.image2))
+        F = _as_matrix(self.F, (3, 3), "F")
+        if not np.any(F != 0.0):
+            raise ValueError("F: expected a non-zero matrix, got all zeros")
+        set_(self, "F", F)
+        for name, shape in (("K1", (3, 3)), ("K2", (3, 3)), ("R", (3, 3)), ("t", (3,))):
+            value = getattr(self, name)
+            if value is not None:
+                set_(self, name, _as_matrix(value, shape, name))
+        if (self.R is None) != (self.t is None):
+            raise ValueError(
+                "R and t: expected both or neither, got "
+                f"R={'set' if self.R is not None else 'missing'}, "
+                f"t={'set' if self.t is not None else 'missing'}"
+            )
+        if self.matches is not None:
+            set_(self, "matches", Path(self.matches))
+        set_(self, "extra", dict(self.extra))
+
+    @property
+    def has_pose(self) -> bool:
+        """True when ``K1``, ``K2``, ``R`` and ``t`` are all known."""
+        return all(getattr(self, k) is not None for k in ("K1", "K2", "R", "t"))
+
+
+def _resolve(base: Path, value: Any, where: str, field: str) -> Path:
+    if not isinstance(value, str) or not value:
+        raise ValueError(f"{where}: field '{field}': expected a non-empty path string, got {value!r}")
+    return Path(os.path.abspath(base / value))  # normalizes '..'; absolute values are kept
+
+
+def read_manifest(path: str | os.PathLike[str], *, check_files: bool = True) -> list[PairRecord]:
+    """Read and validate a ``pairs.jsonl`` manifest.
+
+    Args:
+      path: the manifest file; relative paths inside it are relative to its folder.
+      check_files: raise ``FileNotFoundError`` for a missing image or matches file (default).
+    Returns:
+      the records in file order, with absolute paths. Blank lines are skipped.
+    Raises:
+      FileNotFoundError: the manifest, or a file one of its lines names, does not exist (the
+        message names the manifest line and the path).
+      ValueError: invalid JSON, a line that is not an object, a missing key, or a field of the
+        wrong shape / non-finite / an all-zero F (the message names the line and the field).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"manifest not found: {path}")
+    base = path.resolve().parent
+    records: list[PairRecord] = []
+    with path.open("r", encoding="utf-8") as f:
+        for lineno, line in enumerate(f, start=1):
+            if not line.strip():
+                continue
+            where = f"{path} line {lineno}"
+            try:
+                obj = json.loads(line)
+            except json.JSONDecodeError as e:
+                raise ValueError(f"{where}: invalid JSON: {e}") from None
+            if not isinstance(obj, dict):
+                raise ValueError(f"{where}: expected a JSON object, got {type(obj).__name__}")
+            missing = [k for k in ("image1", "image2", "F") if k not in obj]
+            if missing:
+                raise ValueError(
+                    f"{where}: missing key(s) {missing}; expected at least 'image1', 'image2', 'F', "
+                    f"found keys {sorted(obj)}"
+                )
+            image1 = _resolve(base, obj["image1"], where, "image1")
+            image2 = _resolve(base, obj["image2"], where, "image2")
+            matches = None
+            if obj.get("matches") is not None:
+                matches = _resolve(base, obj["matches"], where, "matches")
+            fields = {k: obj.get(k) for k in ("F", "K1", "K2", "R", "t")}
+            extra = {k: v for k, v in obj.items() if k not in RESERVED_KEYS}
+            try:
+                rec = PairRecord(image1=image1, image2=image2, matches=matches, extra=extra, **fields)
+            except ValueError as e:
+                raise ValueError(f"{where}: field {e}") from None
+            if check_files:
+                for field, p in (("image1", image1), ("image2", image2), ("matches", matches)):
+                    if p is not None and not p.is_file():
+                        raise FileNotFoundError(f"{where}: field '{field}': file not found: {p}")
+            records.append(rec)
+    return records
+
+
+def _jsonable(value: Any, where: str) -> Any:
+    """Convert numpy scalars/arrays inside ``value`` to plain JSON types."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, Mapping):
+        return {str(k): _jsonable(v, where) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v, where) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ValueError(f"{where}: non-finite float {value} cannot be written as JSON")
+    if value is None or isinstance(value, (str, int, float, bool)):
+        return value
+    raise ValueError(f"{where}: value of type {type(value).__name__} is not JSON-serializable: {value!r}")
+
+
+def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically: a temporary file in the same folder, then ``os.replace``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes owner-only files; data files are for everyone to read
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def write_manifest(path: str | os.PathLike[str], records: Iterable[PairRecord]) -> Path:
+    """Write ``records`` as a ``pairs.jsonl`` manifest, atomically.
+
+    Paths are written relative to the manifest's folder (``..`` components where needed).
+    Arrays are written as nested lists with full float64 precision (``json`` writes ``repr``),
+    so :func:`read_manifest` returns the same values. Extra keys may not shadow reserved ones.
+
+    Returns:
+      the manifest path.
+    """
+    path = Path(path)
+    base = path.resolve().parent
+    lines = []
+    for i, rec in enumerate(records):
+        where = f"{path} record {i}"
+        clash = sorted(set(rec.extra) & set(RESERVED_KEYS))
+        if clash:
+            raise ValueError(f"{where}: extra keys {clash} clash with reserved manifest keys {list(RESERVED_KEYS)}")
+
+        def rel(p: Path) -> str:
+            return Path(os.path.relpath(Path(p).resolve(), base)).as_posix()
+
+        obj: dict[str, Any] = {"image1": rel(rec.image1), "image2": rel(rec.image2), "F": rec.F.tolist()}
+        for k in ("K1", "K2", "R", "t"):
+            v = getattr(rec, k)
+            if v is not None:
+                obj[k] = v.tolist()
+        if rec.matches is not None:
+            obj["matches"] = rel(rec.matches)
+        obj.update(_jsonable(rec.extra, where))
+        lines.append(json.dumps(obj, allow_nan=False))
+    atomic_write_bytes(path, ("\n".join(lines) + ("\n" if lines else "")).encode("utf-8"))
+    return path
+
+
+def _check_points(arrays: Mapping[str, np.ndarray], a: str, b: str, where: str) -> None:
+    for k in (a, b):
+        x = arrays[k]
+        if x.ndim != 2 or x.shape[1] != 2:
+            raise ValueError(f"{where}: '{k}': expected shape (N, 2), got {x.shape}")
+        if not np.issubdtype(x.dtype, np.floating):
+            raise ValueError(f"{where}: '{k}': expected a float array, got dtype {x.dtype}")
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"{where}: '{k}': expected finite values")
+    if arrays[a].shape[0] != arrays[b].shape[0]:
+        raise ValueError(
+            f"{where}: '{a}' and '{b}' must have the same length, got {arrays[a].shape[0]} and {arrays[b].shape[0]}"
+        )
+
+
+def load_matches(record: PairRecord | str | os.PathLike[str]) -> dict[str, np.ndarray]:
+    """Load and validate a GT-correspondence ``.npz`` (never unpickles).
+
+    Args:
+      record: a :class:`PairRecord` with ``matches`` set, or the ``.npz`` path itself.
+    Returns:
+      every array of the file: at least ``points1``, ``points2`` ``(N, 2)`` float; when present,
+      ``depth1`` ``(N,)``, ``query1``, ``query2`` ``(Q, 2)`` and ``query_visible`` ``(Q,)`` are
+      validated too.
+    Raises:
+      ValueError: the record has no matches, a key is missing or an array has the wrong shape.
+      FileNotFoundError: the file does not exist.
+    """
+    if isinstance(record, PairRecord):
+        if record.matches is None:
+            raise ValueError(f"pair ({record.image1}, {record.image2}) has no 'matches' file")
+        path = Path(record.matches)
+    else:
+        path = Path(record)
+    if not path.is_file():
+        raise FileNotFoundError(f"matches file not found: {path}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: np.array(z[k]) for k in z.files}
+    except ValueError as e:  # object arrays (pickles) land here, as do corrupt files
+        raise ValueError(f"{path}: cannot read as a plain .npz without pickle: {e}") from None
+    except (OSError, EOFError) as e:
+        raise ValueError(f"{path}: cannot read as .npz: {e}") from None
+    missing = [k for k in ("points1", "points2") if k not in arrays]
+    if missing:
+        raise ValueError(f"{path}: missing array(s) {missing}; found {sorted(arrays)}")
+    _check_points(arrays, "points1", "points2", str(path))
+    if "depth1" in arrays and arrays["depth1"].shape != (arrays["points1"].shape[0],):
+        raise ValueError(
+            f"{path}: 'depth1': expected shape ({arrays['points1'].shape[0]},), got {arrays['depth1'].shape}"
+        )
+    query_keys = [k for k in ("query1", "query2", "query_visible") if k in arrays]
+    if query_keys:
+        if len(query_keys) != 3:
+            raise ValueError(f"{path}: expected all of query1, query2, query_visible, found only {query_keys}")
+        _check_points(arrays, "query1", "query2", str(path))
+        q = arrays["query1"].shape[0]
+        if arrays["query_visible"].shape != (q,):
+            raise ValueError(f"{path}: 'query_visible': expected shape ({q},), got {arrays['query_visible'].shape}")
+    return arrays

@@ -1,0 +1,651 @@
+"""Input pipeline: one pair → a fixed-shape training example; records → batches; batches → devices.
+
+A training example is the dict of ``docs/ARCHITECTURE.md`` ("A training example"):
+
+=================================================  ===========================================
+``image1``, ``image2`` (H, W) float32 in [0, 1]     grayscale, resized with ``cv2.INTER_AREA``
+``F`` (3, 3) float32                                F_gt in model-input pixels, max-abs normalized
+``points1``, ``points2`` (P, 2), ``points_mask``    GT correspondences (model-input pixels), padded
+``query1``, ``query2`` (Q, 2), ``query_visible``,   dense targets (zero masks when the source has
+``query_mask`` (Q,)                                 none)
+``sift1``, ``sift2`` (M, 2), ``sift_mask`` (M,)     SIFT ratio-test matches (only with ``sift_matches``)
+``K1``, ``K2``, ``R`` (3, 3), ``t`` (3,),           intrinsics rescaled to the model input;
+``has_pose`` ()                                     identity / zeros and ``has_pose = 0`` when unknown
+``size1``, ``size2`` (2,) float32                   original (W, H) of each image
+``index`` () int32                                  position of the pair in its split
+=================================================  ===========================================
+
+Resizing maps pixels by ``x' = S x`` with ``S = resize_matrix((W, H), (W', H'))`` (pixel
+centres, as ``cv2.resize``), so ``F' = S2⁻ᵀ F S1⁻¹``, ``K' = S K`` and points map by ``S``
+(float64 NumPy twins of ``geometry.resize_matrix`` / ``geometry.rescale_fundamental``).
+
+:class:`BatchIterator` adds a leading batch axis and a ``valid`` (B,) float32 key (0 for the
+padding of a last, partial evaluation batch). Batch ``s`` is a pure function of ``(seed, s)``,
+so a run resumed at step ``s`` sees exactly the batches of the uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import collections
+import concurrent.futures
+import logging
+import queue
+import threading
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import cv2
+import numpy as np
+
+from fmat_jax.data.features import read_gray, sift_matches as _sift_matches, to_float_gray, to_uint8_gray
+from fmat_jax.data.manifest import PairRecord, load_matches
+
+__all__ = [
+    "resize_matrix_np",
+    "rescale_fundamental_np",
+    "transform_points_np",
+    "prepare_pair",
+    "finalize_example",
+    "load_example",
+    "load_native",
+    "BatchIterator",
+    "ExampleCache",
+    "shard_batch",
+]
+
+log = logging.getLogger(__name__)
+
+
+# ----------------------------------------------------------------------------- geometry (float64)
+
+
+def resize_matrix_np(size_from: Sequence[float], size_to: Sequence[float]) -> np.ndarray:
+    """``(3, 3)`` pixel map of a resize ``(W, H) → (W', H')``: ``x' = (x + 0.5) W'/W − 0.5``."""
+    sx = float(size_to[0]) / float(size_from[0])
+    sy = float(size_to[1]) / float(size_from[1])
+    return np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
+
+
+def rescale_fundamental_np(F: np.ndarray, S1: np.ndarray, S2: np.ndarray) -> np.ndarray:
+    """``F' = S2⁻ᵀ F S1⁻¹`` for pixel maps ``x_i' = S_i x_i`` (float64, not normalized)."""
+    return np.linalg.inv(S2).T @ np.asarray(F, np.float64) @ np.linalg.inv(S1)
+
+
+def transform_points_np(S: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Apply an affine ``(3, 3)`` map to ``(N, 2)`` points (float64)."""
+    pts = np.asarray(pts, np.float64).reshape(-1, 2)
+    return pts @ S[:2, :2].T + S[:2, 2]
+
+
+# ----------------------------------------------------------------------------- one example
+
+
+def _check_image_size(image_size: Sequence[int]) -> tuple[int, int]:
+    try:
+        H, W = (int(v) for v in image_size)
+    except (TypeError, ValueError):
+        raise ValueError(f"image_size: expected (H, W) of two positive ints, got {image_size!r}") from None
+    if H < 1 or W < 1:
+        raise ValueError(f"image_size: expected (H, W) of two positive ints, got {image_size!r}")
+    return H, W
+
+
+def _size_wh(img: np.ndarray) -> tuple[int, int]:
+    return int(img.shape[1]), int(img.shape[0])
+
+
+def _resize(img: np.ndarray, W: int, H: int) -> np.ndarray:
+    f = to_float_gray(img)
+    if f.shape != (H, W):
+        f = cv2.resize(f, (W, H), interpolation=cv2.INTER_AREA)
+    return np.ascontiguousarray(f, dtype=np.float32)
+
+
+def prepare_pair(
+    record: PairRecord,
+    image_size: Sequence[int],
+    *,
+    sift_matches: bool = False,
+    sift_resolution: str = "native",
+    sift_ratio: float = 0.8,
+    require_same_size: bool = False,
+) -> dict[str, Any]:
+    """Decode, resize and rescale one pair: the deterministic, cacheable part of an example.
+
+    Args:
+      record: the pair.
+      image_size: model input ``(H, W)``.
+      sift_matches: also compute SIFT ratio-test matches (all of them, best first).
+      sift_resolution: ``"native"`` (detect on the stored images, then map to the input frame)
+        or ``"input"`` (detect on the resized images).
+      sift_ratio: Lowe ratio for those matches.
+      require_same_size: raise ``ValueError`` when the two images differ in size.
+    Returns:
+      a dict of float32 images, float64 geometry and the full (unpadded) point arrays in
+      model-input pixels, for :func:`finalize_example`.
+    """
+    H, W = _check_image_size(image_size)
+    raw1, raw2 = read_gray(record.image1), read_gray(record.image2)
+    size1, size2 = _size_wh(raw1), _size_wh(raw2)
+    if require_same_size and size1 != size2:
+        raise ValueError(
+            f"images of different sizes (W, H): {record.image1} is {size1}, {record.image2} is {size2}; "
+            "expected equal (require_same_size=True)"
+        )
+    S1 = resize_matrix_np(size1, (W, H))
+    S2 = resize_matrix_np(size2, (W, H))
+    F = rescale_fundamental_np(record.F, S1, S2)
+    F = F / np.max(np.abs(F))
+    out: dict[str, Any] = {
+        "image1": _resize(raw1, W, H),
+        "image2": _resize(raw2, W, H),
+        "F": F,
+        "size1": np.array(size1, np.float32),
+        "size2": np.array(size2, np.float32),
+        "has_pose": record.has_pose,
+        "K1": S1 @ record.K1 if record.K1 is not None else None,
+        "K2": S2 @ record.K2 if record.K2 is not None else None,
+        "R": record.R,
+        "t": record.t,
+    }
+    empty = np.zeros((0, 2), np.float64)
+    out["points1"], out["points2"] = empty, empty
+    out["query1"], out["query2"], out["query_visible"] = empty, empty, np.zeros(0, np.float64)
+    if record.matches is not None:
+        m = load_matches(record)
+        out["points1"] = transform_points_np(S1, m["points1"])
+        out["points2"] = transform_points_np(S2, m["points2"])
+        if "query1" in m:
+            out["query1"] = transform_points_np(S1, m["query1"])
+            out["query2"] = transform_points_np(S2, m["query2"])
+            out["query_visible"] = np.asarray(m["query_visible"], np.float64).reshape(-1)
+    if sift_matches:
+        if sift_resolution == "native":
+            p1, p2, _ = _sift_matches(to_uint8_gray(raw1), to_uint8_gray(raw2), ratio=sift_ratio)
+            out["sift1"], out["sift2"] = transform_points_np(S1, p1), transform_points_np(S2, p2)
+        elif sift_resolution == "input":
+            p1, p2, _ = _sift_matches(out["image1"], out["image2"], ratio=sift_ratio)
+            out["sift1"], out["sift2"] = p1, p2
+        else:
+            raise ValueError(f"sift_resolution: expected 'native' or 'input', got {sift_resolution!r}")
+    return out
+
+
+def _take(n: int, k: int, rng: np.random.Generator | None) -> np.ndarray:
+    """Indices of ``min(n, k)`` items: the first ones, or a sorted random subset when ``rng``."""
+    if rng is None or n <= k:
+        return np.arange(min(n, k))
+    return np.sort(rng.choice(n, size=k, replace=False))
+
+
+def _pad_points(a: np.ndarray, b: np.ndarray, k: int, rng: np.random.Generator | None):
+    idx = _take(len(a), k, rng)
+    pa = np.zeros((k, 2), np.float32)
+    pb = np.zeros((k, 2), np.float32)
+    mask = np.zeros(k, np.float32)
+    pa[: len(idx)] = a[idx]
+    pb[: len(idx)] = b[idx]
+    mask[: len(idx)] = 1.0
+    return pa, pb, mask, idx
+
+
+def finalize_example(
+    prepared: Mapping[str, Any],
+    num_points: int,
+    num_query: int = 0,
+    num_sift: int = 0,
+    rng: np.random.Generator | None = None,
+    index: int = 0,
+) -> dict[str, np.ndarray]:
+    """Pad / sample a :func:`prepare_pair` result to fixed shapes (see the module table).
+
+    Points and queries are subsampled with ``rng`` when there are more than asked for (a
+    sorted random subset), else the first ones in stored order; SIFT matches are always the
+    ``num_sift`` best. Padding is zeros with mask 0. ``sift*`` keys appear only when the
+    prepared pair has SIFT matches.
+    """
+    ex: dict[str, np.ndarray] = {
+        "image1": prepared["image1"],
+        "image2": prepared["image2"],
+        "F": prepared["F"].astype(np.float32),
+    }
+    ex["points1"], ex["points2"], ex["points_mask"], _ = _pad_points(
+        prepared["points1"], prepared["points2"], int(num_points), rng
+    )
+    q1, q2, qmask, qidx = _pad_points(prepared["query1"], prepared["query2"], int(num_query), rng)
+    qvis = np.zeros(int(num_query), np.float32)
+    qvis[: len(qidx)] = prepared["query_visible"][qidx]
+    ex.update(query1=q1, query2=q2, query_visible=qvis, query_mask=qmask)
+    if "sift1" in prepared:
+        ex["sift1"], ex["sift2"], ex["sift_mask"], _ = _pad_points(prepared["sift1"], prepared["sift2"], int(num_sift), None)
+    eye = np.eye(3, dtype=np.float32)
+    ex["K1"] = prepared["K1"].astype(np.float32) if prepared["K1"] is not None else eye.copy()
+    ex["K2"] = prepared["K2"].astype(np.float32) if prepared["K2"] is not None else eye.copy()
+    ex["R"] = prepared["R"].astype(np.float32) if prepared["R"] is not None else eye.copy()
+    ex["t"] = prepared["t"].astype(np.float32) if prepared["t"] is not None else np.zeros(3, np.float32)
+    ex["has_pose"] = np.float32(1.0 if prepared["has_pose"] else 0.0)
+    ex["size1"] = prepared["size1"]
+    ex["size2"] = prepared["size2"]
+    ex["index"] = np.int32(index)
+    return ex
+
+
+def load_example(
+    record: PairRecord,
+    image_size: Sequence[int],
+    num_points: int,
+    num_query: int = 0,
+    sift_matches: bool = False,
+    num_sift: int = 0,
+    rng: np.random.Generator | None = None,
+    *,
+    index: int = 0,
+    require_same_size: bool = False,
+    sift_resolution: str = "native",
+) -> dict[str, np.ndarray]:
+    """One training example (the table in the module docstring / ``ARCHITECTURE.md``).
+
+    Args:
+      record: the pair (``record.matches`` optional).
+      image_size: ``(H, W)`` of the model input.
+      num_points: P, GT correspondences kept (padded with mask 0).
+      num_query: Q, dense query targets kept.
+      sift_matches: add ``sift1``, ``sift2``, ``sift_mask`` with ``num_sift`` = M matches.
+      rng: subsample points/queries at random; ``None`` keeps the first ones (deterministic).
+      index: value of the ``index`` key.
+      require_same_size: raise when the two images differ in size.
+      sift_resolution: see :func:`prepare_pair`.
+    """
+    prepared = prepare_pair(
+        record, image_size, sift_matches=sift_matches, sift_resolution=sift_resolution,
+        require_same_size=require_same_size,
+    )
+    return finalize_example(prepared, num_points, num_query, num_sift, rng, index)
+
+
+def load_native(record: PairRecord) -> dict[str, Any]:
+    """A pair at native resolution, for evaluation.
+
+    Returns:
+      ``image1``, ``image2`` (H_i, W_i) uint8 gray; ``F`` (3, 3) float64 as stored;
+      ``points1``, ``points2`` (N, 2) float64 GT correspondences ((0, 2) without a matches
+      file); ``K1``, ``K2``, ``R``, ``t`` (float64 or ``None``); ``size1``, ``size2`` (W, H).
+    """
+    img1 = to_uint8_gray(read_gray(record.image1), str(record.image1))
+    img2 = to_uint8_gray(read_gray(record.image2), str(record.image2))
+    p1 = p2 = np.zeros((0, 2), np.float64)
+    if record.matches is not None:
+        m = load_matches(record)
+        p1 = np.asarray(m["points1"], np.float64)
+        p2 = np.asarray(m["points2"], np.float64)
+    return {
+        "image1": img1,
+        "image2": img2,
+        "F": record.F.copy(),
+        "points1": p1,
+        "points2": p2,
+        "K1": record.K1,
+        "K2": record.K2,
+        "R": record.R,
+        "t": record.t,
+        "size1": _size_wh(img1),
+        "size2": _size_wh(img2),
+    }
+
+
+# ----------------------------------------------------------------------------- batching
+
+
+def _nbytes(d: Mapping[str, Any]) -> int:
+    return sum(v.nbytes for v in d.values() if isinstance(v, np.ndarray))
+
+
+class ExampleCache:
+    """Thread-safe LRU of prepared pairs (:func:`prepare_pair` results) bounded by array bytes.
+
+    Keys name the pair and every setting its prepared arrays depend on, so one cache may be
+    shared by several :class:`BatchIterator` (e.g. the validation iterator made anew at every
+    evaluation). A dataset larger than the bound cycles through an LRU without hits: size the
+    bound to the split.
+
+    Args:
+      max_mb: bound in MiB.
+    """
+
+    def __init__(self, max_mb: float):
+        self.max_bytes = int(max_mb * 2**20)
+        self._d: collections.OrderedDict[Any, tuple[dict, int]] = collections.OrderedDict()
+        self._bytes = 0
+        self._lock = threading.Lock()
+        self.hits = 0
+        self.misses = 0
+
+    def get(self, key: Any):
+        with self._lock:
+            item = self._d.get(key)
+            if item is None:
+                self.misses += 1
+                return None
+            self._d.move_to_end(key)
+            self.hits += 1
+            return item[0]
+
+    def put(self, key: Any, value: dict) -> None:
+        size = _nbytes(value)
+        if size > self.max_bytes:
+            return
+        with self._lock:
+            if key in self._d:
+                return
+            self._d[key] = (value, size)
+            self._bytes += size
+            while self._bytes > self.max_bytes:
+                _, (_, s) = self._d.popitem(last=False)
+                self._bytes -= s
+
+    @property
+    def nbytes(self) -> int:
+        return self._bytes
+
+    def __len__(self) -> int:
+        return len(self._d)
+
+
+class _Error:
+    def __init__(self, exc: BaseException):
+        self.exc = exc
+
+
+_END = object()
+
+
+class BatchIterator:
+    """Deterministic, resumable, prefetching batches of training examples.
+
+    Global step ``s`` lies in epoch ``e = s // steps_per_epoch``; the epoch's order is
+    ``default_rng([seed, e]).permutation(n)`` (or ``arange(n)`` without shuffling) and batch
+    ``s`` takes its ``s mod steps_per_epoch``-th slice of ``batch_size``. Point/query
+    subsampling of position ``j`` of batch ``s`` uses ``default_rng([seed, s, j])``. So every
+    batch is a pure function of ``(seed, s)``: starting at ``start_step`` reproduces the
+    uninterrupted sequence, and caching does not change any value.
+
+    With ``process_count > 1`` each process yields rows
+    ``[process_index·b, (process_index+1)·b)`` of every global batch, ``b = batch_size /
+    process_count``.
+
+    Without ``drop_remainder`` the last batch of an epoch is filled up with copies of its last
+    pair and their ``valid`` is 0.
+
+    Batches are produced by a background thread into a queue of depth ``prefetch``; an
+    exception there is re-raised in the consumer. Use as an iterator and ``close()`` it (or a
+    ``with`` block) when stopping early.
+
+    Args:
+      records: the split.
+      batch_size: global batch size.
+      image_size: ``(H, W)``; num_points, num_query, sift_matches, num_sift: see
+        :func:`load_example`.
+      seed: shuffling / sampling seed.
+      shuffle: reshuffle every epoch (training) or keep the split order (evaluation).
+      drop_remainder: drop the last partial batch of each epoch.
+      repeat: cycle through epochs forever (or up to ``num_steps``); else stop after epoch 0.
+        Default: ``shuffle``.
+      start_step: first global step to yield (resume).
+      num_steps: stop before this global step (default: never with ``repeat``, else the end of
+        the first epoch).
+      sample_points: subsample GT points/queries at random (training) instead of the first P.
+      prefetch: queue depth.
+      process_index, process_count: multi-host slicing.
+      cache_mb: LRU bound of the in-memory cache of decoded and resized pairs (0 disables).
+      cache: an :class:`ExampleCache` to use (and share) instead of a private one.
+      num_workers: threads decoding the examples of one batch in parallel.
+      require_same_size, sift_resolution: see :func:`prepare_pair`.
+      name: split name used in messages.
+    """
+
+    def __init__(
+        self,
+        records: Sequence[PairRecord],
+        *,
+        batch_size: int,
+        image_size: Sequence[int],
+        num_points: int,
+        num_query: int = 0,
+        sift_matches: bool = False,
+        num_sift: int = 0,
+        seed: int = 0,
+        shuffle: bool = True,
+        drop_remainder: bool = True,
+        repeat: bool | None = None,
+        start_step: int = 0,
+        num_steps: int | None = None,
+        sample_points: bool | None = None,
+        prefetch: int = 2,
+        process_index: int = 0,
+        process_count: int = 1,
+        cache_mb: float = 1024.0,
+        cache: ExampleCache | None = None,
+        num_workers: int = 1,
+        require_same_size: bool = False,
+        sift_resolution: str = "native",
+        name: str = "split",
+    ):
+        self.records = list(records)
+        self.name = name
+        if not self.records:
+            raise ValueError(f"BatchIterator: split '{name}' is empty (0 pairs); expected at least one")
+        if batch_size < 1:
+            raise ValueError(f"batch_size: expected >= 1, got {batch_size}")
+        if process_count < 1 or not 0 <= process_index < process_count:
+            raise ValueError(f"process_index/process_count: expected 0 <= index < count, got {process_index}/{process_count}")
+        if batch_size % process_count:
+            raise ValueError(f"batch_size {batch_size} must be divisible by process_count {process_count}")
+        if drop_remainder and len(self.records) < batch_size:
+            raise ValueError(
+                f"BatchIterator: split '{name}' has {len(self.records)} pairs, fewer than batch_size "
+                f"{batch_size} with drop_remainder=True (no full batch)"
+            )
+        if prefetch < 1:
+            raise ValueError(f"prefetch: expected >= 1, got {prefetch}")
+        self.batch_size = int(batch_size)
+        self.image_size = _check_image_size(image_size)
+        self.num_points = int(num_points)
+        self.num_query = int(num_query)
+        self.sift_matches = bool(sift_matches)
+        self.num_sift = int(num_sift)
+        self.seed = int(seed)
+        self.shuffle = bool(shuffle)
+        self.drop_remainder = bool(drop_remainder)
+        self.repeat = self.shuffle if repeat is None else bool(repeat)
+        self.sample_points = self.shuffle if sample_points is None else bool(sample_points)
+        self.start_step = int(start_step)
+        n = len(self.records)
+        self.steps_per_epoch = n // batch_size if drop_remainder else -(-n // batch_size)
+        if num_steps is None:
+            num_steps = None if self.repeat else self.steps_per_epoch
+        self.num_steps = num_steps
+        self.prefetch = int(prefetch)
+        self.process_index = int(process_index)
+        self.process_count = int(process_count)
+        self.require_same_size = bool(require_same_size)
+        self.sift_resolution = sift_resolution
+        self.num_workers = max(1, int(num_workers))
+        self.cache = cache if cache is not None else (ExampleCache(cache_mb) if cache_mb > 0 else None)
+        self._perm_epoch: int | None = None
+        self._perm: np.ndarray | None = None
+        self._perm_lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        self._queue: queue.Queue | None = None
+        self._stop = threading.Event()
+        self._pool: concurrent.futures.ThreadPoolExecutor | None = None
+        self.next_step = self.start_step
+        self._closed = False
+
+    # -- pure functions of the step ---------------------------------------------------------
+
+    def _permutation(self, epoch: int) -> np.ndarray:
+        with self._perm_lock:
+            if self._perm_epoch != epoch:
+                n = len(self.records)
+                self._perm = np.random.default_rng([self.seed, epoch]).permutation(n) if self.shuffle else np.arange(n)
+                self._perm_epoch = epoch
+            return self._perm
+
+    def global_indices(self, step: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(record indices (batch_size,), valid (batch_size,) bool)`` of global batch ``step``."""
+        if step < 0:
+            raise ValueError(f"step: expected >= 0, got {step}")
+        epoch, pos = divmod(int(step), self.steps_per_epoch)
+        perm = self._permutation(epoch)
+        idx = perm[pos * self.batch_size : (pos + 1) * self.batch_size]
+        valid = np.ones(self.batch_size, bool)
+        if len(idx) < self.batch_size:
+            valid[len(idx) :] = False
+            idx = np.concatenate([idx, np.full(self.batch_size - len(idx), idx[-1])])
+        return idx, valid
+
+    def local_rows(self) -> slice:
+        """Rows of the global batch that belong to this process."""
+        b = self.batch_size // self.process_count
+        return slice(self.process_index * b, (self.process_index + 1) * b)
+
+    def _cache_key(self, rec: PairRecord) -> tuple:
+        return (str(rec.image1), str(rec.image2), str(rec.matches), rec.F.tobytes(), self.image_size,
+                self.sift_matches, self.sift_resolution)
+
+    def _prepared(self, i: int) -> dict:
+        rec = self.records[i]
+        key = self._cache_key(rec) if self.cache is not None else None
+        if self.cache is not None:
+            hit = self.cache.get(key)
+            if hit is not None:
+                return hit
+        try:
+            p = prepare_pair(
+                rec, self.image_size, sift_matches=self.sift_matches, sift_resolution=self.sift_resolution,
+                require_same_size=self.require_same_size,
+            )
+        except (ValueError, OSError) as e:
+            raise type(e)(f"{e} [split '{self.name}', pair {i}: {rec.image1} | {rec.image2}]") from e
+        if self.cache is not None:
+            self.cache.put(key, p)
+        return p
+
+    def _example(self, step: int, j: int, i: int, valid: bool) -> dict[str, np.ndarray]:
+        rng = np.random.default_rng([self.seed, int(step), int(j)]) if self.sample_points else None
+        ex = finalize_example(self._prepared(int(i)), self.num_points, self.num_query, self.num_sift, rng, int(i))
+        ex["valid"] = np.float32(1.0 if valid else 0.0)
+        return ex
+
+    def batch_at(self, step: int) -> dict[str, np.ndarray]:
+        """This process's part of global batch ``step`` (synchronous; no thread)."""
+        idx, valid = self.global_indices(step)
+        rows = range(*self.local_rows().indices(self.batch_size))
+        args = [(step, j, idx[j], valid[j]) for j in rows]
+        if self.num_workers > 1:
+            if self._pool is None:
+                self._pool = concurrent.futures.ThreadPoolExecutor(self.num_workers, thread_name_prefix="fmat-load")
+            examples = list(self._pool.map(lambda a: self._example(*a), args))
+        else:
+            examples = [self._example(*a) for a in args]
+        return {k: np.stack([ex[k] for ex in examples]) for k in examples[0]}
+
+    # -- background iteration ---------------------------------------------------------------
+
+    def _put(self, item: Any) -> bool:
+        while not self._stop.is_set():
+            try:
+                self._queue.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def _produce(self) -> None:
+        step = self.start_step
+        try:
+            while self.num_steps is None or step < self.num_steps:
+                if self._stop.is_set():
+                    return
+                batch = self.batch_at(step)
+                if not self._put(batch):
+                    return
+                step += 1
+        except BaseException as e:  # propagated to the consumer
+            self._put(_Error(e))
+            return
+        self._put(_END)
+
+    def __iter__(self) -> "BatchIterator":
+        return self
+
+    def __next__(self) -> dict[str, np.ndarray]:
+        if self._closed:
+            raise StopIteration
+        if self._thread is None:
+            self._queue = queue.Queue(maxsize=self.prefetch)
+            self._thread = threading.Thread(target=self._produce, name=f"fmat-batches-{self.name}", daemon=True)
+            self._thread.start()
+        item = self._queue.get()
+        if item is _END:
+            self.close()
+            raise StopIteration
+        if isinstance(item, _Error):
+            self.close()
+            raise item.exc
+        self.next_step += 1
+        return item
+
+    def __len__(self) -> int:
+        if self.num_steps is None:
+            raise TypeError("BatchIterator repeats forever (num_steps=None); it has no length")
+        return max(0, self.num_steps - self.start_step)
+
+    def close(self) -> None:
+        """Stop the background thread and release it (idempotent)."""
+        self._closed = True
+        self._stop.set()
+        t = self._thread
+        if t is not None and t is not threading.current_thread():
+            while t.is_alive():
+                try:  # unblock a producer waiting on a full queue
+                    while True:
+                        self._queue.get_nowait()
+                except queue.Empty:
+                    pass
+                t.join(timeout=0.1)
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+    def __enter__(self) -> "BatchIterator":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self) -> None:  # pragma: no cover - best effort
+        try:
+            self.close()
+        except Exception:
+            pass
+
+
+def shard_batch(batch: Mapping[str, np.ndarray], sharding: Any) -> dict[str, Any]:
+    """Put a NumPy batch on devices.
+
+    Single process: ``jax.device_put(batch, sharding)``. Multi-process: each leaf is this
+    process's slice of the global batch (as :class:`BatchIterator` yields it) and becomes a
+    global ``jax.Array`` via ``jax.make_array_from_process_local_data``.
+
+    Args:
+      batch: dict of arrays with a leading batch axis.
+      sharding: a ``jax.sharding.Sharding`` (or a pytree of them matching ``batch``).
+    """
+    import jax
+
+    if jax.process_count() == 1:
+        return jax.device_put(dict(batch), sharding)
+    if isinstance(sharding, jax.sharding.Sharding):
+        return {k: jax.make_array_from_process_local_data(sharding, v) for k, v in batch.items()}
+    return jax.tree.map(lambda s, v: jax.make_array_from_process_local_data(s, v), dict(sharding), dict(batch))

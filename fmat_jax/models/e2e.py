@@ -1,0 +1,239 @@
+"""E2E: the paper's end-to-end network, image pair → putative matches → weights → F.
+
+Zhang, Zhao, Qian, "An End to End Network Architecture for Fundamental Matrix Estimation".
+Three submodels trained jointly; the paper leaves the differentiable correspondence step open,
+and the design below is our choice.
+
+1. **Putative correspondences** (``m`` in image 1, ``m'`` in image 2, model-input pixels).
+
+   * Siamese encoder (:class:`~fmat_jax.models.layers.Encoder`, shared weights, UCN-style, no
+     spatial transformer; both images run as one ``2B`` batch) to stride 4, then a 1×1 conv to
+     ``descriptor_dim`` channels, L2-normalized per pixel, and a 1×1 conv to one score channel.
+     Each image is standardized on its own first (mean 0, variance 1).
+   * **Location Aware Pooling** on image 2
+     (:func:`~fmat_jax.models.layers.soft_location_pool`): every 2×2 window of the stride-4
+     map becomes one stride-8 *cell* holding the descriptor at the window's (soft) maximum of
+     the score and that maximum's pixel position, appended as channels. The arg-max is a
+     softmax over the 4 elements, so positions move continuously with the features (the
+     temperature is folded into the learned score layer).
+   * Keypoints ``m``: the stride-8 cell centres ``(8j + 3.5, 8i + 3.5)`` (``N = H W / 64``), or
+     ``query1`` when the batch has it (dense training targets). Their descriptors are
+     bilinearly sampled from image 1's stride-4 map and re-normalized.
+   * Coarse matching: ``match_logits = s_c · ⟨d1, d_cell⟩`` over all ``C = H W / 64`` cells of
+     image 2 (cosine similarity scaled by a learned inverse temperature ``s_c``, initialized to
+     ``corr_inv_temperature``); ``pts2_coarse`` = soft-argmax: the softmax-weighted mean of
+     the cells' LAP positions. A soft-argmax keeps the match differentiable and gives a
+     supervisable distribution (cross-entropy against the GT cell), as in the probe
+     of LESSONS.md where supervising the matcher was what made it learn.
+   * Refinement at stride 4: the correlation of ``d1`` with image 2's stride-4 descriptor
+     map, bilinearly interpolated on a ``refine_window²`` grid of stride-4 steps centred on
+     ``pts2_coarse`` (:func:`~fmat_jax.models.layers.window_correlation`: only a small patch
+     per keypoint is gathered; the interpolation keeps it differentiable w.r.t. the coarse
+     location), and ``pts2`` = soft-argmax over the window (learned inverse temperature
+     ``s_r``). This recovers the precision the stride-8 cells lose.
+   * ``conf`` = the maximum coarse softmax probability, in [0, 1].
+
+2. **Outlier rejection**: :class:`~fmat_jax.models.layers.PointCN` over
+   ``[m, m' (both in [-1, 1]), conf]`` → ``logits``; ``weights = relu(tanh(logits))`` (CNe's
+   choice: exactly-zero weights for rejected matches, bounded by 1).
+
+3. **F head** (``head``):
+
+   * ``"fc"`` — the paper's head: ``[m, m', weights]`` (coordinates in [-1, 1]) flattened
+     (``N·5``) → Dense 512 → Dense 256 → Dense 8 → reconstruction layer
+     ``[f1, f2, α f1 + β f2]`` (rank ≤ 2) in [-1, 1] coordinates → ``F = Tᵀ F_n T`` →
+     ``F / max|F|``. The flatten fixes ``N`` to the grid size ``H W / 64``: a ``query1``
+     with another count raises ``ValueError``. The last layer starts near a forward-motion F
+     (:data:`~fmat_jax.models.layers.FC_INIT_PARAMS`). Note that this parametrization needs
+     independent first two columns, so it cannot express e.g. the rectified-stereo F (first
+     column zero) exactly.
+   * ``"w8pt"`` — the weighted 8-point problem the paper says its FC layers approximate:
+     :func:`~fmat_jax.models.layers.weighted_eight_point_head` (``geometry.weighted_eight_point``
+     plus ``reweight_iters`` rounds of Sampson-residual reweighting with scale
+     ``reweight_sigma``).
+
+Outputs of ``E2E.apply(variables, inputs)`` (``B`` pairs, ``N`` keypoints, ``C`` cells):
+
+=================  ============  ==========================================================
+key                shape         meaning
+=================  ============  ==========================================================
+``F``              (B, 3, 3)     estimate in model-input pixels, ``x2ᵀ F x1 = 0``, max|F| = 1
+``pts1``           (B, N, 2)     keypoints ``m`` (grid or ``query1``)
+``pts2``           (B, N, 2)     refined matches ``m'``
+``pts2_coarse``    (B, N, 2)     coarse soft-argmax matches
+``logits``         (B, N)        PointCN outputs
+``weights``        (B, N)        ``relu(tanh(logits))`` (input of the F head)
+``weights_final``  (B, N)        weights of the last reweighting round (w8pt; = weights for fc)
+``conf``           (B, N)        max coarse softmax probability
+``match_logits``   (B, N, C)     coarse correlation logits against the cells
+``cell_xy``        (C, 2)        fixed cell centres ``(8j + 3.5, 8i + 3.5)``, row-major; the GT
+                                 cell of a point ``p`` is ``floor(p_y/8)·W/8 + floor(p_x/8)``
+``cell_pos``       (B, C, 2)     per-example LAP positions of the cells (what the coarse
+                                 soft-argmax averages)
+=================  ============  ==========================================================
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import ml_collections
+
+from fmat_jax.models import layers
+
+__all__ = ["E2E", "default_config"]
+
+STRIDE = 4  # descriptor map stride
+CELL = 8  # LAP cell stride
+
+
+def default_config() -> ml_collections.ConfigDict:
+    """All E2E fields with their defaults (sized for 2 CPU cores at 128×416)."""
+    c = ml_collections.ConfigDict()
+    c.name = "e2e"
+    # encoder channels of its three stages (stride 2, 4, 4); tiny: (8, 16, 16)
+    c.encoder_channels = (16, 32, 64)
+    # descriptor channels D of the stride-4 map (L2-normalized per pixel)
+    c.descriptor_dim = 64
+    # initial inverse temperature of the coarse correlation softmax (learned)
+    c.corr_inv_temperature = 10.0
+    # side of the stride-4 refinement window in stride-4 steps (odd)
+    c.refine_window = 5
+    # initial inverse temperature of the refinement softmax (learned)
+    c.refine_inv_temperature = 10.0
+    # PointCN width; tiny: 32
+    c.pointcn_channels = 128
+    # PointCN residual blocks; tiny: 2
+    c.pointcn_blocks = 6
+    # context-norm epsilon added to the variance
+    c.cn_eps = 1e-3
+    # F head: "w8pt" (weighted 8-point) or "fc" (the paper's FC + reconstruction layer)
+    c.head = "w8pt"
+    # hidden widths of the fc head
+    c.fc_hidden = (512, 256)
+    # w8pt: rounds of Sampson reweighting after the first estimate
+    c.reweight_iters = 2
+    # w8pt: reweighting kernel scale in [-1, 1] units (0.01 ~ 2 px across 416 px)
+    c.reweight_sigma = 0.01
+    # w8pt: rank-2 projection inside the 8-point
+    c.rank2 = True
+    return c
+
+
+class E2E(nn.Module):
+    """The end-to-end network (see the module docstring for the design and outputs).
+
+    Call with the batch dict: ``image1``, ``image2`` ``(B, H, W)`` in [0, 1] (``H``, ``W``
+    multiples of 8) and optional ``query1`` ``(B, Q, 2)`` keypoints in model-input pixels.
+    """
+
+    encoder_channels: Sequence[int] = (16, 32, 64)
+    descriptor_dim: int = 64
+    corr_inv_temperature: float = 10.0
+    refine_window: int = 5
+    refine_inv_temperature: float = 10.0
+    pointcn_channels: int = 128
+    pointcn_blocks: int = 6
+    cn_eps: float = 1e-3
+    head: str = "w8pt"
+    fc_hidden: Sequence[int] = (512, 256)
+    reweight_iters: int = 2
+    reweight_sigma: float = 0.01
+    rank2: bool = True
+
+    def _check_fields(self) -> None:
+        if self.head not in ("w8pt", "fc"):
+            raise ValueError(f"model.head: expected 'w8pt' or 'fc', got {self.head!r}")
+        if self.refine_window < 1 or self.refine_window % 2 == 0:
+            raise ValueError(f"model.refine_window: expected an odd number >= 1, got {self.refine_window}")
+
+    @nn.compact
+    def __call__(self, inputs: dict) -> dict[str, jax.Array]:
+        self._check_fields()
+        b, h, w = layers.check_images(inputs, multiple=CELL)
+        h4, w4, h8, w8 = h // STRIDE, w // STRIDE, h // CELL, w // CELL
+        n_grid = h8 * w8
+        grid = layers.feature_positions(h8, w8, CELL)  # (C, 2) cell centres
+        if inputs.get("query1") is not None:
+            pts1 = layers.check_points(inputs["query1"], "query1", b)
+            if self.head == "fc" and pts1.shape[1] != n_grid:
+                raise ValueError(
+                    f"batch inputs['query1']: the fc head flattens a fixed number of "
+                    f"correspondences, the grid's {n_grid} for image size ({h}, {w}); "
+                    f"got {pts1.shape[1]} queries"
+                )
+        else:
+            pts1 = jnp.broadcast_to(grid, (b, n_grid, 2))
+
+        # 1. siamese encoder: both images as one batch of 2B
+        x = layers.standardize_images(jnp.concatenate([inputs["image1"], inputs["image2"]], axis=0))
+        feat = layers.Encoder(tuple(self.encoder_channels), name="encoder")(x)
+        desc = nn.Conv(self.descriptor_dim, (1, 1), name="descriptor")(feat)
+        desc = desc / jnp.sqrt(jnp.sum(desc**2, axis=-1, keepdims=True) + 1e-12)
+        score = nn.Conv(1, (1, 1), name="lap_score")(feat)
+        desc1, desc2, score2 = desc[:b], desc[b:], score[b:]
+
+        # LAP cells of image 2
+        cell_desc, cell_pos = layers.soft_location_pool(desc2, score2, STRIDE)
+        cell_desc = cell_desc.reshape(b, n_grid, self.descriptor_dim)
+        cell_pos = cell_pos.reshape(b, n_grid, 2)
+
+        # keypoint descriptors of image 1
+        uv1 = layers.pixels_to_feature(pts1, STRIDE)
+        d1 = jax.vmap(layers.bilinear_sample)(desc1, uv1)
+        d1 = d1 / jnp.sqrt(jnp.sum(d1**2, axis=-1, keepdims=True) + 1e-12)
+
+        # coarse: correlation with the cells, soft-argmax over their LAP positions
+        s_c = jnp.exp(self.param("corr_log_inv_temp", _const(jnp.log(self.corr_inv_temperature)), ()))
+        match_logits = s_c * jnp.einsum("bnd,bcd->bnc", d1, cell_desc)
+        prob = jax.nn.softmax(match_logits, axis=-1)
+        pts2_coarse = jnp.einsum("bnc,bcd->bnd", prob, cell_pos)
+        conf = jnp.max(prob, axis=-1)
+
+        # refinement: windowed soft-argmax on the stride-4 correlation
+        s_r = jnp.exp(self.param("refine_log_inv_temp", _const(jnp.log(self.refine_inv_temperature)), ()))
+        uv_c = layers.pixels_to_feature(pts2_coarse, STRIDE)
+        radius = self.refine_window // 2
+        vals, uv_k = jax.vmap(lambda d, f, uv: layers.window_correlation(d, f, uv, radius))(
+            d1, desc2, uv_c
+        )  # (B, N, K), (B, N, K, 2)
+        pts2 = layers.soft_argmax(s_r * vals, uv_k * STRIDE + (STRIDE - 1) / 2.0)
+
+        # 2. outlier rejection
+        p1n = layers.normalize_points(pts1, w, h)
+        p2n = layers.normalize_points(pts2, w, h)
+        cn_in = jnp.concatenate([p1n, p2n, conf[..., None]], axis=-1)
+        logits = layers.PointCN(self.pointcn_channels, self.pointcn_blocks, self.cn_eps, name="pointcn")(cn_in)
+        weights = nn.relu(jnp.tanh(logits))
+
+        # 3. F head
+        if self.head == "fc":
+            fc_in = jnp.concatenate([p1n, p2n, weights[..., None]], axis=-1).reshape(b, -1)
+            F = layers.fc_head_to_pixels(layers.FCHead(tuple(self.fc_hidden), name="fc_head")(fc_in), w, h)
+            weights_final = weights
+        else:
+            F, weights_final = layers.weighted_eight_point_head(
+                pts1, pts2, weights, width=w, height=h,
+                reweight_iters=self.reweight_iters, reweight_sigma=self.reweight_sigma, rank2=self.rank2,
+            )
+        return {
+            "F": F,
+            "pts1": pts1,
+            "pts2": pts2,
+            "pts2_coarse": pts2_coarse,
+            "logits": logits,
+            "weights": weights,
+            "weights_final": weights_final,
+            "conf": conf,
+            "match_logits": match_logits,
+            "cell_xy": grid,
+            "cell_pos": cell_pos,
+        }
+
+
+def _const(value):
+    """Initializer of a scalar parameter with a fixed value."""
+    return lambda key, shape: jnp.full(shape, value, jnp.float32)

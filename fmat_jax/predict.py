@@ -1,0 +1,190 @@
+"""Inference: restore a trained run and estimate F for image pairs of any size.
+
+    from fmat_jax.predict import load_predictor
+    predictor = load_predictor("runs/quickstart")      # run dir, checkpoints dir or a step dir
+    F = predictor.predict(img1, img2)                   # (3, 3) float64, pixels of img1/img2
+
+Images may be any size, grayscale ``(H, W)`` or colour ``(H, W, 3)`` (BGR, as OpenCV reads
+them), uint8 or float in ``[0, 1]``. They are converted and resized on the host exactly as in
+training (``cv2.INTER_AREA`` to the model input); the network runs in one jitted function of
+the fixed model input, so it compiles once whatever the image sizes are; the estimate is mapped
+back to the pixels of the images given (``F = S2ᵀ F' S1``) and max-abs normalized.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from fmat_jax.checkpoint import restore_for_inference
+from fmat_jax.models import build_model
+
+__all__ = ["Predictor", "load_predictor", "preprocess_image"]
+
+
+def _as_image(img: Any, name: str) -> np.ndarray:
+    a = np.asarray(img)
+    if a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] not in (1, 3, 4)):
+        raise ValueError(f"{name}: expected an image (H, W) or (H, W, C) with C in 1, 3, 4; got shape {a.shape}")
+    if a.size == 0 or a.shape[0] < 2 or a.shape[1] < 2:
+        raise ValueError(f"{name}: empty image of shape {a.shape}")
+    if not (np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)):
+        raise ValueError(f"{name}: expected uint8 or float pixels, got dtype {a.dtype}")
+    return a
+
+
+def preprocess_image(img: Any, image_size: Sequence[int], name: str = "image") -> tuple[np.ndarray, np.ndarray]:
+    """Gray float32 ``(H, W)`` at the model input and the ``(3, 3)`` pixel map ``S`` (original → input)."""
+    import cv2
+
+    from fmat_jax.data.features import to_float_gray
+    from fmat_jax.data.pipeline import resize_matrix_np
+
+    a = _as_image(img, name)
+    if a.ndim == 3 and a.shape[2] == 1:
+        a = a[:, :, 0]
+    H, W = (int(v) for v in image_size)
+    f = to_float_gray(a)
+    size = (a.shape[1], a.shape[0])
+    if f.shape != (H, W):
+        f = cv2.resize(f, (W, H), interpolation=cv2.INTER_AREA)
+    return np.ascontiguousarray(f, np.float32), resize_matrix_np(size, (W, H))
+
+
+class Predictor:
+    """A restored model with a jitted network function; see the module docstring.
+
+    Attributes:
+      config: the run's config (``ConfigDict``).
+      image_size: model input ``(H, W)``.
+      step: the checkpoint step.
+    """
+
+    def __init__(self, params: Any, config: ml_collections.ConfigDict, step: int | None = None):
+        self.config = config
+        self.params = params
+        self.step = step
+        self.model = build_model(config.model)
+        self.name = config.model.name
+        self.image_size = tuple(int(v) for v in config.data.image_size)
+        self.num_sift = int(config.data.num_sift)
+        self._forward = jax.jit(lambda p, inputs: self.model.apply({"params": p}, inputs))
+
+    # -- the network on model-input tensors ---------------------------------------------------
+
+    def forward(self, inputs: dict[str, Any]) -> dict[str, np.ndarray]:
+        """Raw model outputs (model-input pixels) for a batch dict of model inputs."""
+        return jax.device_get(self._forward(self.params, inputs))
+
+    def compiled_sizes(self) -> int:
+        """How many distinct input shapes the network has been compiled for (tests: no recompiles)."""
+        return self._forward._cache_size()
+
+    # -- images of any size -------------------------------------------------------------------
+
+    def _inputs(self, imgs1: Sequence[Any], imgs2: Sequence[Any]):
+        x1, x2, S1, S2 = [], [], [], []
+        for i, (a, b) in enumerate(zip(imgs1, imgs2)):
+            f1, s1 = preprocess_image(a, self.image_size, f"img1[{i}]")
+            f2, s2 = preprocess_image(b, self.image_size, f"img2[{i}]")
+            x1.append(f1), x2.append(f2), S1.append(s1), S2.append(s2)
+        inputs = {"image1": np.stack(x1), "image2": np.stack(x2)}
+        if self.name == "sift_pointcn":
+            inputs.update(self._sift_inputs(imgs1, imgs2, S1, S2))
+        return inputs, S1, S2
+
+    def _sift_inputs(self, imgs1, imgs2, S1, S2):
+        from fmat_jax.data.features import sift_matches, to_uint8_gray
+        from fmat_jax.data.pipeline import transform_points_np
+
+        M = self.num_sift
+        out = {k: np.zeros((len(S1), M, 2), np.float32) for k in ("sift1", "sift2")}
+        out["sift_mask"] = np.zeros((len(S1), M), np.float32)
+        for i, (a, b) in enumerate(zip(imgs1, imgs2)):
+            p1, p2, _ = sift_matches(to_uint8_gray(np.asarray(a)), to_uint8_gray(np.asarray(b)))
+            n = min(len(p1), M)
+            out["sift1"][i, :n] = transform_points_np(S1[i], p1[:n])
+            out["sift2"][i, :n] = transform_points_np(S2[i], p2[:n])
+            out["sift_mask"][i, :n] = 1.0
+        return out
+
+    @staticmethod
+    def _to_original(F: np.ndarray, S1: np.ndarray, S2: np.ndarray) -> np.ndarray:
+        F = S2.T @ np.asarray(F, np.float64) @ S1
+        m = np.max(np.abs(F))
+        return F / m if m > 0 and np.isfinite(m) else F
+
+    def predict(self, img1: Any, img2: Any) -> np.ndarray:
+        """F ``(3, 3)`` float64 in the pixels of ``img1`` / ``img2``, max-abs normalized."""
+        return self.predict_batch([img1], [img2])[0]
+
+    def predict_batch(self, imgs1: Sequence[Any], imgs2: Sequence[Any]) -> np.ndarray:
+        """F ``(B, 3, 3)`` for a list (or stacked array) of pairs; sizes may differ between pairs."""
+        if len(imgs1) != len(imgs2):
+            raise ValueError(f"predict_batch: {len(imgs1)} first images but {len(imgs2)} second images")
+        if len(imgs1) == 0:
+            raise ValueError("predict_batch: no image pairs given")
+        inputs, S1, S2 = self._inputs(imgs1, imgs2)
+        F = self.forward(inputs)["F"]
+        return np.stack([self._to_original(F[i], S1[i], S2[i]) for i in range(len(S1))])
+
+    def predict_with_matches(self, img1: Any, img2: Any) -> dict[str, np.ndarray]:
+        """F plus the network's putative correspondences and weights, in original pixels.
+
+        Returns ``F`` ``(3, 3)`` and, for correspondence models, ``pts1``, ``pts2`` ``(N, 2)``,
+        ``weights`` ``(N,)`` (e.g. to feed a robust estimator).
+        """
+        from fmat_jax.data.pipeline import transform_points_np
+
+        inputs, S1, S2 = self._inputs([img1], [img2])
+        out = self.forward(inputs)
+        res = {"F": self._to_original(out["F"][0], S1[0], S2[0])}
+        if "pts1" in out:
+            res["pts1"] = transform_points_np(np.linalg.inv(S1[0]), np.asarray(out["pts1"][0], np.float64))
+            res["pts2"] = transform_points_np(np.linalg.inv(S2[0]), np.asarray(out["pts2"][0], np.float64))
+            res["weights"] = np.asarray(out.get("weights_final", out["weights"])[0], np.float64)
+        return res
+
+
+def load_predictor(path: str | Path, which: str = "auto") -> Predictor:
+    """Restore a run for inference (no optimizer state needed).
+
+    Args:
+      path: a run directory (``runs/<name>``), its ``checkpoints`` dir, or one step dir.
+      which: ``"auto"`` (best if kept, else latest), ``"best"`` or ``"latest"``.
+    Raises:
+      FileNotFoundError: the path does not exist or holds no checkpoint.
+      ValueError: not a checkpoint, or its parameters do not fit the model of its config.
+    """
+    params, meta = restore_for_inference(path, which=which)
+    if "config" not in meta:
+        raise ValueError(f"{path}: checkpoint metadata has no 'config'; was it written by fmat_jax.train_lib?")
+    config = ml_collections.ConfigDict(meta["config"])
+    predictor = Predictor(params, config, meta.get("step"))
+    _check_params(predictor, path)
+    return predictor
+
+
+def _check_params(predictor: Predictor, path: Any) -> None:
+    """Compare the restored parameter tree with the one the config's model expects."""
+    from fmat_jax.models import init_params
+
+    expected = jax.eval_shape(
+        lambda: init_params(predictor.model, jax.random.PRNGKey(0), predictor.image_size,
+                            num_sift=predictor.num_sift)
+    )
+    got = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), jnp.asarray(x).dtype), predictor.params)
+    e_paths = {jax.tree_util.keystr(k): v.shape for k, v in jax.tree_util.tree_flatten_with_path(expected)[0]}
+    g_paths = {jax.tree_util.keystr(k): v.shape for k, v in jax.tree_util.tree_flatten_with_path(got)[0]}
+    if e_paths != g_paths:
+        diff = sorted(set(e_paths.items()) ^ set(g_paths.items()))[:6]
+        raise ValueError(
+            f"{path}: the checkpoint's parameters do not fit the model of its config "
+            f"({predictor.config.model.name}); first differences (path, shape): {diff}"
+        )

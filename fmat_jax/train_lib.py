@@ -1,0 +1,404 @@
+"""Training: train state, jitted train/eval steps, data parallelism, checkpoints and resume.
+
+``train.py`` is a thin wrapper around :func:`train_and_evaluate`. The train state is a plain
+pytree ``{"params", "opt_state", "step"}`` (big_vision style) updated with ``tx.update`` and
+``optax.apply_updates``; parameters are replicated and every batch is split over the
+``"data"`` axis of a mesh of all devices (``jax.sharding``), so the same code runs on one CPU,
+one GPU, or many hosts (``config.train.distributed`` calls ``jax.distributed.initialize()``
+and each process reads its own slice of every global batch).
+
+Everything a step does is a pure function of ``(config, step)``: parameters come from
+``config.seed``, batch ``s`` from ``(data seed, s)``. A run killed at any point and restarted
+with the same command restores its last checkpoint and replays the same batches, so it ends
+with the same parameters as an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import sys
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from fmat_jax import metrics as M
+from fmat_jax.checkpoint import CheckpointStore
+from fmat_jax.data.pipeline import BatchIterator, ExampleCache, shard_batch
+from fmat_jax.data.sources import load_splits
+from fmat_jax.losses import batch_loss
+from fmat_jax.models import build_model, init_params
+
+log = logging.getLogger("fmat_jax.train")
+
+__all__ = [
+    "make_mesh",
+    "make_optimizer",
+    "model_inputs",
+    "create_train_state",
+    "make_train_step",
+    "make_eval_step",
+    "batch_iterator",
+    "train_and_evaluate",
+    "NonFiniteLossError",
+    "RESUMABLE_FIELDS",
+]
+
+# fields that may differ between a run and its resumption (everything else must match)
+RESUMABLE_FIELDS = (
+    "train.num_steps", "train.log_every", "train.eval_every", "train.num_val_pairs",
+    "train.checkpoint_every", "train.progress", "data.cache_dir", "data.memory_cache_mb", "eval",
+)
+
+Batch = Mapping[str, Any]
+
+
+class NonFiniteLossError(FloatingPointError):
+    """The training loss became NaN or Inf."""
+
+
+def make_mesh(devices: list[Any] | None = None) -> Mesh:
+    """A 1-D ``("data",)`` mesh over all (global) devices."""
+    devices = jax.devices() if devices is None else devices
+    return Mesh(np.asarray(devices), ("data",))
+
+
+def make_optimizer(optim: ml_collections.ConfigDict, num_steps: int) -> optax.GradientTransformation:
+    """AdamW with linear warmup + cosine decay and global-norm clipping; non-finite updates skipped."""
+    warmup = int(min(optim.warmup_steps, max(num_steps - 1, 0)))
+    schedule = optax.warmup_cosine_decay_schedule(
+        init_value=0.0,
+        peak_value=optim.learning_rate,
+        warmup_steps=warmup,
+        decay_steps=max(num_steps, warmup + 1),
+        end_value=optim.learning_rate * optim.end_lr_fraction,
+    )
+    tx = optax.chain(
+        optax.clip_by_global_norm(optim.clip_norm),
+        optax.adamw(schedule, weight_decay=optim.weight_decay),
+    )
+    # a step whose gradient is not finite is skipped (its loss still stops the run if non-finite)
+    return optax.apply_if_finite(tx, max_consecutive_errors=1_000_000)
+
+
+def model_inputs(batch: Batch, model_name: str, train: bool) -> dict[str, Any]:
+    """The keys of a batch that the model reads (dense queries only for E2E during training)."""
+    out = {"image1": batch["image1"], "image2": batch["image2"]}
+    if model_name == "sift_pointcn":
+        out.update(sift1=batch["sift1"], sift2=batch["sift2"], sift_mask=batch["sift_mask"])
+    if model_name == "e2e" and train and "query1" in batch and batch["query1"].shape[1] > 0:
+        out["query1"] = batch["query1"]
+    return out
+
+
+def _num_query(config: ml_collections.ConfigDict) -> int:
+    return int(config.data.num_query) if config.model.name == "e2e" else 0
+
+
+def create_train_state(config: ml_collections.ConfigDict, model: Any, tx: optax.GradientTransformation) -> dict[str, Any]:
+    """``{"params", "opt_state", "step"}`` initialized from ``config.seed``."""
+    params = init_params(
+        model,
+        jax.random.PRNGKey(config.seed),
+        tuple(config.data.image_size),
+        num_sift=int(config.data.num_sift),
+        num_queries=_num_query(config) or None,
+    )
+    return {"params": params, "opt_state": tx.init(params), "step": jnp.zeros((), jnp.int32)}
+
+
+def make_train_step(model: Any, tx: optax.GradientTransformation, config: ml_collections.ConfigDict) -> Callable:
+    """``train_step(state, batch) -> (state, terms)``: one optimizer step on the batch mean loss."""
+    loss_cfg = dict(config.loss)
+    num_steps = int(config.train.num_steps)
+    name = config.model.name
+
+    def train_step(state, batch):
+        progress = state["step"].astype(jnp.float32) / max(num_steps, 1)
+
+        def loss_fn(params):
+            out = model.apply({"params": params}, model_inputs(batch, name, train=True))
+            return batch_loss(out, batch, loss_cfg, progress)
+
+        (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["params"])
+        updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
+        params = optax.apply_updates(state["params"], updates)
+        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(params)]))
+        terms = dict(terms, grad_norm=optax.tree.norm(grads), params_finite=finite.astype(jnp.float32))
+        return {"params": params, "opt_state": opt_state, "step": state["step"] + 1}, terms
+
+    return train_step
+
+
+def make_eval_step(model: Any, config: ml_collections.ConfigDict) -> Callable:
+    """``eval_step(params, batch) -> per-pair metrics`` at the model's input resolution."""
+    H, W = (int(v) for v in config.data.image_size)
+    size = jnp.array([W, H], jnp.float32)
+    name = config.model.name
+
+    def per_pair(F, ex, key):
+        p1, p2, mask = ex["points1"], ex["points2"], ex["points_mask"]
+        angle, n_in = M.inlier_epipolar_angle(F, ex["F"], p1, p2, mask)
+        return {
+            "M_EC": M.epipolar_constraint(F, p1, p2, mask),
+            "M_ED": M.symmetric_epipolar_distance(F, p1, p2, mask),
+            "M_EA": angle,
+            "n_inliers": n_in,
+            "n_points": jnp.sum(mask),
+            "NSGD": M.nsgd(ex["F"], F, size, size, key),
+        }
+
+    def eval_step(params, batch):
+        out = model.apply({"params": params}, model_inputs(batch, name, train=False))
+        keys = jax.random.split(jax.random.PRNGKey(0), out["F"].shape[0])
+        ex = {k: batch[k] for k in ("F", "points1", "points2", "points_mask")}
+        return jax.vmap(per_pair)(out["F"], ex, keys)
+
+    return eval_step
+
+
+def batch_iterator(records, config: ml_collections.ConfigDict, *, train: bool, start_step: int = 0,
+                   batch_size: int | None = None, name: str = "train",
+                   cache: ExampleCache | None = None) -> BatchIterator:
+    """The :class:`BatchIterator` of a split as the config asks (this process's slice when multi-host)."""
+    d = config.data
+    return BatchIterator(
+        records,
+        batch_size=int(batch_size or config.train.batch_size),
+        image_size=tuple(d.image_size),
+        num_points=int(d.num_points),
+        num_query=_num_query(config) if train else 0,
+        sift_matches=bool(d.sift_matches) or config.model.name == "sift_pointcn",
+        num_sift=int(d.num_sift),
+        seed=int(config.seed),
+        shuffle=train,
+        drop_remainder=train,
+        start_step=start_step,
+        num_steps=int(config.train.num_steps) if train else None,
+        process_index=jax.process_index(),
+        process_count=jax.process_count(),
+        cache_mb=float(d.memory_cache_mb),
+        cache=cache,
+        name=name,
+    )
+
+
+# -------------------------------------------------------------------------------------------
+# run directory helpers
+
+
+def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, Mapping):
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = list(v) if isinstance(v, tuple) else v
+    return out
+
+
+def _check_resume_config(saved: Mapping[str, Any], current: Mapping[str, Any], path: Path) -> None:
+    a, b = _flatten(saved), _flatten(json.loads(json.dumps(current)))
+    diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k)
+                  and not any(k == f or k.startswith(f + ".") for f in RESUMABLE_FIELDS))
+    if diff:
+        details = "; ".join(f"{k}: saved {a.get(k)!r}, now {b.get(k)!r}" for k in diff[:8])
+        raise ValueError(
+            f"{path}: this run directory was started with a different config ({details}). "
+            f"Use a new --workdir, or the saved config (python train.py --config {path})."
+        )
+
+
+def _truncate_jsonl(path: Path, max_step: int) -> None:
+    """Drop log lines written after the checkpoint a run resumes from."""
+    if not path.exists():
+        return
+    keep = []
+    for line in path.read_text().splitlines():
+        try:
+            if json.loads(line).get("step", 0) <= max_step:
+                keep.append(line)
+        except json.JSONDecodeError:
+            continue  # a line cut by the kill
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text("".join(line + "\n" for line in keep))
+    os.replace(tmp, path)
+
+
+def _json_value(v: Any) -> Any:
+    v = np.asarray(v)
+    f = float(v)
+    return f if math.isfinite(f) else None
+
+
+def _append_jsonl(path: Path, record: Mapping[str, Any]) -> None:
+    with path.open("a") as fh:
+        fh.write(json.dumps(record) + "\n")
+
+
+def evaluate_split(eval_step: Callable, params: Any, records, config, mesh: Mesh, num_pairs: int,
+                   cache: ExampleCache | None = None) -> dict[str, float]:
+    """Validation metrics over the first ``num_pairs`` pairs of a split (model resolution)."""
+    records = list(records)[: max(1, num_pairs)]
+    bs = min(int(config.train.batch_size), len(records))
+    bs = max(mesh.size, (bs // mesh.size) * mesh.size)
+    data_sharding = NamedSharding(mesh, P("data"))
+    per_pair: dict[str, list[np.ndarray]] = {}
+    with batch_iterator(records, config, train=False, batch_size=bs, name="val", cache=cache) as it:
+        for batch in it:
+            valid = np.asarray(batch.pop("valid")) > 0
+            out = jax.device_get(eval_step(params, shard_batch(batch, data_sharding)))
+            for k, v in out.items():
+                per_pair.setdefault(k, []).append(np.asarray(v)[valid])
+    agg = M.aggregate({k: np.concatenate(v) for k, v in per_pair.items()})
+    return {f"val/{k}": v for k, v in agg.items() if k not in ("pairs", "failures")}
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.PathLike[str]) -> dict[str, Any]:
+    """Train the model of ``config`` in ``workdir`` (resuming from its last checkpoint).
+
+    Writes ``config.json``, ``metrics.jsonl`` (training terms every ``log_every`` steps and
+    validation metrics every ``eval_every`` steps), ``curves.png``, ``checkpoints/`` (last
+    ``keep_checkpoints`` plus the best by ``best_metric``) and ``train_summary.json``.
+
+    Returns:
+      the summary dict (final step, last validation metrics, throughput).
+    Raises:
+      NonFiniteLossError: the loss became NaN/Inf (the last good checkpoint is kept).
+    """
+    if config.train.distributed:
+        jax.distributed.initialize()
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    is_main = jax.process_index() == 0
+    cfg_path = workdir / "config.json"
+    cfg_dict = config.to_dict()
+    if cfg_path.exists():
+        _check_resume_config(json.loads(cfg_path.read_text()), cfg_dict, cfg_path)
+    if is_main:
+        tmp = cfg_path.with_suffix(".tmp")
+        tmp.write_text(config.to_json(indent=2))
+        os.replace(tmp, cfg_path)
+
+    splits = load_splits(config.data, require=("train", "val"))
+    model = build_model(config.model)
+    num_steps = int(config.train.num_steps)
+    tx = make_optimizer(config.optim, num_steps)
+    mesh = make_mesh()
+    repl = NamedSharding(mesh, P())
+    data_sharding = NamedSharding(mesh, P("data"))
+    if int(config.train.batch_size) % mesh.size:
+        raise ValueError(f"train.batch_size {config.train.batch_size} must be divisible by the {mesh.size} devices")
+
+    state = jax.jit(lambda: create_train_state(config, model, tx), out_shardings=repl)()
+    store = CheckpointStore(workdir / "checkpoints", max_to_keep=int(config.train.keep_checkpoints),
+                            best_metric=config.train.best_metric, best_mode="min")
+    start = store.latest_step()
+    if start is not None:
+        state = store.restore_latest(state)
+        log.info("resumed from step %d in %s", start, workdir)
+    start = int(start or 0)
+    metrics_path = workdir / "metrics.jsonl"
+    if is_main:
+        _truncate_jsonl(metrics_path, start)
+
+    train_step = jax.jit(make_train_step(model, tx, config), in_shardings=(repl, data_sharding),
+                         out_shardings=(repl, repl), donate_argnums=0)
+    eval_step = jax.jit(make_eval_step(model, config), in_shardings=(repl, data_sharding), out_shardings=repl)
+    meta = {"config": cfg_dict, "model_name": config.model.name, "image_size": list(config.data.image_size)}
+
+    val_cache = ExampleCache(float(config.data.memory_cache_mb) / 4)  # decoded once, reused every validation
+
+    def validate(step):
+        vals = evaluate_split(eval_step, state["params"], splits["val"], config, mesh,
+                              int(config.train.num_val_pairs), cache=val_cache)
+        if is_main:
+            _append_jsonl(metrics_path, {"step": step, **{k: _json_value(v) for k, v in vals.items()}})
+            _plot(metrics_path, workdir / "curves.png")
+        return vals
+
+    last_val: dict[str, float] = {}
+    bs = int(config.train.batch_size)
+    pbar = _progress(config, start, num_steps) if is_main else None
+    t_log, n_log = time.perf_counter(), 0
+    t_start, step = time.perf_counter(), start
+    try:
+        with batch_iterator(splits["train"], config, train=True, start_step=start) as it:
+            for batch in it:
+                batch.pop("valid", None)
+                state, terms = train_step(state, shard_batch(batch, data_sharding))
+                step += 1
+                n_log += 1
+                loss = float(terms["loss"])
+                if not math.isfinite(loss) or float(terms["params_finite"]) < 1.0:
+                    # checked before any save: a non-finite state never reaches a checkpoint
+                    kept = store.latest_step()
+                    raise NonFiniteLossError(
+                        f"non-finite loss or parameters at step {step} (loss {loss}); stopping. The "
+                        f"last good checkpoint (step {kept}) is kept in {workdir / 'checkpoints'}. "
+                        f"Check the data of this step, or lower optim.learning_rate / optim.clip_norm."
+                    )
+                if pbar is not None:
+                    pbar.update(1)
+                    pbar.set_postfix(loss=f"{loss:.4g}", refresh=False)
+                if step % int(config.train.log_every) == 0 or step == num_steps:
+                    dt = time.perf_counter() - t_log
+                    rec = {"step": step, **{k: _json_value(v) for k, v in jax.device_get(terms).items()},
+                           "steps_per_s": n_log / max(dt, 1e-9), "pairs_per_s": n_log * bs / max(dt, 1e-9)}
+                    if is_main:
+                        _append_jsonl(metrics_path, rec)
+                    t_log, n_log = time.perf_counter(), 0
+                if step % int(config.train.eval_every) == 0 or step == num_steps:
+                    last_val = validate(step)
+                    if pbar is not None:
+                        pbar.write(f"step {step}: " + ", ".join(
+                            f"{k}={v:.4g}" for k, v in last_val.items() if k in
+                            ("val/M_ED_median", "val/M_EA", "val/NSGD_median", "val/recall@0.05")))
+                if step % int(config.train.checkpoint_every) == 0 or step == num_steps:
+                    store.save(step, state, metrics=last_val or None, metadata=meta)
+    finally:
+        if pbar is not None:
+            pbar.close()
+        store.wait()
+    elapsed = time.perf_counter() - t_start
+    summary = {
+        "step": step,
+        "steps_trained_this_run": step - start,
+        "seconds_this_run": elapsed,
+        "pairs_per_s": (step - start) * bs / max(elapsed, 1e-9),
+        "devices": mesh.size,
+        "processes": jax.process_count(),
+        "best_step": store.best_step(),
+        **{k: v for k, v in last_val.items()},
+    }
+    if is_main:
+        (workdir / "train_summary.json").write_text(json.dumps(summary, indent=2))
+    store.close()
+    return summary
+
+
+def _plot(metrics_path: Path, out: Path) -> None:
+    try:
+        from fmat_jax.viz import plot_training_curves
+
+        plot_training_curves(metrics_path, out)
+    except Exception as exc:  # a picture must never stop training
+        log.warning("could not plot training curves: %s", exc)
+
+
+def _progress(config, start: int, total: int):
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=start, unit="step", dynamic_ncols=True,
+                disable=not config.train.progress, file=sys.stderr, desc="train")

@@ -1,0 +1,28 @@
+"""Shared fixtures: a tiny rendered synthetic dataset and the tiny config pointing at it."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # configs/ is a top-level folder, not part of the package
+    sys.path.insert(0, str(ROOT))
+
+
+@pytest.fixture(scope="session")
+def tiny_cache(tmp_path_factory) -> Path:
+    """A data cache directory shared by the tests of one worker (tiny renders are reused)."""
+    return tmp_path_factory.mktemp("data_cache")
+
+
+@pytest.fixture()
+def tiny_config(tiny_cache):
+    """``configs/tiny.py`` with its data cache in the session's temp dir."""
+    from configs import tiny
+
+    c = tiny.get_config()
+    c.data.cache_dir = str(tiny_cache)
+    return c

@@ -1,0 +1,411 @@
+"""Tests of the synthetic stereo world (fmat_jax.data.synthetic, .textures, .render).
+
+Fast tests render at image_scale 0.1-0.5; the native-resolution SIFT check is marked slow.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from fmat_jax.data import render as R_
+from fmat_jax.data import synthetic as S
+from fmat_jax.data import textures as T
+from fmat_jax.data.manifest import load_matches, read_manifest
+
+PRESET_NAMES = sorted(S.PRESETS)
+SMALL = 0.25
+
+
+def _sed(F: np.ndarray, p1: np.ndarray, p2: np.ndarray) -> np.ndarray:
+    """Squared symmetric epipolar distance per point (px²), float64."""
+    x1 = np.c_[p1, np.ones(len(p1))]
+    x2 = np.c_[p2, np.ones(len(p2))]
+    l2 = x1 @ F.T
+    l1 = x2 @ F
+    r = np.sum(x2 * l2, axis=1)
+    return r**2 * (1.0 / (l2[:, 0] ** 2 + l2[:, 1] ** 2) + 1.0 / (l1[:, 0] ** 2 + l1[:, 1] ** 2))
+
+
+def _bilinear(img: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    m = pts.astype(np.float32)
+    return cv2.remap(img.astype(np.float32), m[:, None, 0].copy(), m[:, None, 1].copy(), cv2.INTER_LINEAR)[:, 0]
+
+
+@pytest.fixture(scope="module")
+def pairs() -> dict[str, dict]:
+    """One small pair per preset (with depth maps), rendered once."""
+    return {
+        name: S.render_pair(name, 7, 3, image_scale=SMALL, max_points=500, num_queries=1000, return_depth=True)
+        for name in PRESET_NAMES
+    }
+
+
+class TestRenderPair:
+    def test_deterministic(self):
+        a = S.render_pair("tum_indoor", 11, 5, image_scale=0.2, max_points=200, num_queries=300)
+        b = S.render_pair("tum_indoor", 11, 5, image_scale=0.2, max_points=200, num_queries=300)
+        c = S.render_pair("tum_indoor", 11, 6, image_scale=0.2, max_points=200, num_queries=300)
+        for k, v in a.items():
+            if isinstance(v, np.ndarray):
+                assert v.dtype == b[k].dtype and np.array_equal(v, b[k]), k
+            else:
+                assert v == b[k], k
+        assert not np.array_equal(a["image1"], c["image1"])
+        assert not np.allclose(a["F"], c["F"])
+
+    @pytest.mark.parametrize("name", PRESET_NAMES)
+    def test_shapes_and_dtypes(self, pairs, name):
+        p = pairs[name]
+        pre = S.PRESETS[name]
+        W, H = round(pre.width * SMALL), round(pre.height * SMALL)
+        assert p["size"] == (W, H)
+        for k in ("image1", "image2"):
+            assert p[k].shape == (H, W) and p[k].dtype == np.uint8
+            assert p[k].std() > 5, f"{k} has almost no texture"
+        for k, shape in (("K1", (3, 3)), ("K2", (3, 3)), ("R", (3, 3)), ("t", (3,)), ("F", (3, 3))):
+            assert p[k].shape == shape and p[k].dtype == np.float64, k
+        assert np.isclose(np.abs(p["F"]).max(), 1.0)
+        np.testing.assert_allclose(p["R"] @ p["R"].T, np.eye(3), atol=1e-12)
+        n = len(p["points1"])
+        assert n == 500  # the overlap is large in every preset
+        assert p["points1"].shape == p["points2"].shape == (n, 2) and p["depth1"].shape == (n,)
+        assert p["query1"].shape == p["query2"].shape == (1000, 2)
+        assert p["query_visible"].shape == (1000,) and p["query_visible"].dtype == bool
+        for k in ("points1", "points2"):
+            x = p[k]
+            assert np.all((x >= 0).all(1) & (x[:, 0] <= W - 1) & (x[:, 1] <= H - 1)), k
+        assert np.all(np.isfinite(p["depth_map1"])), "a pixel of image 1 sees no surface"
+        assert np.all(p["depth1"] > 0)
+
+    @pytest.mark.parametrize("name", PRESET_NAMES)
+    def test_gt_correspondences_are_exact(self, pairs, name):
+        p = pairs[name]
+        sed = _sed(p["F"], p["points1"], p["points2"])
+        assert sed.max() < 1e-6, sed.max()
+        # points2 = projection of the depth1-backprojected points1
+        X1 = p["depth1"][:, None] * (np.c_[p["points1"], np.ones(len(p["points1"]))] @ np.linalg.inv(p["K1"]).T)
+        x2 = (X1 @ p["R"].T + p["t"]) @ p["K2"].T
+        np.testing.assert_allclose(x2[:, :2] / x2[:, 2:], p["points2"], atol=1e-8)
+        # the dense z-buffer agrees with the exact depth at the nearest pixel centre (away from edges)
+        ij = np.rint(p["points1"]).astype(int)
+        zmap = p["depth_map1"][ij[:, 1], ij[:, 0]]
+        assert np.median(np.abs(zmap / p["depth1"] - 1)) < 0.01
+        # visible queries are exact correspondences too
+        v = p["query_visible"]
+        assert _sed(p["F"], p["query1"][v], p["query2"][v]).max() < 1e-6
+
+    @pytest.mark.parametrize("name", PRESET_NAMES)
+    def test_images_agree_with_gt(self, pairs, name):
+        """Intensities at GT correspondences correlate (photometric changes are image-space only)."""
+        p = pairs[name]
+        a = _bilinear(cv2.GaussianBlur(p["image1"], (0, 0), 1.0), p["points1"])
+        b = _bilinear(cv2.GaussianBlur(p["image2"], (0, 0), 1.0), p["points2"])
+        corr = np.corrcoef(a, b)[0, 1]
+        shuffled = np.corrcoef(a, np.random.default_rng(0).permutation(b))[0, 1]
+        assert corr > 0.8, corr
+        assert abs(shuffled) < 0.3
+        # sub-pixel: shifting the GT points of image 2 by half a pixel only lowers the correlation
+        g2 = cv2.GaussianBlur(p["image2"], (0, 0), 1.0)
+        for d in ((0.5, 0), (-0.5, 0), (0, 0.5), (0, -0.5), (0.5, 0.5), (-0.5, -0.5)):
+            shifted = np.corrcoef(a, _bilinear(g2, p["points2"] + np.array(d)))[0, 1]
+            assert shifted < corr, (d, shifted, corr)
+
+    @pytest.mark.parametrize("name", PRESET_NAMES)
+    def test_query_visibility_matches_zbuffer(self, pairs, name):
+        """Exact ray-cast visibility agrees with the rendered z-buffer of image 2."""
+        p = pairs[name]
+        W, H = p["size"]
+        q1, q2, vis = p["query1"], p["query2"], p["query_visible"]
+        inb = (q2[:, 0] >= 0) & (q2[:, 0] <= W - 1) & (q2[:, 1] >= 0) & (q2[:, 1] <= H - 1)
+        assert vis.sum() > 0.3 * len(vis)
+        assert not np.any(vis & ~inb)  # visible => in bounds of image 2
+        # depth of each in-bounds query in camera 2, triangulated from (query1, query2)
+        z2 = _depth_in_camera2(p, q1[inb], q2[inb])
+        assert np.all(z2 > 0)
+        ij = np.rint(q2[inb]).astype(int)
+        rel = p["depth_map2"][ij[:, 1], ij[:, 0]] / z2 - 1.0
+        v = vis[inb]
+        # visible: the z-buffer sees the same surface at the nearest pixel centre (except at edges)
+        assert np.mean(np.abs(rel[v]) < 0.05) > 0.9
+        # occluded: the z-buffer holds something clearly closer
+        if (~v).sum() >= 10:
+            assert np.mean(rel[~v] < -0.01) > 0.8
+
+    def test_occluder_hides_point(self):
+        """Constructed scene: a wall at z = 10 and a small box at z = 5; camera 2 one metre to the
+        right. The wall point behind the box as seen from camera 2 is not visible; a wall point
+        beside it and a point on the box's front face are."""
+        rng = np.random.default_rng(0)
+        sc = S._Scene()
+        sc.add(rng, (-50, -50, 10.0), (1, 0, 0), (0, 1, 0), (100, 100), (0, 0, -1), closed=False,
+               tex_size_m=(1, 2), num_textures=1, backdrop=True)
+        sc.add_box(rng, (0.5, 0.0, 5.0), (0.4, 0.4, 0.4), 0.0, tex_size_m=(1, 2), num_textures=1)
+        q1 = sc.arrays()
+        K = np.array([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]])
+        R = np.eye(3)
+        t = np.array([-1.0, 0.0, 0.0])  # camera 2 centre at (1, 0, 0)
+        q2 = S._transform(q1, R, t)
+        # (0, 0, 10): the segment from camera 2 to it passes the box centre (0.5, 0, 5)
+        X = np.array([[0.0, 0.0, 10.0], [-3.0, 0.0, 10.0], [0.5, 0.0, 4.8]])
+        x = X @ K.T
+        pts1 = x[:, :2] / x[:, 2:]
+        z1, pts2, z2, vis = S._transfer(q1, q2, K, K, R, t, pts1, (100, 100), (None, None))
+        np.testing.assert_allclose(z1, X[:, 2], rtol=1e-12)
+        np.testing.assert_allclose(z2, X[:, 2], rtol=1e-12)
+        x2 = (X + t) @ K.T
+        np.testing.assert_allclose(pts2, x2[:, :2] / x2[:, 2:], atol=1e-9)
+        assert vis.tolist() == [False, True, True]
+
+    def test_backdrop_is_behind_everything(self):
+        """The renderer fills only empty pixels with the backdrop; that is exact only if every other
+        quad lies in front of it (the exact ray cast does not rely on this)."""
+        pre = S.PRESETS["kitti_odometry"]
+        for i in range(30):
+            q = S._street_scene(pre, np.random.default_rng(i), 10)[0].arrays()
+            corners = np.concatenate([q["O"], q["O"] + q["ext"][:, :1] * q["U"],
+                                      q["O"] + q["ext"][:, 1:] * q["V"],
+                                      q["O"] + q["ext"][:, :1] * q["U"] + q["ext"][:, 1:] * q["V"]])
+            back = np.repeat(q["backdrop"][None], 4, 0).ravel()
+            assert back.sum() == 4
+            assert corners[~back, 2].max() < corners[back, 2].min() - 0.5
+
+    def test_kitti_stereo_f_varies_across_drives_only(self):
+        pre = S.PRESETS["kitti_stereo"]
+        within = [S.pair_geometry(pre, 0, i)["F"] for i in range(pre.pairs_per_drive)]
+        assert all(np.array_equal(within[0], F) for F in within)  # one calibration per drive
+        across = S.f_variation([S.pair_geometry(pre, 0, d * pre.pairs_per_drive)["F"] for d in range(20)], pre.size)
+        # not one constant matrix, but only a few pixels of epipolar disagreement between drives
+        assert 0.5 < across["gap_px_mean"] < 10.0, across
+        g = S.pair_geometry(pre, 0, 0)
+        np.testing.assert_allclose(g["R"], np.eye(3), atol=np.deg2rad(0.31))
+        assert abs(g["t"][0] + 0.54) < 0.54 * 0.021 and np.abs(g["t"][1:]).max() < 0.01
+        assert abs(g["K1"][0, 0] / 721.5 - 1) <= 0.0101 and np.allclose(g["K1"][1, 1], g["K1"][0, 0])
+
+    def test_kitti_odometry_f_varies_a_lot(self):
+        pre = S.PRESETS["kitti_odometry"]
+        odo = S.f_variation([S.pair_geometry(pre, 0, i)["F"] for i in range(20)], pre.size)
+        stereo = S.f_variation([S.pair_geometry("kitti_stereo", 0, 20 * d)["F"] for d in range(20)], pre.size)
+        assert odo["gap_px_mean"] > 30.0 and odo["gap_px_mean"] > 10 * stereo["gap_px_mean"], (odo, stereo)
+        g = S.pair_geometry(pre, 0, 0)
+        C2 = -g["R"].T @ g["t"]
+        assert 0.3 <= np.linalg.norm(C2) <= 2.1 and C2[2] > 0.29 and np.allclose(g["K1"], g["K2"])
+
+    def test_render_pair_matches_pair_geometry_and_geometry_module(self):
+        geometry = pytest.importorskip("fmat_jax.geometry")
+        p = S.render_pair("kitti_odometry", 2, 9, image_scale=0.1, max_points=10, num_queries=10)
+        g = S.pair_geometry("kitti_odometry", 2, 9, image_scale=0.1)
+        for k in ("K1", "K2", "R", "t", "F"):
+            np.testing.assert_array_equal(p[k], g[k])
+        F = np.asarray(geometry.normalize_maxabs(geometry.fundamental_from_pose(p["K1"], p["K2"], p["R"], p["t"])))
+        F = F * np.sign(np.sum(F * p["F"]))
+        np.testing.assert_allclose(F, p["F"], atol=1e-5)
+
+    def test_image_scale_maps_k_and_f(self):
+        pre = S.PRESETS["tum_indoor"]
+        full = S.pair_geometry(pre, 4, 1, image_scale=1.0)
+        half = S.pair_geometry(pre, 4, 1, image_scale=0.5)
+        Sm = S.resize_matrix_np(pre.size, half["size"])
+        np.testing.assert_allclose(half["K1"], Sm @ full["K1"], atol=1e-12)
+        F = np.linalg.inv(Sm).T @ full["F"] @ np.linalg.inv(Sm)
+        np.testing.assert_allclose(F / np.abs(F).max(), half["F"], atol=1e-12)
+        np.testing.assert_array_equal(full["R"], half["R"])
+
+    def test_bad_arguments(self):
+        with pytest.raises(ValueError, match="kitti_stereo"):
+            S.render_pair("kitti", 0, 0)
+        with pytest.raises(ValueError, match="texture_split"):
+            S.render_pair("tum_indoor", 0, 0, "holdout", image_scale=0.1)
+        with pytest.raises(ValueError, match="seed"):
+            S.render_pair("tum_indoor", -1, 0, image_scale=0.1)
+        with pytest.raises(ValueError, match="image_scale"):
+            S.render_pair("tum_indoor", 0, 0, image_scale=0.0)
+
+    def test_describe_preset(self):
+        text = S.describe_preset("kitti_stereo")
+        assert "baseline = 0.54" in text and "1242" in text
+
+
+def _depth_in_camera2(p: dict, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """Depth in camera 2 of the 3D points on the rays of ``x1`` that project to ``x2``.
+
+    With ``a = K2 R K1⁻¹ x̃1`` and ``b = K2 t``, ``x2 = (z1 a + b)_xy / (z1 a + b)_z``, linear in the
+    depth ``z1`` of camera 1 (least squares over both coordinates)."""
+    r1 = np.c_[x1, np.ones(len(x1))] @ np.linalg.inv(p["K1"]).T
+    a = r1 @ (p["K2"] @ p["R"]).T
+    b = p["K2"] @ p["t"]
+    num = x2 * b[2] - b[:2]  # (N, 2)
+    den = a[:, :2] - x2 * a[:, 2:3]
+    z1 = np.sum(num * den, axis=1) / np.sum(den * den, axis=1)
+    return z1 * (r1 @ p["R"][2]) + p["t"][2]
+
+
+class TestTextures:
+    def test_pools_are_disjoint(self):
+        names = {s: {t.name for t in T.texture_pool(s)} for s in ("train", "val", "test")}
+        assert not names["train"] & names["test"]
+        assert not names["train"] & names["val"]
+        assert not names["val"] & names["test"]
+        photos = [set(T.PHOTO_SPLITS[s]) for s in ("train", "val", "test")]
+        assert not (photos[0] & photos[1] or photos[0] & photos[2] or photos[1] & photos[2])
+
+    def test_pyramid_levels(self):
+        tex = T.texture_pool("val")[0]
+        assert len(tex.levels) == T.NUM_LEVELS
+        for lvl, img in enumerate(tex.levels):
+            assert img.shape == (T.TEXTURE_SIZE >> lvl,) * 2 and img.dtype == np.float32
+        assert abs(tex.levels[0].mean() - tex.levels[3].mean()) < 0.02
+
+    def test_procedural_deterministic(self):
+        a = T.procedural_texture("bricks", 5, 64)
+        assert np.array_equal(a, T.procedural_texture("bricks", 5, 64))
+        assert not np.array_equal(a, T.procedural_texture("bricks", 6, 64))
+        with pytest.raises(ValueError, match="kind"):
+            T.procedural_texture("marble", 0)
+
+
+class TestRenderSet:
+    def test_manifest_round_trip(self, tmp_path):
+        out = tmp_path / "set"
+        manifest = R_.render_set("tum_indoor", 3, 4, out, texture_split="val", image_scale=0.15, progress=False,
+                                 max_points=100, num_queries=200)
+        assert manifest == out / "pairs.jsonl"
+        lines = [json.loads(x) for x in manifest.read_text().splitlines()]
+        assert len(lines) == 3 and lines[1]["index"] == 1 and lines[1]["preset"] == "tum_indoor"
+        recs = read_manifest(manifest)
+        assert R_.is_complete(out, preset="tum_indoor", num=3, seed=4, texture_split="val", image_scale=0.15)
+        assert not R_.is_complete(out, num=4)
+        assert not R_.is_complete(out, image_scale=0.3)
+        with pytest.raises(ValueError, match="unknown"):
+            R_.is_complete(out, scale=0.15)
+        for i, rec in enumerate(recs):
+            ref = S.render_pair("tum_indoor", 4, i, "val", image_scale=0.15, max_points=100, num_queries=200)
+            np.testing.assert_array_equal(cv2.imread(str(rec.image1), cv2.IMREAD_UNCHANGED), ref["image1"])
+            np.testing.assert_array_equal(cv2.imread(str(rec.image2), cv2.IMREAD_UNCHANGED), ref["image2"])
+            np.testing.assert_array_equal(rec.F, ref["F"])
+            np.testing.assert_array_equal(rec.K1, ref["K1"])
+            np.testing.assert_array_equal(rec.t, ref["t"])
+            assert rec.extra["drive"] == ref["drive"] and rec.extra["texture_split"] == "val"
+            m = load_matches(rec)
+            with np.load(rec.matches, allow_pickle=False) as z:
+                assert z["points1"].dtype == np.float32
+            for k in ("points1", "points2", "depth1", "query1", "query2"):
+                assert m[k].dtype == np.float32
+                np.testing.assert_allclose(m[k], ref[k], rtol=1e-6, atol=1e-3)
+            np.testing.assert_array_equal(m["query_visible"], ref["query_visible"].astype(np.float32))
+
+    def test_resume_after_interruption(self, tmp_path):
+        out = tmp_path / "set"
+        kw = dict(texture_split="train", image_scale=0.1, progress=False, max_points=50, num_queries=50)
+        manifest = R_.render_set("kitti_stereo", 3, 1, out, **kw)
+        text = manifest.read_text()
+        before = {p.name: p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+        kept = out / "matches" / "000000.npz"
+        os.utime(kept, (1_000_000, 1_000_000))
+        for p in (out / "images" / "000001_1.png", out / "images" / "000001_2.png", out / "matches" / "000001.npz",
+                  manifest):
+            p.unlink()
+        assert not R_.is_complete(out, num=3)
+        (out / "images" / "000002_2.png").write_bytes(b"truncated")  # a corrupt file is re-rendered
+        R_.render_set("kitti_stereo", 3, 1, out, **kw)
+        assert manifest.read_text() == text
+        after = {p.name: p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+        assert after == before
+        assert kept.stat().st_mtime == 1_000_000  # pair 0 was not rendered again
+        assert not list(out.rglob("*.tmp"))
+        # a complete set is reused as it is
+        R_.render_set("kitti_stereo", 3, 1, out, **kw)
+        assert kept.stat().st_mtime == 1_000_000
+
+    def test_workers_give_the_same_files(self, tmp_path):
+        kw = dict(texture_split="test", image_scale=0.1, progress=False, max_points=30, num_queries=30)
+        serial = R_.render_set("tum_indoor", 3, 8, tmp_path / "a", **kw)
+        parallel = R_.render_set("tum_indoor", 3, 8, tmp_path / "b", workers=2, **kw)
+        assert serial.read_text() == parallel.read_text()
+        for sub in ("images", "matches"):
+            for f in sorted((tmp_path / "a" / sub).iterdir()):
+                assert f.read_bytes() == (tmp_path / "b" / sub / f.name).read_bytes(), f.name
+
+    def test_render_splits(self, tmp_path):
+        out = R_.render_splits("kitti_odometry", 2, tmp_path, sizes=(2, 0, 1), image_scale=0.1, progress=False)
+        assert set(out) == {"train", "test"}
+        assert out["train"] == tmp_path / "kitti_odometry_s2_x0.1" / "train" / "pairs.jsonl"
+        tr, te = read_manifest(out["train"]), read_manifest(out["test"])
+        assert len(tr) == 2 and len(te) == 1
+        assert tr[0].extra["seed"] != te[0].extra["seed"]
+        assert tr[0].extra["texture_split"] == "train" and te[0].extra["texture_split"] == "test"
+        assert not np.allclose(tr[0].F, te[0].F)
+        mtime = out["train"].stat().st_mtime_ns
+        R_.render_splits("kitti_odometry", 2, tmp_path, sizes=(2, 0, 1), image_scale=0.1, progress=False)
+        assert out["train"].stat().st_mtime_ns == mtime
+
+    def test_cli(self, tmp_path):
+        env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+        cmd = [sys.executable, "-m", "fmat_jax.data.render", "--preset", "tum_indoor", "--num", "1", "--seed", "3",
+               "--out", str(tmp_path / "cli"), "--scale", "0.1", "--no-progress", "--max-points", "20",
+               "--num-queries", "20"]
+        res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120)
+        assert res.returncode == 0, res.stderr
+        assert len(read_manifest(tmp_path / "cli" / "pairs.jsonl")) == 1
+        bad = subprocess.run(cmd[:4] + ["nope"] + cmd[5:], capture_output=True, text=True, env=env, timeout=120)
+        assert bad.returncode == 2 and "invalid choice" in bad.stderr and "kitti_stereo" in bad.stderr
+
+
+def _sift_check(pair: dict) -> tuple[int, float]:
+    """SIFT + ratio test 0.8 + RANSAC: (number of matches, NSGD of the estimate against F_gt)."""
+    metrics = pytest.importorskip("fmat_jax.metrics")
+    import jax
+
+    sift = cv2.SIFT_create()
+    k1, d1 = sift.detectAndCompute(pair["image1"], None)
+    k2, d2 = sift.detectAndCompute(pair["image2"], None)
+    knn = cv2.BFMatcher().knnMatch(d1, d2, k=2)
+    good = [m[0] for m in knn if len(m) == 2 and m[0].distance < 0.8 * m[1].distance]
+    p1 = np.float64([k1[g.queryIdx].pt for g in good])
+    p2 = np.float64([k2[g.trainIdx].pt for g in good])
+    if len(good) < 8:
+        return len(good), 1.0
+    F, _ = cv2.findFundamentalMat(p1, p2, cv2.FM_RANSAC, 1.0, 0.999, 10000)
+    if F is None:
+        return len(good), 1.0
+    size = np.array(pair["size"], np.float64)
+    nsgd = float(metrics.nsgd(pair["F"], F[:3], size, size, jax.random.PRNGKey(0)))
+    return len(good), nsgd
+
+
+def test_sift_recovers_f_small():
+    """A sceptic's check: an off-the-shelf pipeline finds many matches and recovers F_gt."""
+    res = [_sift_check(S.render_pair("kitti_odometry", 5, i, "test", image_scale=0.5, max_points=10,
+                                     num_queries=10)) for i in (0, 1)]
+    assert all(n > 100 for n, _ in res), res
+    assert np.median([e for _, e in res]) < 0.05, res
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["kitti_stereo", "kitti_odometry"])
+def test_sift_recovers_f_native(name):
+    """Native resolution, street presets: many matches everywhere, F recovered well."""
+    res = [_sift_check(S.render_pair(name, 5, i, "test", max_points=10, num_queries=10)) for i in range(6)]
+    print(name, res)
+    assert all(n > 100 for n, _ in res), res
+    assert np.median([e for _, e in res]) < 0.02, res
+
+
+@pytest.mark.slow
+def test_sift_on_tum_indoor_is_hard_but_possible():
+    """The indoor preset is meant to be hard (weak texture, motion blur, large rotations): on 20
+    pairs SIFT+RANSAC measured recall@0.05 = 0.5 and a median of ~170 matches (FM-Bench's real TUM
+    is of the same order for SIFT+RANSAC). Guard the range, not a value."""
+    res = [_sift_check(S.render_pair("tum_indoor", 5, i, "test", max_points=10, num_queries=10)) for i in range(12)]
+    print("tum_indoor", res)
+    n = np.array([r[0] for r in res])
+    e = np.array([r[1] for r in res])
+    assert np.median(n) > 50, res
+    assert 0.25 <= np.mean(e < 0.05) <= 0.95, res
