@@ -33,6 +33,8 @@ def get_config(model: str = "e2e") -> ml_collections.ConfigDict:
     d.image_scale = 1.0
     # where rendered sets and GT-match caches live
     d.cache_dir = "data_cache"
+    # processes rendering the synthetic set (once; cached)
+    d.render_workers = 2
     # model input (H, W): images are resized to this, F/K/points rescaled consistently
     d.image_size = (128, 416)
     # GT inlier correspondences per pair (the paper's N = 40 for metrics and l_e)
@@ -103,4 +105,11 @@ def get_config(model: str = "e2e") -> ml_collections.ConfigDict:
     # RANSAC-family settings of the classical rows
     e.ransac_threshold = 1.0
     e.max_iters = 10000
+    # resolutions of the tables: "native" (images as stored) and/or "input" (resized to data.image_size)
+    e.resolutions = ("native", "input")
+    # add a "<run>+MAGSAC" row: the network's matches (weight > net_min_weight) fed to MAGSAC++
+    e.net_magsac = True
+    e.net_min_weight = 1e-3
+    # learned rows: batched throughput measured on stacks of up to this many same-size pairs
+    e.throughput_batch = 32
     return c

@@ -1,0 +1,125 @@
+"""fmat_jax.losses: each term against a NumPy reference, sign invariance, switches, gradients."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from _scenes import np_fundamental, project_scene, random_camera_pair
+from fmat_jax import losses as L
+
+
+@pytest.fixture(autouse=True)
+def _float64_strict():
+    with jax.enable_x64(True), jax.numpy_rank_promotion("raise"):
+        yield
+
+
+def _pair(seed=0, n=20, noise=0.3):
+    rng = np.random.default_rng(seed)
+    K1, K2, R, t = random_camera_pair(rng)
+    p1, p2, _ = project_scene(rng, K1, K2, R, t, n=n, noise=noise)
+    return np_fundamental(K1, K2, R, t), p1, p2
+
+
+class TestFmatrixTerms:
+    def test_zero_at_gt_for_any_scale_and_sign(self):
+        F, *_ = _pair()
+        for c in (1.0, -1.0, 5.0, -0.01):
+            l1, l2 = L.fmatrix_l1_l2(c * F, F)
+            assert float(l1) < 1e-12 and float(l2) < 1e-12
+
+    def test_hand_value_and_sign_choice(self):
+        F_gt = np.array([[0.0, 0, 0], [0, 0, -1], [0, 1, 0]])
+        F = np.array([[0.0, 0, 0.5], [0, 0, 1], [0, -1, 0]])  # ≈ −F_gt with one extra entry
+        l1, l2 = L.fmatrix_l1_l2(F, F_gt)
+        np.testing.assert_allclose([float(l1), float(l2)], [0.5, 0.25])
+
+    def test_epipolar_term_numpy(self):
+        F, p1, p2 = _pair(1)
+        mask = np.r_[np.ones(15), np.zeros(5)]
+        Fn = F / np.abs(F).max()
+        r = np.einsum("ni,ij,nj->n", np.c_[p2, np.ones(20)], Fn, np.c_[p1, np.ones(20)])
+        np.testing.assert_allclose(float(L.epipolar_term(3.0 * F, p1, p2, mask)), np.abs(r[:15]).mean(), rtol=1e-10)
+
+    def test_geometric_term_clamps(self):
+        F, p1, p2 = _pair(2, noise=0.0)
+        mask = np.ones(20)
+        assert float(L.geometric_term(F, p1, p2, mask, 10.0)) < 1e-3
+        far = p2 + np.array([0.0, 500.0])
+        assert abs(float(L.geometric_term(F, p1, far, mask, 10.0)) - 10.0) < 1e-6
+
+
+class TestMatcherTerms:
+    def test_cross_entropy(self):
+        cells = np.array([[3.5, 3.5], [11.5, 3.5], [3.5, 11.5], [11.5, 11.5]])
+        target = np.array([[12.0, 10.0], [2.0, 1.0]])  # nearest cells 3 and 0
+        peaked = np.full((2, 4), -20.0)
+        peaked[0, 3] = peaked[1, 0] = 20.0
+        assert float(L.match_cross_entropy(peaked, cells, target, np.ones(2))) < 1e-10
+        uniform = np.zeros((2, 4))
+        np.testing.assert_allclose(float(L.match_cross_entropy(uniform, cells, target, np.ones(2))), np.log(4))
+        # invalid targets are ignored
+        wrong = peaked[:, ::-1].copy()
+        v = float(L.match_cross_entropy(np.stack([peaked[0], wrong[1]]), cells, target, np.array([1.0, 0.0])))
+        assert v < 1e-10
+
+    def test_match_l1_clamped(self):
+        pred = np.array([[0.0, 0.0], [1.0, 1.0]])
+        tgt = np.array([[3.0, 4.0], [101.0, 1.0]])
+        np.testing.assert_allclose(float(L.match_l1(pred, tgt, np.ones(2), 8.0)), (7.0 + 8.0) / 2)
+
+    def test_inlier_labels_and_bce(self):
+        F, p1, p2 = _pair(3, noise=0.0)
+        p2_bad = p2.copy()
+        p2_bad[10:] += np.array([0.0, 40.0])
+        lab = np.asarray(L.inlier_labels(p1, p2_bad, F, 2.0))
+        np.testing.assert_array_equal(lab, np.r_[np.ones(10), np.zeros(10)])
+        lab_dense = np.asarray(L.inlier_labels(p1, p2_bad, F, 2.0, p2, np.r_[np.ones(5), np.zeros(15)]))
+        np.testing.assert_array_equal(lab_dense, np.r_[np.ones(5), np.zeros(15)])
+        logits_good = np.where(lab > 0, 10.0, -10.0)
+        assert float(L.inlier_bce(logits_good, lab, np.ones(20))) < 1e-3
+        assert float(L.inlier_bce(-logits_good, lab, np.ones(20))) > 5.0
+        # class balance: the mean of the two class means
+        np.testing.assert_allclose(float(L.inlier_bce(np.zeros(20), lab, np.ones(20))), np.log(2))
+
+
+class TestBatchLoss:
+    def _batch(self):
+        F, p1, p2 = _pair(4)
+        mask = np.ones(20)
+        batch = {"F": F[None], "points1": p1[None], "points2": p2[None], "points_mask": mask[None]}
+        return F, batch
+
+    def test_weights_and_switches(self):
+        F, batch = self._batch()
+        F_est = F + 1e-3 * np.random.default_rng(0).normal(size=(3, 3))
+        out = {"F": F_est[None]}
+        loss, terms = L.batch_loss(out, batch, {})
+        want = 0.1 * terms["l1"] + 0.01 * terms["l2"] + 0.001 * terms["epipolar"]
+        np.testing.assert_allclose(float(loss), float(want), rtol=1e-12)
+        loss0, _ = L.batch_loss(out, batch, {"epipolar": 0.0})
+        np.testing.assert_allclose(float(loss0), float(0.1 * terms["l1"] + 0.01 * terms["l2"]), rtol=1e-12)
+        loss_g, _ = L.batch_loss(out, batch, {"geometric": 1.0})
+        np.testing.assert_allclose(float(loss_g), float(want + terms["geometric"]), rtol=1e-12)
+        # F terms gated off before f_loss_start
+        early, _ = L.batch_loss(out, batch, {"f_loss_start": 0.5}, progress=0.1)
+        late, _ = L.batch_loss(out, batch, {"f_loss_start": 0.5}, progress=0.6)
+        assert float(early) == 0.0 and float(late) == pytest.approx(float(want))
+
+    def test_unknown_field(self):
+        F, batch = self._batch()
+        with pytest.raises(ValueError, match="unknown fields.*'gamma'"):
+            L.batch_loss({"F": F[None]}, batch, {"gamma": 1.0})
+
+    def test_finite_gradient_even_for_zero_prediction(self):
+        F, batch = self._batch()
+
+        def f(Fp):
+            return L.batch_loss({"F": Fp}, batch, {"geometric": 0.1})[0]
+
+        for Fp in (F[None] * 1.01, np.zeros((1, 3, 3))):
+            g = jax.grad(f)(jnp.asarray(Fp))
+            assert np.all(np.isfinite(np.asarray(g)))
