@@ -34,8 +34,14 @@ def _as_image(img: Any, name: str) -> np.ndarray:
         raise ValueError(f"{name}: expected an image (H, W) or (H, W, C) with C in 1, 3, 4; got shape {a.shape}")
     if a.size == 0 or a.shape[0] < 2 or a.shape[1] < 2:
         raise ValueError(f"{name}: empty image of shape {a.shape}")
-    if not (np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)):
-        raise ValueError(f"{name}: expected uint8 or float pixels, got dtype {a.dtype}")
+    if a.dtype not in (np.uint8, np.uint16) and not np.issubdtype(a.dtype, np.floating):
+        raise ValueError(f"{name}: expected uint8, uint16 or float pixels in [0, 1], got dtype {a.dtype}")
+    if np.issubdtype(a.dtype, np.floating):
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{name}: expected finite float pixels in [0, 1], found NaN or Inf")
+        lo, hi = float(a.min()), float(a.max())
+        if lo < -1e-6 or hi > 1.0 + 1e-6:
+            raise ValueError(f"{name}: expected float pixels in [0, 1], found range [{lo:g}, {hi:g}]")
     return a
 
 
@@ -49,6 +55,10 @@ def preprocess_image(img: Any, image_size: Sequence[int], name: str = "image") -
     a = _as_image(img, name)
     if a.ndim == 3 and a.shape[2] == 1:
         a = a[:, :, 0]
+    elif a.ndim == 3:  # BGR / BGRA -> gray in the stored dtype, as read_gray does for training images
+        if np.issubdtype(a.dtype, np.floating):
+            a = a.astype(np.float32)
+        a = cv2.cvtColor(a, cv2.COLOR_BGR2GRAY if a.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
     H, W = (int(v) for v in image_size)
     f = to_float_gray(a)
     size = (a.shape[1], a.shape[0])

@@ -1,0 +1,235 @@
+"""Evaluation: all rows written, GroundTruth ≈ 0, PriorF from train only, thresholds, resolutions,
+failures counted, table format."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import cv2
+import jax
+import numpy as np
+import pytest
+
+from fmat_jax import baselines, evaluation
+from fmat_jax.checkpoint import CheckpointStore
+from fmat_jax.data.manifest import PairRecord, write_manifest
+from fmat_jax.data.sources import load_splits
+from fmat_jax.models import build_model, init_params
+
+
+def _tiny_config(cache):
+    from configs import tiny
+
+    c = tiny.get_config()
+    c.data.cache_dir = str(cache)
+    return c
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory, tiny_cache):
+    """A tiny run directory as training writes it (checkpoints/ with the config in the metadata).
+
+    The weights are the initial ones: nothing tested here depends on them, and a training run
+    would double the time of this file (tests/test_predict.py covers a trained run).
+    """
+    c = _tiny_config(tiny_cache)
+    workdir = tmp_path_factory.mktemp("tiny_run")
+    params = init_params(build_model(c.model), jax.random.PRNGKey(c.seed), tuple(c.data.image_size))
+    store = CheckpointStore(workdir / "checkpoints", max_to_keep=1)
+    meta = {"config": c.to_dict(), "model_name": c.model.name, "image_size": list(c.data.image_size)}
+    store.save(0, {"params": params}, metadata=meta)
+    store.close()
+    return workdir
+
+
+@pytest.fixture(scope="module")
+def evaluated(tiny_run, tiny_cache):
+    """One evaluation of the tiny test split (4 pairs, both resolutions, 1 pair of pictures)."""
+    c = _tiny_config(tiny_cache)
+    c.eval.num_pictures = 1
+    out = tiny_run / "eval_test"
+    results = evaluation.evaluate(c, tiny_run, run_name="tiny", progress=False, verbose=False)
+    return c, out, results
+
+
+def _strict_json(path):
+    def no_constant(name):
+        raise ValueError(f"{path}: non-standard JSON constant {name}")
+
+    return json.loads(path.read_text(), parse_constant=no_constant)
+
+
+def test_writes_tables_json_and_pictures_with_every_row(evaluated):
+    c, out, results = evaluated
+    assert results["out_dir"] == str(out)
+    classical = [m for m in c.eval.classical if m in baselines.available_methods()]
+    expected = classical + ["tiny", "tiny+MAGSAC", "PriorF", "GroundTruth"]
+    saved = _strict_json(out / "results.json")
+    md = (out / "results.md").read_text()
+    for resolution in ("native", "input"):
+        methods = saved["resolutions"][resolution]["methods"]
+        assert list(methods) == expected
+        for name in expected:
+            assert len(methods[name]["pairs"]) == 4  # every pair of every method is dumped
+            assert (out / "pictures" / resolution / f"pair000_{name}.png").is_file()
+            assert f"| {name} |" in md
+        assert (out / "pictures" / resolution / "pair000_all.png").is_file()
+        assert not (out / "pictures" / resolution / "pair001_all.png").exists()  # num_pictures = 1
+        assert (out / f"recall_{resolution}.png").is_file()
+        assert f"## Resolution: {resolution}" in md
+        # synthetic GT points are exact: F_gt itself scores ~0 (the floor set by point noise)
+        gt = methods["GroundTruth"]["aggregate"]
+        assert gt["M_ED"] < 1e-6 and gt["failures"] == 0 and gt["EA_coverage_points"] == 1.0
+        assert gt["auc@5"] == pytest.approx(1.0)
+        margins = saved["resolutions"][resolution]["margins"]
+        assert set(margins) == {"tiny", "tiny+MAGSAC"}
+        assert margins["tiny"]["delta_M_ED_median"] == pytest.approx(
+            methods["tiny"]["aggregate"]["M_ED_median"] - methods["PriorF"]["aggregate"]["M_ED_median"])
+        tp = saved["resolutions"][resolution]["throughput"]["tiny"]
+        assert tp["batch"] == 4 and tp["batched_ms_per_pair"] > 0
+    assert "96x32" in md and "248x75 (4 pairs)" in md  # each header names its image size
+    assert "Margin over PriorF" in md and saved["prior"]["choice"] in md
+    # the network was compiled for one input shape during the per-pair loop, whatever the sizes
+    assert saved["runs"][0]["compiled_sizes_batch1"] == 1
+    assert saved["runs"][0]["name"] == "tiny" and saved["runs"][0]["step"] == 0
+
+
+def test_prior_row_is_the_prior_of_the_train_split(evaluated):
+    c, _, results = evaluated
+    prior = evaluation.build_prior(c)
+    np.testing.assert_allclose(results["prior"]["F"], prior.F)
+    for resolution in ("native", "input"):
+        for row in results["resolutions"][resolution]["methods"]["PriorF"]["pairs"]:
+            np.testing.assert_allclose(row["F"], prior.at(row["size1"], row["size2"]), atol=1e-12)
+
+
+def test_prior_uses_the_train_split_only(monkeypatch, tiny_cache):
+    c = _tiny_config(tiny_cache)
+    splits = load_splits(c.data)
+    base = evaluation.build_prior(c).F
+    other_test = {**splits, "test": splits["train"][:2]}
+    monkeypatch.setattr(evaluation, "load_splits", lambda data_cfg: other_test)
+    np.testing.assert_array_equal(evaluation.build_prior(c).F, base)  # test split: no influence
+    other_train = {**splits, "train": splits["test"]}  # other drives, other calibration
+    monkeypatch.setattr(evaluation, "load_splits", lambda data_cfg: other_train)
+    changed = evaluation.build_prior(c).F
+    assert not np.allclose(changed, base, atol=1e-6)
+
+
+def test_prior_candidates(tiny_cache):
+    c = _tiny_config(tiny_cache)
+    splits = load_splits(c.data)
+    F0 = splits["train"][0].F / np.abs(splits["train"][0].F).max()
+    # candidate B only (no pose): F and -F are one geometry, so their sign-aligned mean is F
+    no_pose = [dataclasses.replace(r, F=(-1) ** i * F0, K1=None, K2=None, R=None, t=None)
+               for i, r in enumerate(splits["train"])]
+    prior = evaluation.compute_prior(no_pose, splits["val"], 16)
+    assert prior.choice == "mean_F" and prior.candidates["mean_pose"] is None
+    np.testing.assert_allclose(prior.F * np.sign(np.sum(prior.F * F0)), F0, atol=1e-12)
+    # candidate A: identical poses give F = K2^-T [t]x R K1^-1 of that pose
+    r0 = splits["train"][0]
+    same_pose = [dataclasses.replace(r, K1=r0.K1, K2=r0.K2, R=r0.R, t=r0.t * (i + 1)) for i, r in enumerate(splits["train"])]
+    pa = evaluation.compute_prior(same_pose, splits["val"], 16).candidates["mean_pose"]
+    np.testing.assert_allclose(pa * np.sign(np.sum(pa * F0)), F0, atol=1e-9)
+    # the chordal mean of rotations by +a and -a about one axis is the identity
+    Rp, _ = cv2.Rodrigues(np.array([0.0, 0.3, 0.0]))
+    Rm, _ = cv2.Rodrigues(np.array([0.0, -0.3, 0.0]))
+    np.testing.assert_allclose(evaluation.chordal_mean_rotation([Rp, Rm]), np.eye(3), atol=1e-12)
+
+
+def test_recall_thresholds_are_ordered_and_match_the_pairs(evaluated):
+    _, _, results = evaluated
+    for res in results["resolutions"].values():
+        for name, entry in res["methods"].items():
+            a = entry["aggregate"]
+            assert a["recall@0.01"] <= a["recall@0.02"] <= a["recall@0.05"], name
+            nsgd = np.array([p["NSGD"] for p in entry["pairs"]])
+            for t in (0.01, 0.02, 0.05):
+                assert a[f"recall@{t:g}"] == pytest.approx(np.mean(nsgd < t)), (name, t)
+
+
+def test_input_resolution_shrinks_a_fixed_F_row_in_px2(evaluated):
+    _, _, results = evaluated
+    native = results["resolutions"]["native"]["methods"]["PriorF"]["pairs"]
+    small = results["resolutions"]["input"]["methods"]["PriorF"]["pairs"]
+    # PriorF is one fixed geometry mapped into each frame, and the input-resolution points are the
+    # native ones under the same affine resize S = diag(sx, sy): the input problem is the native
+    # one seen through S. A point-to-line distance scales by a factor between min(sx, sy) and
+    # max(sx, sy), so M_ED (px²) must scale between min² and max², here < 1 (248x75 -> 96x32).
+    for a, b in zip(native, small):
+        sx, sy = 96 / a["size1"][0], 32 / a["size1"][1]
+        lo, hi = min(sx, sy) ** 2, max(sx, sy) ** 2
+        assert lo * a["M_ED"] * (1 - 1e-6) <= b["M_ED"] <= hi * a["M_ED"] * (1 + 1e-6)
+    agg_n = results["resolutions"]["native"]["methods"]["PriorF"]["aggregate"]
+    agg_i = results["resolutions"]["input"]["methods"]["PriorF"]["aggregate"]
+    assert agg_i["M_ED"] < agg_n["M_ED"]
+
+
+def test_failures_are_counted_not_dropped(tmp_path, tiny_cache):
+    c = _tiny_config(tiny_cache)
+    c.eval.classical = ("sift_8point", "sift_ransac")
+    c.eval.resolutions = ("native",)
+    c.eval.num_pictures = 0
+    test = load_splits(c.data)["test"]
+    blank1, blank2 = tmp_path / "blank1.png", tmp_path / "blank2.png"
+    for p in (blank1, blank2):
+        cv2.imwrite(str(p), np.zeros((75, 248), np.uint8))
+    blank = PairRecord(image1=blank1, image2=blank2, F=test[0].F, K1=test[0].K1, K2=test[0].K2, R=test[0].R,
+                       t=test[0].t, matches=test[0].matches)
+    manifest = write_manifest(tmp_path / "pairs.jsonl", list(test) + [blank])
+    results = evaluation.evaluate(c, tmp_path / "no_run", manifest=manifest, out_dir=tmp_path / "out",
+                                  progress=False, verbose=False)
+    assert any("No checkpoint" in n for n in results["notes"])  # no learned row, no crash
+    methods = results["resolutions"]["native"]["methods"]
+    assert list(methods) == ["sift_8point", "sift_ransac", "PriorF", "GroundTruth"]
+    for name in ("sift_8point", "sift_ransac"):
+        a, pairs = methods[name]["aggregate"], methods[name]["pairs"]
+        assert a["pairs"] == 5 and a["failures"] == 1
+        last = pairs[-1]
+        assert last["failed"] and "matches" in last["reason"]
+        assert last["NSGD"] == 1.0 and last["n_inliers"] == 0 and last["n_points"] == 16
+        assert last["M_ED"] is None and last["pose_err"] is None  # NaN / inf are null in JSON
+        # the failure is left out of the M_ED mean but counts as a miss in recall and coverage
+        assert a["M_ED"] == pytest.approx(np.mean([p["M_ED"] for p in pairs[:4]]))
+        assert a["recall@0.05"] == pytest.approx(np.mean([p["NSGD"] < 0.05 for p in pairs]))
+        assert a["EA_coverage_points"] == pytest.approx(sum(p["n_inliers"] for p in pairs) / (5 * 16))
+        assert a["auc@20"] <= 0.8  # 1 of 5 pose errors is infinite
+    assert methods["GroundTruth"]["aggregate"]["failures"] == 0
+    md = (tmp_path / "out" / "results.md").read_text()
+    assert "| sift_ransac |" in md and "1/5" in md and "No checkpoint" in md
+
+
+def _fake_methods(names):
+    rows = [{"M_EC": 0.1, "M_ED": 2.0, "M_EA": 1.0, "n_inliers": 3, "n_points": 10, "NSGD": 0.03,
+             "failed": False, "time_ms": 5.0, "pose_err": 3.0},
+            {"M_EC": None, "M_ED": None, "M_EA": None, "n_inliers": 0, "n_points": 10, "NSGD": 1.0,
+             "failed": True, "time_ms": 4.0, "pose_err": float("inf")}]
+    kinds = {"sift_ransac": "classical", "PriorF": "prior", "GroundTruth": "groundtruth"}
+    return {n: {"kind": kinds.get(n, "learned"), "aggregate": evaluation.aggregate_rows(rows)} for n in names}
+
+
+def _fake_results(names):
+    return {"title": "fake", "notes": [],
+            "prior": {"choice": "mean_pose", "reason": "lower median M_ED on 2 val pairs",
+                      "val_median_M_ED": {"mean_pose": 1.0, "mean_F": 2.0}},
+            "resolutions": {"native": {"header": "images as stored: 10x10 (2 pairs)", "num_pairs": 2,
+                                       "num_points": 10, "methods": _fake_methods(names)}}}
+
+
+def test_table_format_and_ablation_tables():
+    md = evaluation.format_tables(_fake_results(["sift_ransac", "e2e_kitti", "e2e_no_le", "PriorF", "GroundTruth"]))
+    header = next(line for line in md.splitlines() if line.startswith("| method | M_EC"))
+    for col in ("M_EC", "M_ED", "M_ED med", "M_EA", "M_EA med", "EA cov. (points / pairs)", "NSGD med",
+                "Recall@.01", "Recall@.02", "Recall@.05", "AUC@5", "AUC@10", "AUC@20", "fail", "ms/pair"):
+        assert f"| {col} |" in header, col
+    assert "## Resolution: native — images as stored: 10x10" in md
+    assert "| sift_ransac | 0.1000 | 2.00 | 2.00 |" in md
+    assert "| 15% / 50% |" in md and "| 1/2 | 4.5 |" in md
+    assert "| GroundTruth |" in md and md.split("| GroundTruth |")[1].splitlines()[0].endswith("| 1/2 | – |")
+    assert "E2E vs E2E without l_e" in md and "DeepF vs DeepF + l_e" not in md
+    ablation = md.split("E2E vs E2E without l_e")[1]
+    assert "| e2e_kitti |" in ablation and "| e2e_no_le |" in ablation and "| sift_ransac |" not in ablation
+    assert "PriorF = one constant F" in md and "`mean_pose`" in md and "never dropped" in md
+    md = evaluation.format_tables(_fake_results(["sift_ransac", "e2e_kitti", "deepf", "deepf_le"]))
+    assert "E2E vs E2E without l_e" not in md and "DeepF vs DeepF + l_e" in md

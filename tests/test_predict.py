@@ -1,0 +1,227 @@
+"""Predictor: restore == in-memory model, F mapped back to the original pixels, one compile, bad inputs."""
+
+from __future__ import annotations
+
+import jax
+import ml_collections
+import numpy as np
+import pytest
+
+from fmat_jax import train_lib
+from fmat_jax.checkpoint import CheckpointStore, restore_for_inference
+from fmat_jax.data.gt_matches import symmetric_epipolar_sq
+from fmat_jax.data.pipeline import load_native
+from fmat_jax.data.sources import load_splits
+from fmat_jax.data.synthetic import fundamental_from_pose_np, pair_geometry
+from fmat_jax.models import build_model
+from fmat_jax.predict import Predictor, load_predictor, preprocess_image
+
+
+def _tiny_config(cache):
+    from configs import tiny
+
+    c = tiny.get_config()
+    c.data.cache_dir = str(cache)
+    return c
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory, tiny_cache):
+    """One tiny training run (2 steps) shared by the tests of this module."""
+    c = _tiny_config(tiny_cache)
+    c.train.num_steps = 2
+    c.train.eval_every = 2
+    c.train.checkpoint_every = 2
+    workdir = tmp_path_factory.mktemp("trained_run")
+    train_lib.train_and_evaluate(c, workdir)
+    return workdir, c
+
+
+@pytest.fixture(scope="module")
+def test_pair(trained_run):
+    _, c = trained_run
+    return load_native(load_splits(c.data)["test"][0])
+
+
+@pytest.fixture(scope="module")
+def predictor(trained_run):
+    """The restored run, shared: only batch-1 ``predict`` calls here, so one compiled shape."""
+    return load_predictor(trained_run[0])
+
+
+@pytest.fixture(scope="module")
+def reference_apply(trained_run):
+    """The in-memory model's apply, jitted on its own (not the predictor's function)."""
+    return jax.jit(build_model(trained_run[1].model).apply)
+
+
+def _save_checkpoint(directory, params, config_dict):
+    store = CheckpointStore(directory / "checkpoints", max_to_keep=1)
+    store.save(0, {"params": params}, metadata={"config": config_dict})
+    store.close()
+
+
+def _inputs(predictor, img1, img2):
+    x1, S1 = preprocess_image(img1, predictor.image_size)
+    x2, S2 = preprocess_image(img2, predictor.image_size)
+    return {"image1": x1[None], "image2": x2[None]}, S1, S2
+
+
+def test_restored_predictor_matches_the_in_memory_model(trained_run, predictor, reference_apply, test_pair):
+    workdir, _ = trained_run
+    params, meta = restore_for_inference(workdir)
+    config = ml_collections.ConfigDict(meta["config"])
+    assert predictor.step == meta["step"] == 2
+    assert predictor.image_size == tuple(config.data.image_size)
+    assert predictor.config.to_dict() == config.to_dict()
+    img1, img2 = test_pair["image1"], test_pair["image2"]
+    inputs, S1, S2 = _inputs(predictor, img1, img2)
+    F_ref = np.asarray(reference_apply({"params": params}, inputs)["F"][0], np.float64)
+    np.testing.assert_allclose(predictor.forward(inputs)["F"][0], F_ref, rtol=1e-5, atol=1e-7)
+    F = predictor.predict(img1, img2)
+    expected = S2.T @ F_ref @ S1
+    expected /= np.abs(expected).max()
+    np.testing.assert_allclose(F, expected, rtol=1e-5, atol=1e-7)
+    assert F.shape == (3, 3) and F.dtype == np.float64 and np.isclose(np.abs(F).max(), 1.0)
+
+
+def test_save_then_load_restores_the_in_memory_parameters(tmp_path, trained_run, reference_apply, test_pair):
+    _, c = trained_run
+    trained, _ = restore_for_inference(trained_run[0])
+    # in-memory parameters that no checkpoint holds yet: the trained ones, perturbed
+    rng = np.random.default_rng(0)
+    params = jax.tree.map(lambda x: np.asarray(x) + 0.01 * rng.standard_normal(np.shape(x)).astype(np.float32),
+                          jax.device_get(trained))
+    _save_checkpoint(tmp_path, params, c.to_dict())
+    restored = load_predictor(tmp_path)
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(jax.device_get(restored.params))):
+        np.testing.assert_array_equal(a, np.asarray(b))
+    inputs, _, _ = _inputs(restored, test_pair["image1"], test_pair["image2"])
+    np.testing.assert_allclose(restored.forward(inputs)["F"], reference_apply({"params": params}, inputs)["F"],
+                               rtol=1e-5, atol=1e-7)
+
+
+def _gt_pair(scale1, scale2, n=60, seed=0):
+    """Exact correspondences of synthetic pair 3, camera 1 at ``scale1`` and camera 2 at ``scale2``.
+
+    Built from the renderer's cameras (its own resize convention for K), independently of the
+    predictor's resize maps: 3-D points in front of camera 1, projected into both images.
+    """
+    g1 = pair_geometry("kitti_stereo", 0, 3, image_scale=scale1)
+    g2 = pair_geometry("kitti_stereo", 0, 3, image_scale=scale2)
+    K1, K2, R, t = g1["K1"], g2["K2"], g1["R"], g1["t"]
+    rng = np.random.default_rng(seed)
+    W1, H1 = g1["size"]
+    W2, H2 = g2["size"]
+    uv = rng.uniform([0, 0], [W1 - 1, H1 - 1], size=(4 * n, 2))
+    z = rng.uniform(5.0, 60.0, size=(4 * n, 1))
+    X1 = z * (np.c_[uv, np.ones(4 * n)] @ np.linalg.inv(K1).T)
+    x2 = (X1 @ R.T + t) @ K2.T
+    p2 = x2[:, :2] / x2[:, 2:]
+    ok = (x2[:, 2] > 0) & (p2[:, 0] >= 0) & (p2[:, 0] <= W2 - 1) & (p2[:, 1] >= 0) & (p2[:, 1] <= H2 - 1)
+    F = fundamental_from_pose_np(K1, K2, R, t)
+    return uv[ok][:n], p2[ok][:n], F / np.abs(F).max(), (W1, H1), (W2, H2)
+
+
+def _image(size, kind, seed):
+    W, H = size
+    gray = np.random.default_rng(seed).integers(0, 256, size=(H, W), dtype=np.uint8)
+    colour = np.repeat(gray[:, :, None], 3, axis=2)  # BGR with equal channels: the same gray image
+    return {"gray_uint8": gray, "colour_uint8": colour, "gray_float": gray / 255.0,
+            "colour_float": colour.astype(np.float32) / 255.0}[kind]
+
+
+@pytest.mark.parametrize("scales", [(0.2, 0.2), (0.3, 0.15)])
+@pytest.mark.parametrize("kind", ["gray_uint8", "colour_uint8", "gray_float", "colour_float"])
+def test_predict_returns_F_in_the_original_pixels(tiny_cache, scales, kind):
+    c = _tiny_config(tiny_cache)
+    # The model input frame is the renderer's own frame at scale 0.1 (124x38): a network that
+    # returns the exact F of that frame must give, after predict's mapping back, an F that the
+    # exact correspondences of the original images satisfy.
+    g_in = pair_geometry("kitti_stereo", 0, 3, image_scale=0.1)
+    W_in, H_in = g_in["size"]
+    cfg = ml_collections.ConfigDict(c.to_dict())
+    cfg.data.image_size = (H_in, W_in)
+    predictor = Predictor(None, cfg)
+    seen = []
+
+    def fake_forward(inputs):
+        seen.append(inputs)
+        return {"F": np.asarray(g_in["F"], np.float32)[None]}
+
+    predictor.forward = fake_forward
+    p1, p2, F_gt, size1, size2 = _gt_pair(*scales)
+    assert len(p1) >= 30
+    F = predictor.predict(_image(size1, kind, 1), _image(size2, kind, 2))
+    assert np.max(symmetric_epipolar_sq(F, p1, p2)) < 1e-3  # px²; a half-pixel slip gives > 0.1
+    assert np.max(symmetric_epipolar_sq(F_gt, p1, p2)) < 1e-8
+    np.testing.assert_allclose(F * np.sign(np.sum(F * F_gt)), F_gt, atol=1e-5)
+    x = seen[0]["image1"]
+    assert x.shape == (1, H_in, W_in) and x.dtype == np.float32 and 0.0 <= x.min() and x.max() <= 1.0
+    # every image kind becomes the same network input
+    ref, _ = preprocess_image(_image(size1, "gray_uint8", 1), (H_in, W_in))
+    np.testing.assert_allclose(x[0], ref, atol=1e-6)
+
+
+def test_compiles_once_whatever_the_image_sizes(predictor):
+    rng = np.random.default_rng(0)
+    for (h1, w1), (h2, w2) in [((75, 248), (75, 248)), ((60, 200), (90, 120)), ((33, 97), (120, 40))]:
+        F = predictor.predict(rng.integers(0, 256, (h1, w1), dtype=np.uint8),
+                              rng.random((h2, w2, 3)).astype(np.float32))
+        assert F.shape == (3, 3)
+    assert predictor.compiled_sizes() == 1
+
+
+def test_missing_path_raises_file_not_found(tmp_path):
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        load_predictor(tmp_path / "nope")
+
+
+def test_folder_without_checkpoint_raises_value_error(tmp_path):
+    (tmp_path / "some_file.txt").write_text("x")
+    with pytest.raises(ValueError, match="not a checkpoint"):
+        load_predictor(tmp_path)
+    with pytest.raises(ValueError, match="expected a directory"):
+        load_predictor(tmp_path / "some_file.txt")
+
+
+def test_checkpoint_that_does_not_fit_the_config_raises(tmp_path, trained_run):
+    workdir, c = trained_run
+    params, _ = restore_for_inference(workdir)
+    wrong = c.to_dict()
+    wrong["model"]["encoder_channels"] = [4, 8, 8]
+    _save_checkpoint(tmp_path, params, wrong)
+    with pytest.raises(ValueError, match="do not fit the model"):
+        load_predictor(tmp_path)
+
+
+def test_checkpoint_without_config_raises(tmp_path, trained_run):
+    workdir, _ = trained_run
+    params, _ = restore_for_inference(workdir)
+    store = CheckpointStore(tmp_path / "checkpoints", max_to_keep=1)
+    store.save(0, {"params": params})
+    store.close()
+    with pytest.raises(ValueError, match="no 'config'"):
+        load_predictor(tmp_path)
+
+
+@pytest.mark.parametrize(
+    "img,match",
+    [
+        (np.zeros(10, np.uint8), "expected an image"),
+        (np.zeros((4, 5, 6, 3), np.uint8), "expected an image"),
+        (np.zeros((8, 8, 2), np.uint8), "expected an image"),
+        (np.zeros((0, 10), np.uint8), "empty image"),
+        (np.zeros((10, 0, 3), np.uint8), "empty image"),
+        (np.full((8, 8), 200.0), r"in \[0, 1\]"),
+        (np.full((8, 8), np.nan, np.float32), "finite"),
+        (np.zeros((8, 8), np.int64), "dtype"),
+    ],
+)
+def test_bad_images_raise_value_error(tiny_cache, img, match):
+    predictor = Predictor(None, _tiny_config(tiny_cache))  # fails before the network runs
+    good = np.zeros((16, 16), np.uint8)
+    with pytest.raises(ValueError, match=match):
+        predictor.predict(img, good)
+    with pytest.raises(ValueError, match="img2"):
+        predictor.predict(good, img)
