@@ -41,21 +41,21 @@ def _textured_images(rng: np.random.Generator, b: int) -> tuple[np.ndarray, np.n
     return base[:, :, 4 : 4 + W].copy(), base[:, :, 2 : 2 + W].copy()
 
 
-def _inputs(name: str, seed: int = 0, b: int = B) -> dict[str, jax.Array]:
+def _inputs(name: str, seed: int = 0, b: int = B) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(seed)
     im1, im2 = _textured_images(rng, b)
-    inputs = {"image1": jnp.asarray(im1), "image2": jnp.asarray(im2)}
+    inputs = {"image1": im1, "image2": im2}
     if name == "sift_pointcn":
         # exact matches of a random calibrated pair plus 4 outliers (a well-conditioned 8-point)
         p1, p2 = np.zeros((b, M, 2)), np.zeros((b, M, 2))
         for n in range(b):
             p1[n], p2[n] = _exact_matches(rng, M)
         p2[:, :4] += rng.normal(0, 10.0, (b, 4, 2))
-        inputs["sift1"] = jnp.asarray(p1, jnp.float32)
-        inputs["sift2"] = jnp.asarray(p2, jnp.float32)
+        inputs["sift1"] = p1.astype(np.float32)
+        inputs["sift2"] = p2.astype(np.float32)
         mask = np.ones((b, M), np.float32)
         mask[:, -5:] = 0.0  # padding
-        inputs["sift_mask"] = jnp.asarray(mask)
+        inputs["sift_mask"] = mask
     return inputs
 
 
@@ -68,13 +68,41 @@ def _scalar(out: dict[str, jax.Array]) -> jax.Array:
     return total
 
 
+# unoptimized XLA code compiles ~2x faster; compile time dominates these tiny models
+FAST_COMPILE = {"xla_backend_optimization_level": 0}
+
+
+def _jit(fn=None, **kwargs):
+    """``jax.jit`` with :data:`FAST_COMPILE` (usable as a decorator)."""
+    if fn is None:
+        return lambda f: _jit(f, **kwargs)
+    return jax.jit(fn, compiler_options=FAST_COMPILE, **kwargs)
+
+
+def _key(seed: int = 0) -> jax.Array:
+    # the "rbg" generator compiles ~3x faster than threefry on CPU (init dominates test time)
+    return jax.random.key(seed, impl="rbg")
+
+
 class _Built:
+    """A tiny model, its params and one jitted function giving (outputs, grads of _scalar)."""
+
     def __init__(self, name: str, overrides: dict):
         self.name = name
         self.model = models.build_model(models.tiny_model_config(name, **overrides))
-        self.params = models.init_params(self.model, jax.random.key(0), (H, W), num_sift=M)
-        self.apply = jax.jit(lambda p, x: self.model.apply({"params": p}, x))
-        self.grad = jax.jit(jax.grad(lambda p, x: _scalar(self.model.apply({"params": p}, x))))
+        self.params = models.init_params(self.model, _key(), (H, W), num_sift=M, compiler_options=FAST_COMPILE)
+
+        def loss(p, x):
+            out = self.model.apply({"params": p}, x)
+            return _scalar(out), out
+
+        self.run = _jit(lambda p, x: jax.grad(loss, has_aux=True)(p, x)[::-1])
+
+    def apply(self, params, inputs):
+        return self.run(params, inputs)[0]
+
+    def grad(self, params, inputs):
+        return self.run(params, inputs)[1]
 
 
 _BUILT: dict[str, _Built] = {}
@@ -89,7 +117,7 @@ def built(request) -> _Built:
 
 
 def _finite_tree(tree) -> bool:
-    return all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(tree))
+    return all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(tree))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -109,8 +137,8 @@ class TestModels:
             assert out[key].shape == (B, n, 2)
         for key in ("logits", "weights", "conf"):
             assert out[key].shape == (B, n)
-        assert float(jnp.min(out["weights"])) >= 0.0
-        assert 0.0 <= float(jnp.min(out["conf"])) and float(jnp.max(out["conf"])) <= 1.0
+        assert np.min(out["weights"]) >= 0.0
+        assert 0.0 <= np.min(out["conf"]) and np.max(out["conf"]) <= 1.0
         if built.name == "e2e":
             assert E2E_KEYS <= set(out)
             assert out["match_logits"].shape == (B, n, N_GRID)
@@ -128,7 +156,7 @@ class TestModels:
             inputs = _inputs(built.name)
             np.testing.assert_array_equal(out["pts1"], inputs["sift1"])
             np.testing.assert_array_equal(out["conf"], inputs["sift_mask"])
-            assert float(jnp.max(jnp.abs(out["weights"][:, -5:]))) == 0.0
+            assert np.abs(np.asarray(out["weights"])[:, -5:]).max() == 0.0
 
     def test_F_rank2_maxabs_finite(self, built):
         F = np.asarray(built.apply(built.params, _inputs(built.name, seed=3))["F"], np.float64)
@@ -141,19 +169,19 @@ class TestModels:
     def test_finite_gradients(self, built):
         g = built.grad(built.params, _inputs(built.name))
         assert _finite_tree(g)
-        assert any(float(jnp.max(jnp.abs(x))) > 0 for x in jax.tree.leaves(g))
+        assert any(np.abs(np.asarray(x)).max() > 0 for x in jax.tree.leaves(g))
 
     def test_black_images_finite(self, built):
         inputs = _inputs(built.name)
-        inputs["image1"] = jnp.zeros_like(inputs["image1"])
-        inputs["image2"] = jnp.zeros_like(inputs["image2"])
+        inputs["image1"] = np.zeros((B, H, W), np.float32)
+        inputs["image2"] = np.zeros((B, H, W), np.float32)
         assert _finite_tree(built.apply(built.params, inputs))
         assert _finite_tree(built.grad(built.params, inputs))
 
     def test_pairs_are_independent(self, built):
         a = _inputs(built.name, seed=1)
         b = _inputs(built.name, seed=2)
-        mixed = {k: v.at[1].set(b[k][1]) for k, v in a.items()}
+        mixed = {k: np.concatenate([a[k][:1], b[k][1:]]) for k in a}
         out_a, out_m = built.apply(built.params, a), built.apply(built.params, mixed)
         for key, val in out_a.items():
             if key == "cell_xy":
@@ -162,48 +190,101 @@ class TestModels:
         assert not np.allclose(out_m["F"][1], out_a["F"][1], atol=1e-4)
 
     def test_jit_matches_eager(self, built):
-        inputs = _inputs(built.name, seed=4)
-        eager = built.model.apply({"params": built.params}, inputs)
-        jitted = built.apply(built.params, inputs)
-        for key in eager:
-            np.testing.assert_allclose(jitted[key], eager[key], rtol=2e-4, atol=2e-5, err_msg=key)
+        if built.name == "e2e":
+            pytest.skip("op-by-op E2E takes ~10 s: test_e2e_jit_matches_eager (slow)")
+        _check_jit_matches_eager(built)
 
     def test_only_params_collection(self, built):
-        variables = built.model.init(jax.random.key(1), _inputs(built.name))
+        variables = jax.eval_shape(built.model.init, _key(1), _inputs(built.name))
         assert set(variables) == {"params"}
+        assert jax.tree.structure(variables["params"]) == jax.tree.structure(built.params)
+
+
+def _check_jit_matches_eager(built: _Built) -> None:
+    inputs = _inputs(built.name, seed=4)
+    eager = built.model.apply({"params": built.params}, inputs)
+    jitted = built.apply(built.params, inputs)
+    for key in eager:
+        # F (and the weights derived from its residuals): float32 eigen-solver noise, max|F| = 1
+        atol = 2e-4 if key in ("F", "weights_final") else 2e-5
+        np.testing.assert_allclose(jitted[key], eager[key], rtol=2e-4, atol=atol, err_msg=key)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", ["e2e_w8pt", "e2e_fc"])
+def test_e2e_jit_matches_eager(case):
+    overrides = {"head": "fc"} if case == "e2e_fc" else {}
+    _check_jit_matches_eager(_BUILT.get(case) or _Built("e2e", overrides))
 
 
 def test_sift_all_masked_finite():
     built = _BUILT.get("sift_pointcn") or _Built("sift_pointcn", {})
     inputs = _inputs("sift_pointcn")
-    inputs["sift_mask"] = jnp.zeros_like(inputs["sift_mask"])
+    inputs["sift_mask"] = np.zeros((B, M), np.float32)
     out = built.apply(built.params, inputs)
     assert _finite_tree(out)
-    assert float(jnp.max(out["weights"])) == 0.0
+    assert np.max(out["weights"]) == 0.0
     assert _finite_tree(built.grad(built.params, inputs))
 
 
 def test_query1_replaces_grid():
     built = _BUILT.get("e2e_w8pt") or _Built("e2e", {})
     rng = np.random.default_rng(5)
-    q = jnp.asarray(rng.random((B, 7, 2)) * [W - 1, H - 1], jnp.float32)
-    inputs = {**_inputs("e2e"), "query1": q}
-    out = built.model.apply({"params": built.params}, inputs)
+    grid = np.asarray(models.layers.feature_positions(H // 8, W // 8, 8))
+    # 7 random queries and, last, the grid point 5: it must get the grid keypoint's match logits
+    q = np.concatenate([rng.random((B, 7, 2)) * [W - 1, H - 1], np.broadcast_to(grid[5], (B, 1, 2))], axis=1)
+    q = q.astype(np.float32)
+    fwd = _jit(lambda p, x: built.model.apply({"params": p}, x))
+    out = fwd(built.params, {**_inputs("e2e"), "query1": q})
     np.testing.assert_array_equal(out["pts1"], q)
-    assert out["pts2"].shape == (B, 7, 2)
-    assert out["match_logits"].shape == (B, 7, N_GRID)
-    assert out["logits"].shape == (B, 7)
+    assert out["pts2"].shape == (B, 8, 2) and out["pts2_coarse"].shape == (B, 8, 2)
+    assert out["match_logits"].shape == (B, 8, N_GRID)
+    assert out["logits"].shape == (B, 8) and out["weights"].shape == (B, 8)
     assert _finite_tree(out)
-    # a query at a grid point gets the grid keypoint's coarse match
     grid_out = built.apply(built.params, _inputs("e2e"))
-    q_grid = jnp.broadcast_to(grid_out["cell_xy"][5:6], (B, 1, 2))
-    out1 = built.model.apply({"params": built.params}, {**_inputs("e2e"), "query1": q_grid})
-    np.testing.assert_allclose(out1["match_logits"][:, 0], grid_out["match_logits"][:, 5], rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(out["match_logits"][:, 7], grid_out["match_logits"][:, 5], rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(out["pts2_coarse"][:, 7], grid_out["pts2_coarse"][:, 5], rtol=1e-4, atol=1e-4)
+
+
+def test_untrained_matcher_finds_cell_shifts():
+    """Coordinate conventions end to end: texture shifted by 0 and by one cell (8 px)."""
+    built = _BUILT.get("e2e_w8pt") or _Built("e2e", {})
+    base = np.random.default_rng(10).random((H, W + 8)).astype(np.float32)
+    base = 0.5 * (base + np.roll(base, 1, axis=1))
+    im1, im2 = base[:, 8:], base[:, :W]  # pair 0: x2 = x1 + 8; pair 1: identical images
+    inputs = {"image1": np.stack([im1, im1]), "image2": np.stack([im2, im1])}
+    params = {**built.params, "corr_log_inv_temp": jnp.log(50.0)}
+    out = built.apply(params, inputs)
+    for b, shift in ((0, 8.0), (1, 0.0)):
+        p1 = np.asarray(out["pts1"][b])
+        valid = p1[:, 0] + shift < W
+        true = np.asarray(models.e2e.cell_index(p1 + [shift, 0.0], H, W))
+        best = np.argmax(np.asarray(out["match_logits"][b]), axis=-1)
+        assert (best == true)[valid].mean() > 0.75, (b, (best == true)[valid].mean())
+    # a very sharp softmax: the coarse match is the LAP position of the best cell
+    sharp = built.apply({**built.params, "corr_log_inv_temp": jnp.log(1e4)}, inputs)
+    best = np.argmax(np.asarray(sharp["match_logits"]), axis=-1)
+    want = np.take_along_axis(np.asarray(sharp["cell_pos"]), best[..., None], axis=1)
+    close = np.abs(np.asarray(sharp["pts2_coarse"]) - want).max(axis=-1) < 0.05
+    assert close.mean() > 0.95  # (up to near-ties between two cells)
+    # LAP positions stay inside their cells
+    d = np.abs(np.asarray(sharp["cell_pos"]) - np.asarray(sharp["cell_xy"])[None])
+    assert d.max() <= 2.0 + 1e-4
+
+
+def test_cell_index_matches_nearest_cell_centre():
+    rng = np.random.default_rng(9)
+    pts = (rng.random((200, 2)) * [W, H] - 0.5).astype(np.float32)  # the whole pixel area
+    idx = np.asarray(models.e2e.cell_index(pts, H, W))
+    centres = np.asarray(models.layers.feature_positions(H // 8, W // 8, 8))
+    # the cell holding a point is the one whose centre is nearest in the max-norm
+    nearest = np.argmin(np.abs(pts[:, None, :] - centres[None]).max(axis=-1), axis=1)
+    np.testing.assert_array_equal(idx, nearest)
 
 
 def test_fc_head_rejects_query_count():
     built = _BUILT.get("e2e_fc") or _Built("e2e", {"head": "fc"})
-    inputs = {**_inputs("e2e"), "query1": jnp.zeros((B, 7, 2))}
+    inputs = {**_inputs("e2e"), "query1": np.zeros((B, 7, 2), np.float32)}
     with pytest.raises(ValueError, match="fc head"):
         built.model.apply({"params": built.params}, inputs)
 
@@ -222,12 +303,13 @@ def test_unknown_field_and_bad_inputs():
         models.build_model(cfg)
     model = models.build_model(models.tiny_model_config("e2e"))
     with pytest.raises(ValueError, match="multiples of 8"):
-        models.init_params(model, jax.random.key(0), (30, 96))
+        jax.eval_shape(model.init, _key(), models.dummy_inputs(model, (30, 96)))
+    bad_head = models.build_model(models.tiny_model_config("e2e", head="mlp"))
     with pytest.raises(ValueError, match="head"):
-        models.init_params(models.build_model(models.tiny_model_config("e2e", head="mlp")), jax.random.key(0), (H, W))
+        jax.eval_shape(bad_head.init, _key(), models.dummy_inputs(bad_head, (H, W)))
+    sp = models.build_model(models.tiny_model_config("sift_pointcn"))
     with pytest.raises(ValueError, match="sift1"):
-        sp = models.build_model(models.tiny_model_config("sift_pointcn"))
-        sp.init(jax.random.key(0), _inputs("e2e"))
+        jax.eval_shape(sp.init, _key(), _inputs("e2e"))
 
 
 def test_default_configs_build():
@@ -262,75 +344,85 @@ def _np_lap(x: np.ndarray, stride: int, size: tuple[int, int]) -> np.ndarray:
 
 def test_location_aware_max_pool_matches_numpy():
     x = np.random.default_rng(0).normal(size=(2, 4, 6, 3)).astype(np.float32)
-    got = layers.location_aware_max_pool(jnp.asarray(x), 4, (16, 24))
+
+    @_jit
+    def run(v):
+        lap = lambda u: layers.location_aware_max_pool(u, 4, (16, 24))  # noqa: E731
+        return lap(v), jax.grad(lambda u: jnp.sum(lap(u)))(v)
+
+    got, g = map(np.asarray, run(x))
     np.testing.assert_allclose(got, _np_lap(x, 4, (16, 24)), rtol=1e-6, atol=1e-6)
-    # gradient reaches exactly the arg-max elements
-    g = jax.grad(lambda v: jnp.sum(layers.location_aware_max_pool(v, 4, (16, 24))))(jnp.asarray(x))
-    assert float(jnp.sum(g)) == pytest.approx(2 * 2 * 3 * 3)
-    assert set(np.unique(np.asarray(g))) <= {0.0, 1.0}
+    # the gradient reaches exactly the arg-max elements (value channels only; positions are constants)
+    assert g.sum() == pytest.approx(2 * 2 * 3 * 3)
+    assert set(np.unique(g)) <= {0.0, 1.0}
 
 
 def test_soft_location_pool_sharp_score():
     rng = np.random.default_rng(1)
     desc = rng.normal(size=(1, 4, 4, 5)).astype(np.float32)
     desc /= np.linalg.norm(desc, axis=-1, keepdims=True)
-    score = np.zeros((1, 4, 4), np.float32)
+    score = np.zeros((2, 4, 4), np.float32)  # example 0: sharp peaks, example 1: flat
     peaks = {(0, 0): (1, 0), (0, 1): (0, 3), (1, 0): (3, 1), (1, 1): (2, 2)}  # cell -> element
-    for (ci, cj), (i, j) in peaks.items():
+    for i, j in peaks.values():
         score[0, i, j] = 50.0
-    pooled, pos = layers.soft_location_pool(jnp.asarray(desc), jnp.asarray(score), stride=4)
-    assert pooled.shape == (1, 2, 2, 5) and pos.shape == (1, 2, 2, 2)
+    pooled, pos = map(np.asarray, _jit(layers.soft_location_pool, static_argnums=2)(np.repeat(desc, 2, 0), score, 4))
+    assert pooled.shape == (2, 2, 2, 5) and pos.shape == (2, 2, 2, 2)
     for (ci, cj), (i, j) in peaks.items():
         np.testing.assert_allclose(pos[0, ci, cj], [4 * j + 1.5, 4 * i + 1.5], atol=1e-4)
         np.testing.assert_allclose(pooled[0, ci, cj], desc[0, i, j], atol=1e-4)
     # flat score: the position is the window centre (the stride-8 cell centre)
-    _, pos0 = layers.soft_location_pool(jnp.asarray(desc), jnp.zeros((1, 4, 4)), stride=4)
-    np.testing.assert_allclose(pos0[0, 1, 0], [3.5, 11.5], atol=1e-5)
+    np.testing.assert_allclose(pos[1, 1, 0], [3.5, 11.5], atol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(pooled[1], axis=-1), 1.0, atol=1e-5)
 
 
 def test_context_norm_per_pair():
     rng = np.random.default_rng(2)
-    x = jnp.asarray(rng.normal(size=(3, 50, 4)) * [1.0, 10.0, 0.1, 3.0] + [5.0, -2.0, 0.0, 1.0], jnp.float32)
-    y = np.asarray(layers.context_norm(x, eps=0.0))
+    x = (rng.normal(size=(3, 50, 4)) * [1.0, 10.0, 0.1, 3.0] + [5.0, -2.0, 0.0, 1.0]).astype(np.float32)
+    x2 = x.copy()
+    x2[2] = x[2] * 100.0 + 7.0  # pair 2 scaled and shifted
+    mask = (np.arange(50)[None, :] < np.array([[50], [30], [10]])).astype(np.float32)
+    xp = np.where(mask[..., None] > 0, x, 1e3).astype(np.float32)  # padding values must not matter
+    cn = _jit(lambda v, m=None: layers.context_norm(v, m, eps=0.0))
+    y, y2, ym = np.asarray(cn(x)), np.asarray(cn(x2)), np.asarray(cn(xp, mask))
     np.testing.assert_allclose(y.mean(axis=1), 0.0, atol=1e-5)
     np.testing.assert_allclose(y.std(axis=1), 1.0, atol=1e-4)
-    # pair 2 scaled and shifted: pairs 0, 1 unchanged, pair 2 normalizes to the same values
-    x2 = x.at[2].set(x[2] * 100.0 + 7.0)
-    y2 = np.asarray(layers.context_norm(x2, eps=0.0))
-    np.testing.assert_allclose(y2[:2], y[:2], atol=1e-6)
-    np.testing.assert_allclose(y2[2], y[2], atol=1e-4)
-    # mask: statistics from the valid points only, so padding values do not matter
-    mask = jnp.asarray(np.arange(50)[None, :] < np.array([[50], [30], [10]]), jnp.float32)
-    xp = jnp.where(mask[..., None] > 0, x, 1e3)
-    ym = np.asarray(layers.context_norm(xp, mask, eps=0.0))
+    np.testing.assert_allclose(y2[:2], y[:2], atol=1e-6)  # other pairs unchanged
+    np.testing.assert_allclose(y2[2], y[2], atol=1e-4)  # affine-invariant per pair
     for n, k in enumerate([50, 30, 10]):
         np.testing.assert_allclose(ym[n, :k].mean(axis=0), 0.0, atol=1e-4)
         np.testing.assert_allclose(ym[n, :k].std(axis=0), 1.0, atol=1e-3)
+        np.testing.assert_allclose(ym[n, :k], cn(x[n : n + 1, :k])[0], atol=1e-4)
 
 
 def test_pointcn_permutation_equivariant():
     pc = layers.PointCN(channels=16, blocks=2)
-    x = jnp.asarray(np.random.default_rng(3).normal(size=(2, 20, 5)), jnp.float32)
-    p = pc.init(jax.random.key(0), x)
+    x = np.random.default_rng(3).normal(size=(2, 20, 5)).astype(np.float32)
     perm = np.random.default_rng(4).permutation(20)
-    np.testing.assert_allclose(pc.apply(p, x[:, perm]), pc.apply(p, x)[:, perm], rtol=1e-5, atol=1e-5)
+    p = _jit(pc.init)(_key(), x)
+    fwd = _jit(pc.apply)
+    np.testing.assert_allclose(fwd(p, x[:, perm]), np.asarray(fwd(p, x))[:, perm], rtol=1e-5, atol=1e-5)
 
 
 def test_soft_argmax_sharp_peak():
-    pos = layers.feature_positions(6, 9, 4)
-    logits = jnp.full((54,), -1e3).at[23].set(0.0)
-    np.testing.assert_allclose(layers.soft_argmax(logits, pos), pos[23], atol=1e-4)
+    pos = np.asarray(layers.feature_positions(6, 9, 4))
     np.testing.assert_allclose(pos[23], [4 * 5 + 1.5, 4 * 2 + 1.5])
-    # batched positions and a two-point peak halfway
-    logits2 = jnp.full((2, 54), -1e3).at[:, 23].set(0.0).at[1, 24].set(0.0)
-    got = layers.soft_argmax(logits2, jnp.broadcast_to(pos, (2, 54, 2)))
-    np.testing.assert_allclose(got, [pos[23], 0.5 * (pos[23] + pos[24])], atol=1e-4)
+    logits = np.full((2, 54), -1e3, np.float32)
+    logits[:, 23] = 0.0
+    logits[1, 24] = 0.0  # a two-point peak: halfway
+    @_jit
+    def run(lg, p):
+        return layers.soft_argmax(lg, p), layers.soft_argmax(lg, jnp.broadcast_to(p, (2, 54, 2)))
+
+    shared, batched = run(logits, pos)
+    want = [pos[23], 0.5 * (pos[23] + pos[24])]
+    np.testing.assert_allclose(shared, want, atol=1e-4)
+    np.testing.assert_allclose(batched, want, atol=1e-4)
 
 
 def test_bilinear_sample():
-    fmap = jnp.asarray(np.random.default_rng(5).normal(size=(4, 5, 3)), jnp.float32)
-    uv = jnp.array([[0.0, 0.0], [4.0, 3.0], [1.5, 2.0], [2.25, 0.5], [-3.0, 10.0]])
-    got = layers.bilinear_sample(fmap, uv)
+    fmap = np.random.default_rng(5).normal(size=(4, 5, 3)).astype(np.float32)
+    uv = np.array([[0.0, 0.0], [4.0, 3.0], [1.5, 2.0], [2.25, 0.5], [-3.0, 10.0]], np.float32)
+    got = np.asarray(_jit(layers.bilinear_sample)(fmap, uv))
     np.testing.assert_allclose(got[0], fmap[0, 0], atol=1e-6)
     np.testing.assert_allclose(got[1], fmap[3, 4], atol=1e-6)
     np.testing.assert_allclose(got[2], 0.5 * (fmap[2, 1] + fmap[2, 2]), atol=1e-6)
@@ -341,28 +433,34 @@ def test_bilinear_sample():
 
 def test_window_correlation_matches_full_volume():
     rng = np.random.default_rng(6)
-    fmap = jnp.asarray(rng.normal(size=(6, 8, 4)), jnp.float32)
-    desc = jnp.asarray(rng.normal(size=(5, 4)), jnp.float32)
-    uv = jnp.array([[3.3, 2.6], [0.0, 0.0], [7.0, 5.0], [6.8, 0.4], [1.0, 4.5]])
-    vals, uv_k = layers.window_correlation(desc, fmap, uv, radius=2)
+    fmap = rng.normal(size=(6, 8, 4)).astype(np.float32)
+    desc = rng.normal(size=(5, 4)).astype(np.float32)
+    uv = np.array([[3.3, 2.6], [0.0, 0.0], [7.0, 5.0], [6.8, 0.4], [1.0, 4.5]], np.float32)
+
+    @_jit
+    def run(d, f, u):
+        vals, uv_k = layers.window_correlation(d, f, u, 2)
+        # reference: bilinear sampling of each descriptor's full correlation map at uv_k
+        full = jnp.einsum("nd,hwd->nhw", d, f)[..., None]
+        ref = jax.vmap(layers.bilinear_sample)(full, uv_k)[..., 0]
+        g = jax.grad(lambda v: jnp.sum(layers.window_correlation(d, f, v, 2)[0] ** 2))(u)
+        return vals, uv_k, ref, g
+
+    vals, uv_k, ref, g = map(np.asarray, run(desc, fmap, uv))
     assert vals.shape == (5, 25) and uv_k.shape == (5, 25, 2)
-    # reference: bilinear sampling of each descriptor's full correlation map at uv_k
-    full = jnp.einsum("nd,hwd->nhw", desc, fmap)
-    for n in range(5):
-        ref = layers.bilinear_sample(full[n][..., None], uv_k[n])[:, 0]
-        np.testing.assert_allclose(vals[n], ref, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(vals, ref, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(uv_k[0, 12], uv[0], atol=1e-6)  # centre of the window
-    np.testing.assert_allclose(uv_k[0, 13], uv[0] + jnp.array([1.0, 0.0]), atol=1e-6)
-    g = jax.grad(lambda u: jnp.sum(layers.window_correlation(desc, fmap, u, 2)[0] ** 2))(uv)
-    assert _finite_tree(g) and float(jnp.abs(g[0]).sum()) > 0
+    np.testing.assert_allclose(uv_k[0, 13], uv[0] + [1.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(uv_k[0, 7], uv[0] - [0.0, 1.0], atol=1e-6)
+    assert np.all(np.isfinite(g)) and np.abs(g[0]).sum() > 0
 
 
 def test_standardize_images():
-    imgs = jnp.stack([jnp.zeros((H, W)), jnp.linspace(0, 1, H * W).reshape(H, W)])
-    out = layers.standardize_images(imgs)
+    imgs = np.stack([np.zeros((H, W)), np.linspace(0, 1, H * W).reshape(H, W)]).astype(np.float32)
+    out = np.asarray(_jit(layers.standardize_images)(imgs))
     assert out.shape == (2, H, W, 1)
-    assert float(jnp.max(jnp.abs(out[0]))) == 0.0
-    assert abs(float(jnp.mean(out[1]))) < 1e-5 and abs(float(jnp.std(out[1])) - 1.0) < 1e-3
+    assert np.abs(out[0]).max() == 0.0
+    assert abs(out[1].mean()) < 1e-5 and abs(out[1].std() - 1.0) < 1e-3
 
 
 def _random_F(rng: np.random.Generator):
@@ -385,18 +483,23 @@ def test_fc_head_to_pixels_denormalizes():
     # [f1, f2, α, β] with f3 = α f1 + β f2 (least squares, exact for rank 2)
     ab = np.linalg.lstsq(Fn[:, :2], Fn[:, 2], rcond=None)[0]
     params = np.concatenate([Fn[:, 0], Fn[:, 1], ab])[None].astype(np.float32)
-    got = np.asarray(layers.fc_head_to_pixels(jnp.asarray(params), W, H)[0], np.float64)
+    got = np.asarray(_jit(layers.fc_head_to_pixels, static_argnums=(1, 2))(params, W, H)[0], np.float64)
     want = F / np.abs(F).max()
     np.testing.assert_allclose(got * np.sign(np.sum(got * want)), want, atol=1e-4)
-    # normalization_matrix maps the pixel area onto [-1, 1]
-    np.testing.assert_allclose(layers.normalize_points(jnp.array([[-0.5, -0.5], [W - 0.5, H - 0.5]]), W, H), [[-1, -1], [1, 1]], atol=1e-6)
+    # normalize_points maps the pixel area onto [-1, 1], as T does
+    corners = np.array([[-0.5, -0.5], [W - 0.5, H - 0.5]], np.float32)
+    np.testing.assert_allclose(layers.normalize_points(corners, W, H), [[-1, -1], [1, 1]], atol=1e-6)
+    np.testing.assert_allclose((T @ np.c_[corners, np.ones(2)].T)[:2].T, [[-1, -1], [1, 1]], atol=1e-6)
 
 
 def test_fc_head_init_is_forward_motion():
     head = layers.FCHead((8,))
-    x = jnp.ones((1, 10))
-    out = head.apply(head.init(jax.random.key(0), x), x)
+    x = np.ones((1, 10), np.float32)
+    out = _jit(lambda k, v: head.apply(head.init(k, v), v))(_key(), x)
     np.testing.assert_allclose(out[0], layers.FC_INIT_PARAMS, atol=1e-1)
+    F = np.asarray(layers.fc_head_to_pixels(out, W, H)[0], np.float64)
+    s = np.linalg.svd(F, compute_uv=False)
+    assert np.all(np.isfinite(F)) and s[2] / s[0] < 1e-5 and s[1] / s[0] > 1e-3
 
 
 def _exact_matches(rng: np.random.Generator, n: int, pose=None) -> tuple[np.ndarray, np.ndarray]:
@@ -418,20 +521,27 @@ def test_weighted_eight_point_head_recovers_F():
     w[0, :5] = 0.0
     p2_noisy = p2.copy()
     p2_noisy[:5] += 15.0  # outliers with weight 0
-    Fh, wf = layers.weighted_eight_point_head(
-        jnp.asarray(p1[None], jnp.float32), jnp.asarray(p2_noisy[None], jnp.float32), jnp.asarray(w),
-        width=W, height=H, reweight_iters=2, reweight_sigma=0.01,
-    )
+    def head_fn(a, b, c):
+        return layers.weighted_eight_point_head(a, b, c, width=W, height=H, reweight_iters=2)
+
+    head = _jit(head_fn)
+    Fh, wf = head(p1[None].astype(np.float32), p2_noisy[None].astype(np.float32), w)
     got = np.asarray(Fh[0], np.float64)
     want = F / np.abs(F).max()
     np.testing.assert_allclose(got * np.sign(np.sum(got * want)), want, atol=2e-3)
-    assert wf.shape == (1, n) and float(jnp.max(wf[0, :5])) == 0.0
-    assert float(jnp.min(wf[0, 5:])) > 0.5  # inliers keep most of their weight
+    wf = np.asarray(wf)
+    assert wf.shape == (1, n) and wf[0, :5].max() == 0.0
+    assert wf[0, 5:].min() > 0.5  # inliers keep most of their weight
+    # gradients w.r.t. the weights stay finite, also for all-zero weights
+    grad = _jit(jax.grad(lambda c, a, b: jnp.sum(head_fn(a, b, c)[0] * np.arange(9.0).reshape(1, 3, 3))))
+    for weights in (w, np.zeros_like(w)):
+        g = np.asarray(grad(weights, p1[None].astype(np.float32), p2_noisy[None].astype(np.float32)))
+        assert np.all(np.isfinite(g))
 
 
 def test_sampson_distance_hand_computed():
-    F = jnp.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # rectified stereo: y2 = y1
-    p1 = jnp.array([[10.0, 5.0], [3.0, 2.0]])
-    p2 = jnp.array([[4.0, 5.0], [3.0, 4.0]])
+    F = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]], np.float32)  # rectified: y2 = y1
+    p1 = np.array([[10.0, 5.0], [3.0, 2.0]], np.float32)
+    p2 = np.array([[4.0, 5.0], [3.0, 4.0]], np.float32)
     # residual y1 - y2, gradient norm sqrt(2): distance |y1 - y2| / sqrt(2)
-    np.testing.assert_allclose(layers.sampson_distance(F, p1, p2), [0.0, 2.0 / np.sqrt(2.0)], atol=1e-5)
+    np.testing.assert_allclose(_jit(layers.sampson_distance)(F, p1, p2), [0.0, 2.0 / np.sqrt(2.0)], atol=1e-5)

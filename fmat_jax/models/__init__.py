@@ -52,9 +52,12 @@ MODELS: dict[str, tuple[type[nn.Module], Callable[[], ml_collections.ConfigDict]
 
 # field overrides of the "tiny" setting used by the tests (image size about (32, 96))
 _TINY = {
-    "e2e": dict(encoder_channels=(8, 16, 16), descriptor_dim=16, pointcn_channels=32, pointcn_blocks=2, fc_hidden=(32, 16)),
+    "e2e": dict(
+        encoder_channels=(8, 16, 16), descriptor_dim=16, pointcn_channels=32, pointcn_blocks=2,
+        fc_hidden=(32, 16), reweight_iters=0,
+    ),
     "deepf": dict(encoder_channels=(8, 16, 16), post_channels=(16, 16), fc_hidden=(32,)),
-    "sift_pointcn": dict(pointcn_channels=32, pointcn_blocks=2),
+    "sift_pointcn": dict(pointcn_channels=32, pointcn_blocks=2, reweight_iters=0),
 }
 
 
@@ -74,7 +77,11 @@ def default_model_config(name: str) -> ml_collections.ConfigDict:
 
 
 def tiny_model_config(name: str, **overrides) -> ml_collections.ConfigDict:
-    """:func:`default_model_config` shrunk for fast tests (channels 8–32, 2 PointCN blocks)."""
+    """:func:`default_model_config` shrunk for fast tests at about (32, 96).
+
+    Channels 8–32, 2 PointCN blocks of 32 and no reweighting rounds (they dominate the compile
+    time; ``layers.weighted_eight_point_head`` is tested with them); ``overrides`` are set last.
+    """
     cfg = default_model_config(name)
     cfg.update(_TINY[name])
     cfg.update(overrides)
@@ -149,14 +156,19 @@ def init_params(
     *,
     num_sift: int = 512,
     num_queries: int | None = None,
+    compiler_options: dict | None = None,
 ) -> dict:
     """Initialize ``model`` for inputs of ``image_size = (H, W)``; returns the ``params`` pytree.
 
     The parameter shapes depend on the image size only through the flattening layers (E2E's
     fc head, DeepF), and never on ``batch``, ``num_sift`` or ``num_queries``.
+
+    Args:
+      compiler_options: passed to ``jax.jit`` (tests use
+        ``{"xla_backend_optimization_level": 0}``, which halves the CPU compile time).
     """
     inputs = dummy_inputs(model, image_size, batch, num_sift=num_sift, num_queries=num_queries)
-    variables = jax.jit(model.init)(rng, inputs)
+    variables = jax.jit(model.init, compiler_options=compiler_options)(rng, inputs)
     extra = sorted(set(variables) - {"params"})
     if extra:
         raise ValueError(f"model {type(model).__name__}: unexpected variable collections {extra}")

@@ -66,8 +66,10 @@ key                shape         meaning
 ``weights_final``  (B, N)        weights of the last reweighting round (w8pt; = weights for fc)
 ``conf``           (B, N)        max coarse softmax probability
 ``match_logits``   (B, N, C)     coarse correlation logits against the cells
-``cell_xy``        (C, 2)        fixed cell centres ``(8j + 3.5, 8i + 3.5)``, row-major; the GT
-                                 cell of a point ``p`` is ``floor(p_y/8)·W/8 + floor(p_x/8)``
+``cell_xy``        (C, 2)        fixed cell centres ``(8j + 3.5, 8i + 3.5)``, row-major; cell
+                                 ``(i, j)`` covers the pixel area ``[8j − 0.5, 8j + 7.5)`` ×
+                                 ``[8i − 0.5, 8i + 7.5)``, so the GT cell of a point is
+                                 :func:`cell_index` ``= ⌊(y + 0.5)/8⌋·W/8 + ⌊(x + 0.5)/8⌋``
 ``cell_pos``       (B, C, 2)     per-example LAP positions of the cells (what the coarse
                                  soft-argmax averages)
 =================  ============  ==========================================================
@@ -84,10 +86,25 @@ import ml_collections
 
 from fmat_jax.models import layers
 
-__all__ = ["E2E", "default_config"]
+__all__ = ["E2E", "default_config", "cell_index"]
 
 STRIDE = 4  # descriptor map stride
 CELL = 8  # LAP cell stride
+
+
+def cell_index(pts: jax.Array, height: int, width: int) -> jax.Array:
+    """Index (into ``match_logits``' last axis / ``cell_xy``) of the stride-8 cell holding each point.
+
+    Args:
+      pts: ``(…, 2)`` model-input pixels ``(x, y)``.
+      height, width: model input size (multiples of 8).
+    Returns:
+      ``(…,)`` int32 ``⌊(y + 0.5)/8⌋ · W/8 + ⌊(x + 0.5)/8⌋``, clamped to the image's cells
+      (mask points outside the image yourself).
+    """
+    col = jnp.clip(jnp.floor((pts[..., 0] + 0.5) / CELL), 0, width // CELL - 1).astype(jnp.int32)
+    row = jnp.clip(jnp.floor((pts[..., 1] + 0.5) / CELL), 0, height // CELL - 1).astype(jnp.int32)
+    return row * (width // CELL) + col
 
 
 def default_config() -> ml_collections.ConfigDict:
@@ -98,12 +115,13 @@ def default_config() -> ml_collections.ConfigDict:
     c.encoder_channels = (16, 32, 64)
     # descriptor channels D of the stride-4 map (L2-normalized per pixel)
     c.descriptor_dim = 64
-    # initial inverse temperature of the coarse correlation softmax (learned)
-    c.corr_inv_temperature = 10.0
+    # initial inverse temperature of the coarse correlation softmax (learned); at 30 the untrained
+    # matcher already finds whole-cell shifts of a texture (~2 px median error), at 10 it is a blur
+    c.corr_inv_temperature = 30.0
     # side of the stride-4 refinement window in stride-4 steps (odd)
     c.refine_window = 5
     # initial inverse temperature of the refinement softmax (learned)
-    c.refine_inv_temperature = 10.0
+    c.refine_inv_temperature = 30.0
     # PointCN width; tiny: 32
     c.pointcn_channels = 128
     # PointCN residual blocks; tiny: 2
@@ -132,9 +150,9 @@ class E2E(nn.Module):
 
     encoder_channels: Sequence[int] = (16, 32, 64)
     descriptor_dim: int = 64
-    corr_inv_temperature: float = 10.0
+    corr_inv_temperature: float = 30.0
     refine_window: int = 5
-    refine_inv_temperature: float = 10.0
+    refine_inv_temperature: float = 30.0
     pointcn_channels: int = 128
     pointcn_blocks: int = 6
     cn_eps: float = 1e-3

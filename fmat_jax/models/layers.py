@@ -28,6 +28,7 @@ from fmat_jax import geometry
 
 __all__ = [
     "check_images",
+    "check_points",
     "standardize_images",
     "feature_positions",
     "normalization_matrix",
@@ -367,15 +368,23 @@ class PointCN(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array, mask: jax.Array | None = None) -> jax.Array:
-        h = nn.Dense(self.channels, name="input")(x)
+        b, n, _ = x.shape
+        c = self.channels
+
+        def dense(features: int, name: str, v: jax.Array) -> jax.Array:
+            # on (B·N, C): XLA:CPU runs the backward of a 2-D matmul far faster than of
+            # (B, N, C) @ (C, C'), whose weight gradient contracts two axes
+            return nn.Dense(features, name=name)(v.reshape(b * n, -1)).reshape(b, n, features)
+
+        h = dense(c, "input", x)
         for i in range(self.blocks):
             y = h
             for j in range(2):
-                y = nn.Dense(self.channels, name=f"block{i}_dense{j}")(y)
+                y = dense(c, f"block{i}_dense{j}", y)
                 y = ContextNorm(self.eps, name=f"block{i}_cn{j}")(y, mask)
                 y = nn.relu(y)
             h = h + y
-        return nn.Dense(1, name="output")(h)[..., 0]
+        return dense(1, "output", h)[..., 0]
 
 
 class Encoder(nn.Module):
