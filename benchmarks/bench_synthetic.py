@@ -5,7 +5,7 @@
 Renders ``--pairs`` test-split pairs per preset at native size (one process), then runs SIFT
 (ratio 0.8) + RANSAC and + MAGSAC++ on them and scores with NSGD and the GT correspondences'
 squared symmetric epipolar distance. Also reports how much F varies over the pairs (mean
-epipolar-line distance in pixels between each pair's F and the first pair's). Prints a table.
+epipolar-line distance in pixels between each pair's F and the first pair's, over 200 pairs). Prints a table.
 """
 
 from __future__ import annotations
@@ -41,7 +41,9 @@ def main() -> None:
         pps = args.pairs / (time.perf_counter() - t0)
         W, H = pairs[0]["image1"].shape[1], pairs[0]["image1"].shape[0]
         size = np.array([W, H], np.float64)
-        spread = float(synthetic.f_variation(pairs, size=(W, H))["gap_px_mean"])
+        # F spread over 200 pairs (10 KITTI "drives"), from the geometry alone (no rendering)
+        geo = [synthetic.pair_geometry(preset, args.seed, i) for i in range(200)]
+        spread = float(synthetic.f_variation(geo, size=(W, H))["gap_px_mean"])
         for method in ("sift_ransac", "sift_magsac"):
             nsgd, med, nm, fails = [], [], [], 0
             for i, p in enumerate(pairs):
