@@ -35,6 +35,8 @@ from pathlib import Path
 import numpy as np
 
 from fmat_jax.data.manifest import PairRecord
+from fmat_jax.data.npgeom import fundamental_from_pose_np as _fundamental_from_pose_raw
+from fmat_jax.data.npgeom import fundamental_from_projections_np
 
 __all__ = [
     "read_calib_file",
@@ -154,29 +156,9 @@ def read_velo_to_cam(path: str | os.PathLike[str]) -> np.ndarray:
     return read_rigid_transform(path)
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
-def fundamental_from_projections_np(P1: np.ndarray, P2: np.ndarray) -> np.ndarray:
-    """``F = [e2]ₓ P2 P1⁺`` with ``e2 = P2 C1``, ``C1`` the null vector of ``P1`` (H&Z eq. 9.1).
-
-    float64 NumPy twin of ``geometry.fundamental_from_projections``. Args ``(3, 4)`` each;
-    returns ``(3, 3)`` with unit Frobenius norm, ``x2ᵀ F x1 = 0``.
-    """
-    P1 = np.asarray(P1, np.float64)
-    P2 = np.asarray(P2, np.float64)
-    if P1.shape != (3, 4) or P2.shape != (3, 4):
-        raise ValueError(f"P1, P2: expected shape (3, 4), got {P1.shape} and {P2.shape}")
-    C = np.linalg.svd(P1)[2][-1]
-    e2 = P2 @ C
-    F = _skew(e2) @ P2 @ np.linalg.pinv(P1)
-    return F / np.linalg.norm(F)
-
-
 def fundamental_from_pose_np(K1: np.ndarray, K2: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """``F = K2⁻ᵀ [t]ₓ R K1⁻¹`` (float64, unit Frobenius norm), ``X_cam2 = R X_cam1 + t``."""
-    F = np.linalg.inv(K2).T @ _skew(np.asarray(t, np.float64)) @ np.asarray(R, np.float64) @ np.linalg.inv(K1)
+    F = _fundamental_from_pose_raw(K1, K2, R, t)
     n = np.linalg.norm(F)
     return F / n if n > 0 else F
 

@@ -39,6 +39,7 @@ import numpy as np
 
 from fmat_jax.data.features import read_gray, sift_matches as _sift_matches, to_float_gray, to_uint8_gray
 from fmat_jax.data.manifest import PairRecord, load_matches
+from fmat_jax.data.npgeom import rescale_fundamental_np, resize_matrix_np, transform_points_np
 
 __all__ = [
     "resize_matrix_np",
@@ -54,27 +55,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-
-# ----------------------------------------------------------------------------- geometry (float64)
-
-
-def resize_matrix_np(size_from: Sequence[float], size_to: Sequence[float]) -> np.ndarray:
-    """``(3, 3)`` pixel map of a resize ``(W, H) → (W', H')``: ``x' = (x + 0.5) W'/W − 0.5``."""
-    sx = float(size_to[0]) / float(size_from[0])
-    sy = float(size_to[1]) / float(size_from[1])
-    return np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
-
-
-def rescale_fundamental_np(F: np.ndarray, S1: np.ndarray, S2: np.ndarray) -> np.ndarray:
-    """``F' = S2⁻ᵀ F S1⁻¹`` for pixel maps ``x_i' = S_i x_i`` (float64, not normalized)."""
-    return np.linalg.inv(S2).T @ np.asarray(F, np.float64) @ np.linalg.inv(S1)
-
-
-def transform_points_np(S: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """Apply an affine ``(3, 3)`` map to ``(N, 2)`` points (float64)."""
-    pts = np.asarray(pts, np.float64).reshape(-1, 2)
-    return pts @ S[:2, :2].T + S[:2, 2]
 
 
 # ----------------------------------------------------------------------------- one example

@@ -47,6 +47,7 @@ import cv2
 import numpy as np
 
 from fmat_jax.data import textures as _textures
+from fmat_jax.data.npgeom import fundamental_from_pose_np, resize_matrix_np, skew_np
 
 __all__ = [
     "Preset",
@@ -216,28 +217,8 @@ def describe_preset(preset: str | Preset) -> str:
 
 
 # --------------------------------------------------------------------------------------------
-# Small float64 geometry (contract of fmat_jax.geometry, in NumPy)
+# Small float64 geometry (fmat_jax.data.npgeom: the NumPy twins of fmat_jax.geometry)
 # --------------------------------------------------------------------------------------------
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    """``[v]ₓ`` (3, 3) with ``[v]ₓ w = v × w``."""
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
-def fundamental_from_pose_np(K1: np.ndarray, K2: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """``F = K2⁻ᵀ [t]ₓ R K1⁻¹`` (float64, not normalized) for ``X_cam2 = R X_cam1 + t``
-    (H&Z eq. 9.2). Shapes: K1, K2, R (3, 3); t (3,). Returns (3, 3)."""
-    E = _skew(np.asarray(t, np.float64)) @ np.asarray(R, np.float64)
-    return np.linalg.inv(np.asarray(K2, np.float64)).T @ E @ np.linalg.inv(np.asarray(K1, np.float64))
-
-
-def resize_matrix_np(size_from: tuple[int, int], size_to: tuple[int, int]) -> np.ndarray:
-    """Affine pixel map (3, 3) of a resize from ``(W, H)`` to ``(W', H')``:
-    ``x' = (x + 0.5) W'/W - 0.5`` (docs/ARCHITECTURE.md)."""
-    sx = size_to[0] / size_from[0]
-    sy = size_to[1] / size_from[1]
-    return np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
 
 
 def _rot_x(deg: float) -> np.ndarray:
@@ -262,7 +243,7 @@ def _rodrigues(axis: np.ndarray, deg: float) -> np.ndarray:
     axis = np.asarray(axis, np.float64)
     axis = axis / np.linalg.norm(axis)
     a = np.deg2rad(deg)
-    Kx = _skew(axis)
+    Kx = skew_np(axis)
     return np.eye(3) + np.sin(a) * Kx + (1 - np.cos(a)) * Kx @ Kx
 
 
