@@ -86,8 +86,12 @@ def get_config(model: str = "e2e") -> ml_collections.ConfigDict:
     t.keep_checkpoints = 3
     # best checkpoint by this validation metric (lower is better)
     t.best_metric = "val/M_ED_median"
-    # multi-host: call jax.distributed.initialize() (env: coordinator address, process count/id)
+    # multi-host: call jax.distributed.initialize() (auto-detected on Cloud TPU, SLURM, Open MPI;
+    # elsewhere set JAX_COORDINATOR_ADDRESS=host:port and the two fields below on every host)
     t.distributed = False
+    # number of processes and this process's id (0 / -1: let jax.distributed detect them)
+    t.num_processes = 0
+    t.process_id = -1
     # show a progress bar
     t.progress = True
 

@@ -57,7 +57,8 @@ __all__ = [
 # fields that may differ between a run and its resumption (everything else must match)
 RESUMABLE_FIELDS = (
     "train.num_steps", "train.log_every", "train.eval_every", "train.num_val_pairs",
-    "train.checkpoint_every", "train.progress", "data.cache_dir", "data.memory_cache_mb", "eval",
+    "train.checkpoint_every", "train.progress", "train.process_id", "data.cache_dir",
+    "data.memory_cache_mb", "data.render_workers", "eval",
 )
 
 Batch = Mapping[str, Any]
@@ -278,7 +279,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
       NonFiniteLossError: the loss became NaN/Inf (the last good checkpoint is kept).
     """
     if config.train.distributed:
-        jax.distributed.initialize()
+        kw = {}
+        if int(config.train.num_processes) > 0:
+            kw["num_processes"] = int(config.train.num_processes)
+        if int(config.train.process_id) >= 0:
+            kw["process_id"] = int(config.train.process_id)
+        jax.distributed.initialize(**kw)
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     is_main = jax.process_index() == 0
