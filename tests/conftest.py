@@ -18,11 +18,16 @@ def tiny_cache(tmp_path_factory) -> Path:
     return tmp_path_factory.mktemp("data_cache")
 
 
-@pytest.fixture()
-def tiny_config(tiny_cache):
-    """``configs/tiny.py`` with its data cache in the session's temp dir."""
+def make_tiny_config(cache):
+    """``configs/tiny.py`` with its data cache in ``cache`` (for module-scoped fixtures too)."""
     from configs import tiny
 
     c = tiny.get_config()
-    c.data.cache_dir = str(tiny_cache)
+    c.data.cache_dir = str(cache)
     return c
+
+
+@pytest.fixture()
+def tiny_config(tiny_cache):
+    """``configs/tiny.py`` with its data cache in the session's temp dir."""
+    return make_tiny_config(tiny_cache)

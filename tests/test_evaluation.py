@@ -16,14 +16,7 @@ from fmat_jax.checkpoint import CheckpointStore
 from fmat_jax.data.manifest import PairRecord, write_manifest
 from fmat_jax.data.sources import load_splits
 from fmat_jax.models import build_model, init_params
-
-
-def _tiny_config(cache):
-    from configs import tiny
-
-    c = tiny.get_config()
-    c.data.cache_dir = str(cache)
-    return c
+from conftest import make_tiny_config
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +26,7 @@ def tiny_run(tmp_path_factory, tiny_cache):
     The weights are the initial ones: nothing tested here depends on them, and a training run
     would double the time of this file (tests/test_predict.py covers a trained run).
     """
-    c = _tiny_config(tiny_cache)
+    c = make_tiny_config(tiny_cache)
     workdir = tmp_path_factory.mktemp("tiny_run")
     params = init_params(build_model(c.model), jax.random.PRNGKey(c.seed), tuple(c.data.image_size))
     store = CheckpointStore(workdir / "checkpoints", max_to_keep=1)
@@ -46,7 +39,7 @@ def tiny_run(tmp_path_factory, tiny_cache):
 @pytest.fixture(scope="module")
 def evaluated(tiny_run, tiny_cache):
     """One evaluation of the tiny test split (4 pairs, both resolutions, 1 pair of pictures)."""
-    c = _tiny_config(tiny_cache)
+    c = make_tiny_config(tiny_cache)
     c.eval.num_pictures = 1
     out = tiny_run / "eval_test"
     results = evaluation.evaluate(c, tiny_run, run_name="tiny", progress=False, verbose=False)
@@ -105,7 +98,7 @@ def test_prior_row_is_the_prior_of_the_train_split(evaluated):
 
 
 def test_prior_uses_the_train_split_only(monkeypatch, tiny_cache):
-    c = _tiny_config(tiny_cache)
+    c = make_tiny_config(tiny_cache)
     splits = load_splits(c.data)
     base = evaluation.build_prior(c).F
     other_test = {**splits, "test": splits["train"][:2]}
@@ -118,7 +111,7 @@ def test_prior_uses_the_train_split_only(monkeypatch, tiny_cache):
 
 
 def test_prior_candidates(tiny_cache):
-    c = _tiny_config(tiny_cache)
+    c = make_tiny_config(tiny_cache)
     splits = load_splits(c.data)
     F0 = splits["train"][0].F / np.abs(splits["train"][0].F).max()
     # candidate B only (no pose): F and -F are one geometry, so their sign-aligned mean is F
@@ -167,7 +160,7 @@ def test_input_resolution_shrinks_a_fixed_F_row_in_px2(evaluated):
 
 
 def test_failures_are_counted_not_dropped(tmp_path, tiny_cache):
-    c = _tiny_config(tiny_cache)
+    c = make_tiny_config(tiny_cache)
     c.eval.classical = ("sift_8point", "sift_ransac")
     c.eval.resolutions = ("native",)
     c.eval.num_pictures = 0

@@ -15,20 +15,13 @@ from fmat_jax.data.sources import load_splits
 from fmat_jax.data.synthetic import fundamental_from_pose_np, pair_geometry
 from fmat_jax.models import build_model
 from fmat_jax.predict import Predictor, load_predictor, preprocess_image
-
-
-def _tiny_config(cache):
-    from configs import tiny
-
-    c = tiny.get_config()
-    c.data.cache_dir = str(cache)
-    return c
+from conftest import make_tiny_config
 
 
 @pytest.fixture(scope="module")
 def trained_run(tmp_path_factory, tiny_cache):
     """One tiny training run (2 steps) shared by the tests of this module."""
-    c = _tiny_config(tiny_cache)
+    c = make_tiny_config(tiny_cache)
     c.train.num_steps = 2
     c.train.eval_every = 2
     c.train.checkpoint_every = 2
@@ -134,7 +127,7 @@ def _image(size, kind, seed):
 @pytest.mark.parametrize("scales", [(0.2, 0.2), (0.3, 0.15)])
 @pytest.mark.parametrize("kind", ["gray_uint8", "colour_uint8", "gray_float", "colour_float"])
 def test_predict_returns_F_in_the_original_pixels(tiny_cache, scales, kind):
-    c = _tiny_config(tiny_cache)
+    c = make_tiny_config(tiny_cache)
     # The model input frame is the renderer's own frame at scale 0.1 (124x38): a network that
     # returns the exact F of that frame must give, after predict's mapping back, an F that the
     # exact correspondences of the original images satisfy.
@@ -219,7 +212,7 @@ def test_checkpoint_without_config_raises(tmp_path, trained_run):
     ],
 )
 def test_bad_images_raise_value_error(tiny_cache, img, match):
-    predictor = Predictor(None, _tiny_config(tiny_cache))  # fails before the network runs
+    predictor = Predictor(None, make_tiny_config(tiny_cache))  # fails before the network runs
     good = np.zeros((16, 16), np.uint8)
     with pytest.raises(ValueError, match=match):
         predictor.predict(img, good)
