@@ -26,6 +26,7 @@ config_flags.DEFINE_config_file("config", "configs/quickstart.py", "Path of a co
 flags.DEFINE_string("workdir", None, "Run directory to evaluate; default runs/<config name>.")
 flags.DEFINE_string("manifest", None, "Evaluate the pairs of this pairs.jsonl instead of the config's split.")
 flags.DEFINE_string("out", None, "Output folder; default <workdir>/eval_<split or manifest name>.")
+flags.DEFINE_bool("only_checkpoints", False, "Evaluate only the runs of config.eval.checkpoints (no --workdir row).")
 flags.DEFINE_integer("num_pairs", None, "Evaluate only the first N pairs (overrides config.eval.num_pairs; 0 = all).")
 
 
@@ -35,7 +36,9 @@ def main(argv):
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     absl_logging.set_verbosity(absl_logging.WARNING)  # orbax logs every file it reads at INFO
     name = Path(flags.FLAGS["config"].config_filename).stem
-    workdir = FLAGS.workdir or str(Path("runs") / name)
+    workdir = None if FLAGS.only_checkpoints else FLAGS.workdir or str(Path("runs") / name)
+    if workdir is None and FLAGS.out is None:
+        raise app.UsageError("--only_checkpoints needs --out (there is no workdir to write into)")
     evaluation.evaluate(FLAGS.config, workdir, run_name=name, manifest=FLAGS.manifest, out_dir=FLAGS.out,
                         num_pairs=FLAGS.num_pairs)
 

@@ -86,6 +86,9 @@ def get_config(model: str = "e2e") -> ml_collections.ConfigDict:
     t.keep_checkpoints = 3
     # best checkpoint by this validation metric (lower is better)
     t.best_metric = "val/M_ED_median"
+    # start from the parameters of another run (fine-tuning, e.g. at a larger data.image_size);
+    # used only when the workdir has no checkpoint yet ("" = random init from seed)
+    t.init_from = ""
     # multi-host: call jax.distributed.initialize() (auto-detected on Cloud TPU, SLURM, Open MPI;
     # elsewhere set JAX_COORDINATOR_ADDRESS=host:port and the two fields below on every host)
     t.distributed = False
@@ -98,7 +101,8 @@ def get_config(model: str = "e2e") -> ml_collections.ConfigDict:
     e = c.eval = ml_collections.ConfigDict()
     # classical rows of the table (fmat_jax.baselines.METHODS)
     e.classical = ("sift_8point", "sift_ransac", "sift_magsac", "poselib")
-    # extra trained runs to evaluate beside --workdir: "name=path" entries
+    # extra trained runs to evaluate beside --workdir: "name=path" entries, or "name=path@HxW" to run
+    # a size-free model (E2E w8pt, SIFT+PointCN) at input HxW instead of its training size
     e.checkpoints = ()
     # split to evaluate ("test" by default)
     e.split = "test"

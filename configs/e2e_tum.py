@@ -11,4 +11,5 @@ from configs import e2e_kitti
 def get_config():
     c = e2e_kitti.get_config()
     c.data.preset = "tum_indoor"
+    c.data.image_size = (192, 256)  # 640x480 is 4:3; about the pixel count of 416x128
     return c

@@ -568,8 +568,12 @@ def load_runs(config: ml_collections.ConfigDict, workdir: str | os.PathLike | No
     for entry in _eval_settings(config)["checkpoints"]:
         name, sep, path = str(entry).partition("=")
         if not sep or not name.strip() or not path.strip():
-            raise ValueError(f"eval.checkpoints: expected entries 'name=path', found {entry!r}")
-        runs.append((name.strip(), path.strip(), load_predictor(path.strip())))
+            raise ValueError(f"eval.checkpoints: expected entries 'name=path' or 'name=path@HxW', found {entry!r}")
+        path, size = path.strip(), None
+        m = re.fullmatch(r"(.+)@(\d+x\d+)", path)
+        if m:
+            path, size = m.group(1), m.group(2)
+        runs.append((name.strip(), path, load_predictor(path, image_size=size)))
     names = [r[0] for r in runs]
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:

@@ -162,22 +162,56 @@ class Predictor:
         return res
 
 
-def load_predictor(path: str | Path, which: str = "auto") -> Predictor:
+def parse_image_size(value: Any, name: str = "image_size") -> tuple[int, int]:
+    """``(H, W)`` from ``(H, W)`` or ``"HxW"``, both positive multiples of 8 (the models' cell size).
+
+    Raises:
+      ValueError: anything else, naming ``name``.
+    """
+    try:
+        if isinstance(value, str):
+            h, w = (int(v) for v in value.lower().split("x"))
+        else:
+            h, w = (int(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected (H, W) or 'HxW', got {value!r}") from None
+    if h <= 0 or w <= 0 or h % 8 or w % 8:
+        raise ValueError(f"{name}: H and W must be positive multiples of 8, got {h}x{w}")
+    return h, w
+
+
+def load_predictor(path: str | Path, which: str = "auto", image_size: Any = None) -> Predictor:
     """Restore a run for inference (no optimizer state needed).
 
     Args:
       path: a run directory (``runs/<name>``), its ``checkpoints`` dir, or one step dir.
       which: ``"auto"`` (best if kept, else latest), ``"best"`` or ``"latest"``.
+      image_size: run the network at this input ``(H, W)`` (or ``"HxW"``) instead of its training
+        size. Only for models whose parameters do not depend on the size (E2E with the ``w8pt``
+        head, SIFT+PointCN); a trained E2E-w8pt is often more precise at ~2× its training size.
     Raises:
       FileNotFoundError: the path does not exist or holds no checkpoint.
-      ValueError: not a checkpoint, or its parameters do not fit the model of its config.
+      ValueError: not a checkpoint, its parameters do not fit the model of its config, a bad
+        ``image_size``, or an ``image_size`` that the model's parameters cannot run at.
     """
     params, meta = restore_for_inference(path, which=which)
     if "config" not in meta:
         raise ValueError(f"{path}: checkpoint metadata has no 'config'; was it written by fmat_jax.train_lib?")
     config = ml_collections.ConfigDict(meta["config"])
+    trained = tuple(int(v) for v in config.data.image_size)
+    if image_size is not None:
+        size = parse_image_size(image_size)
+        config.data.image_size = list(size)
     predictor = Predictor(params, config, meta.get("step"))
-    _check_params(predictor, path)
+    try:
+        _check_params(predictor, path)
+    except ValueError as e:
+        if image_size is None or tuple(predictor.image_size) == trained:
+            raise
+        raise ValueError(
+            f"{path}: this {config.model.name} model cannot run at image_size {predictor.image_size}: its "
+            f"parameters fix the input size it was trained at, {trained} (only E2E with head='w8pt' and "
+            f"sift_pointcn are size-free)") from e
     return predictor
 
 

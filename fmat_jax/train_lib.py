@@ -61,6 +61,9 @@ RESUMABLE_FIELDS = (
     "data.memory_cache_mb", "data.render_workers", "eval",
 )
 
+# fields added after runs were made, with the value that means "as before" (resume still works)
+ADDED_FIELDS = {"train.init_from": ""}
+
 Batch = Mapping[str, Any]
 
 
@@ -116,6 +119,28 @@ def create_train_state(config: ml_collections.ConfigDict, model: Any, tx: optax.
         num_queries=_num_query(config) or None,
     )
     return {"params": params, "opt_state": tx.init(params), "step": jnp.zeros((), jnp.int32)}
+
+
+def init_params_from(path: str | os.PathLike, like: Any) -> Any:
+    """The parameters of the run at ``path`` (best if kept, else latest), checked against ``like``.
+
+    For fine-tuning (``train.init_from``): e.g. a size-free E2E-w8pt trained at 128x416, continued
+    at 256x832. The optimizer state starts fresh.
+
+    Raises:
+      FileNotFoundError / ValueError: no checkpoint at ``path``, or parameters of another model
+        (the first differing paths and shapes are named).
+    """
+    from fmat_jax.checkpoint import restore_for_inference
+
+    params, _ = restore_for_inference(path)
+    want = {jax.tree_util.keystr(k): tuple(v.shape) for k, v in jax.tree_util.tree_flatten_with_path(like)[0]}
+    got = {jax.tree_util.keystr(k): tuple(np.shape(v)) for k, v in jax.tree_util.tree_flatten_with_path(params)[0]}
+    if want != got:
+        diff = sorted(set(want.items()) ^ set(got.items()))[:6]
+        raise ValueError(f"train.init_from={path}: its parameters do not fit this config's model; first "
+                         f"differences (path, shape): {diff}")
+    return jax.tree.map(lambda new, old: np.asarray(new, dtype=old.dtype), params, like)
 
 
 def make_train_step(model: Any, tx: optax.GradientTransformation, config: ml_collections.ConfigDict) -> Callable:
@@ -211,6 +236,9 @@ def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
 
 def _check_resume_config(saved: Mapping[str, Any], current: Mapping[str, Any], path: Path) -> None:
     a, b = _flatten(saved), _flatten(json.loads(json.dumps(current)))
+    for k, default in ADDED_FIELDS.items():  # runs started before a field existed had its default
+        if k not in a and b.get(k) == default:
+            a[k] = default
     diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k)
                   and not any(k == f or k.startswith(f + ".") for f in RESUMABLE_FIELDS))
     if diff:
@@ -314,6 +342,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     if start is not None:
         state = store.restore_latest(state)
         log.info("resumed from step %d in %s", start, workdir)
+    elif str(config.train.get("init_from", "") or ""):
+        state = {**state, "params": jax.device_put(init_params_from(config.train.init_from, state["params"]), repl)}
+        log.info("initialized the parameters from %s", config.train.init_from)
     start = int(start or 0)
     metrics_path = workdir / "metrics.jsonl"
     if is_main:

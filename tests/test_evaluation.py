@@ -226,3 +226,41 @@ def test_table_format_and_ablation_tables():
     assert "PriorF = one constant F" in md and "`mean_pose`" in md and "never dropped" in md
     md = evaluation.format_tables(_fake_results(["sift_ransac", "e2e_kitti", "deepf", "deepf_le"]))
     assert "E2E vs E2E without l_e" not in md and "DeepF vs DeepF + l_e" in md
+
+
+def test_only_checkpoint_rows_without_a_workdir(tiny_run, tiny_cache, tmp_path):
+    """eval.py --only_checkpoints: the rows come from eval.checkpoints alone (how scripts/paper.py builds a table)."""
+    c = make_tiny_config(tiny_cache)
+    c.eval.checkpoints = (f"first={tiny_run}", f"second={tiny_run}")
+    c.eval.classical = ()
+    c.eval.net_magsac = False
+    c.eval.num_pictures = 0
+    c.eval.resolutions = ("input",)
+    results = evaluation.evaluate(c, None, out_dir=tmp_path / "out", num_pairs=2, progress=False, verbose=False)
+    names = list(results["resolutions"]["input"]["methods"])
+    assert names == ["first", "second", "PriorF", "GroundTruth"]
+    assert not any("No checkpoint" in n for n in results["notes"])
+    assert (tmp_path / "out" / "results.json").is_file()
+
+
+def test_eval_cli_only_checkpoints_needs_out():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, str(root / "eval.py"), "--config", str(root / "configs" / "tiny.py"),
+                           "--only_checkpoints"], capture_output=True, text=True, cwd=root, timeout=120)
+    assert proc.returncode != 0
+    assert "--only_checkpoints needs --out" in proc.stderr + proc.stdout
+
+
+def test_checkpoint_entries_may_name_an_input_size(tiny_run, tiny_cache):
+    c = make_tiny_config(tiny_cache)
+    c.eval.checkpoints = (f"own={tiny_run}", f"big={tiny_run}@64x192")
+    runs, _ = evaluation.load_runs(c, None)
+    assert [(n, p) for n, p, _ in runs] == [("own", str(tiny_run)), ("big", str(tiny_run))]
+    assert runs[0][2].image_size == tuple(c.data.image_size) and runs[1][2].image_size == (64, 192)
+    c.eval.checkpoints = (f"odd={tiny_run}@60x190",)
+    with pytest.raises(ValueError, match="multiples of 8"):
+        evaluation.load_runs(c, None)

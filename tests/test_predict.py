@@ -218,3 +218,37 @@ def test_bad_images_raise_value_error(tiny_cache, img, match):
         predictor.predict(img, good)
     with pytest.raises(ValueError, match="img2"):
         predictor.predict(good, img)
+
+
+def test_w8pt_model_runs_at_another_input_size(trained_run, test_pair):
+    """A size-free model at 2x its training size: same parameters, the network sees the larger input."""
+    workdir, c = trained_run
+    H, W = (int(v) for v in c.data.image_size)
+    big = load_predictor(workdir, image_size=f"{2 * H}x{2 * W}")
+    assert big.image_size == (2 * H, 2 * W)
+    F = big.predict(test_pair["image1"], test_pair["image2"])
+    assert F.shape == (3, 3) and np.all(np.isfinite(F)) and np.isclose(np.abs(F).max(), 1.0)
+    out = big.predict_with_matches(test_pair["image1"], test_pair["image2"])
+    assert out["pts1"].shape[0] == (2 * H // 8) * (2 * W // 8)  # one keypoint per 8x8 cell of the larger grid
+    same = load_predictor(workdir, image_size=(H, W))
+    np.testing.assert_allclose(same.predict(test_pair["image1"], test_pair["image2"]),
+                               load_predictor(workdir).predict(test_pair["image1"], test_pair["image2"]))
+
+
+@pytest.mark.parametrize("size, match", [("64x100", "multiples of 8"), ("big", "expected"), ((0, 64), "positive"),
+                                         ((8, 8, 8), "expected")])
+def test_bad_image_size_raises(trained_run, size, match):
+    with pytest.raises(ValueError, match=match):
+        load_predictor(trained_run[0], image_size=size)
+
+
+def test_fc_head_cannot_change_its_input_size(tmp_path, tiny_cache):
+    from fmat_jax.models import init_params, tiny_model_config
+
+    c = make_tiny_config(tiny_cache)
+    c.model = tiny_model_config("e2e", head="fc")
+    params = init_params(build_model(c.model), jax.random.PRNGKey(0), tuple(c.data.image_size))
+    _save_checkpoint(tmp_path, params, c.to_dict())
+    load_predictor(tmp_path)  # its own size: fine
+    with pytest.raises(ValueError, match="cannot run at image_size.*trained at"):
+        load_predictor(tmp_path, image_size=(64, 192))

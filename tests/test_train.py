@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import signal
@@ -178,3 +179,42 @@ def test_two_devices_give_the_same_loss_as_one(tiny_config, tiny_cache):
     assert res.returncode == 0, res.stderr[-3000:]
     out = json.loads(res.stdout.strip().splitlines()[-1])
     np.testing.assert_allclose(out["1"], out["2"], rtol=2e-4)
+
+
+def test_init_from_fine_tunes_at_another_input_size(tmp_path, tiny_config):
+    """train.init_from: a w8pt run continued at 2x its input size starts from its parameters."""
+    c = tiny_config
+    c.train.num_steps = 2
+    c.train.eval_every = 2
+    c.train.checkpoint_every = 2
+    first = tmp_path / "first"
+    train_lib.train_and_evaluate(c, first)
+    trained, _ = restore_for_inference(first)
+    ft = copy.deepcopy(c)
+    H, W = (int(v) for v in c.data.image_size)
+    ft.data.image_size = (2 * H, 2 * W)
+    ft.data.num_query = 32
+    ft.train.init_from = str(first)
+    ft.train.num_steps = 1
+    ft.optim.learning_rate = 0.0  # no update: the parameters must be exactly the first run's
+    ft.optim.weight_decay = 0.0
+    train_lib.train_and_evaluate(ft, tmp_path / "ft")
+    tuned, _ = restore_for_inference(tmp_path / "ft")
+    for a, b in zip(jax.tree.leaves(trained), jax.tree.leaves(tuned)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # a different model is refused with the differences named
+    bad = copy.deepcopy(ft)
+    bad.model.pointcn_channels = 16
+    with pytest.raises(ValueError, match="init_from.*do not fit"):
+        train_lib.train_and_evaluate(bad, tmp_path / "bad")
+
+
+def test_resume_of_a_run_saved_before_a_field_existed(tmp_path, tiny_config):
+    c = tiny_config
+    c.train.num_steps = 2
+    train_lib.train_and_evaluate(c, tmp_path)
+    saved = json.loads((tmp_path / "config.json").read_text())
+    del saved["train"]["init_from"]
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    c.train.num_steps = 3
+    assert train_lib.train_and_evaluate(c, tmp_path)["step"] == 3

@@ -1,0 +1,378 @@
+"""The paper's experimental section on the embedded synthetic benchmark: one command per table.
+
+    python scripts/paper.py stereo          # train every row of Table 1 on kitti_stereo, then evaluate
+    python scripts/paper.py odometry        # the same on kitti_odometry (F varies pair to pair)
+    python scripts/paper.py tum             # the same on tum_indoor (640x480, indoor, hand-held)
+    python scripts/paper.py generalization  # the stereo models on the odometry test set, and the reverse
+    python scripts/paper.py realdata        # every trained model on ../shared/realdata (synthetic training only)
+    python scripts/paper.py all             # all of the above, in that order
+    python scripts/paper.py report          # docs/paper/: target checks, tables, figures from the runs
+    python scripts/paper.py stereo --dry_run   # print the commands, run nothing
+
+Every step is the documented ``train.py`` / ``eval.py`` command (printed before it runs), so
+any row can be re-run by hand. Runs live in ``runs/paper/<table>/<row>``; an interrupted table
+continues where it stopped when the same command is run again (train.py resumes from the last
+checkpoint; a finished run is not trained again, and evaluation is redone only with ``--reeval``).
+Budgets are the ``STEPS`` below: hours of 2-core CPU in all (see docs/RESULTS.md for the times).
+
+Row names follow the config names, which is how ``eval.py`` builds the ablation tables
+(``e2e`` vs ``e2e_no_le``, ``deepf`` vs ``deepf_le``):
+
+=============  =========================================================================
+e2e            the paper's E2E: fc head + rank-2 reconstruction, paper loss (configs/e2e_kitti.py)
+e2e_no_le      the same without the epipolar term l_e (configs/e2e_no_le.py)
+e2e_w8pt       E2E with the weighted 8-point head and auxiliary matcher losses (configs/quickstart.py)
+deepf          DeepF, F-entry loss only (configs/deepf.py)
+deepf_le       DeepF + l_e (configs/deepf_le.py)
+sift_pointcn   SIFT matches + PointCN + weighted 8-point (configs/sift_pointcn.py)
+e2e_w8pt_ft2x  e2e_w8pt fine-tuned at twice its input size (train.init_from; size-free model)
+e2e_w8pt@2x    e2e_w8pt evaluated at twice its input size, without retraining (eval-only row)
+=============  =========================================================================
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+REALDATA = ROOT.parent / "shared" / "realdata" / "pairs.jsonl"
+
+# the synthetic sets: 800 train / 100 val / 200 test pairs (test: the paper's 200)
+DATA = {"data.num_train": 800, "data.num_val": 100, "data.num_test": 200}
+
+PRESETS = {
+    "stereo": {"data.preset": "kitti_stereo"},
+    "odometry": {"data.preset": "kitti_odometry"},
+    # 640x480 images: a 4:3 input of about the same pixel count as KITTI's 416x128
+    "tum": {"data.preset": "tum_indoor", "data.image_size": (192, 256)},
+}
+
+CONFIGS = {
+    "e2e": "configs/e2e_kitti.py",
+    "e2e_no_le": "configs/e2e_no_le.py",
+    "e2e_w8pt": "configs/quickstart.py",
+    "deepf": "configs/deepf.py",
+    "deepf_le": "configs/deepf_le.py",
+    "sift_pointcn": "configs/sift_pointcn.py",
+    "e2e_w8pt_ft2x": "configs/quickstart.py",
+}
+
+# E2E-w8pt fine-tuned at twice its input size (a size-free model: same parameters), starting from
+# the table's e2e_w8pt run; the F terms are on from the start, at a lower learning rate
+FINETUNE_2X = {"model_size": 2, "train.init_from": "e2e_w8pt", "loss.f_loss_start": 0.0,
+               "optim.learning_rate": 3e-4, "optim.warmup_steps": 20}
+
+# eval-only rows: a trained size-free run evaluated at another input size (no retraining)
+TEST_TIME = {"e2e_w8pt@2x": ("e2e_w8pt", 2)}
+
+# rows per table and their training steps (batch 8). 800 steps = 8 epochs of 800 pairs; the
+# weighted-8-point E2E gets more on the varying-F presets, where it is still improving at 800.
+STEPS = {
+    "stereo": {"e2e_w8pt": 800, "e2e_w8pt_ft2x": 300, "e2e": 800, "e2e_no_le": 800, "deepf": 800,
+               "deepf_le": 800, "sift_pointcn": 800},
+    "odometry": {"e2e_w8pt": 2800, "e2e_w8pt_ft2x": 300, "e2e": 800, "deepf": 800, "sift_pointcn": 800},
+    "tum": {"e2e_w8pt": 1200, "e2e": 800, "deepf": 800, "sift_pointcn": 800},
+}
+
+
+def _cadence(steps: int) -> dict:
+    every = max(100, steps // 4 // 100 * 100)
+    return {"train.eval_every": every, "train.checkpoint_every": every}
+
+
+def _fmt(value) -> str:
+    if isinstance(value, tuple):
+        return "(" + ",".join(str(v) for v in value) + ")"
+    return str(value)
+
+
+def _flags(overrides: dict) -> list[str]:
+    return [f"--config.{k}={_fmt(v)}" for k, v in overrides.items()]
+
+
+def run_dir(table: str, row: str) -> Path:
+    return Path("runs") / "paper" / table / row
+
+
+def input_size(table: str, factor: int = 1) -> tuple[int, int]:
+    h, w = PRESETS[table].get("data.image_size", (128, 416))
+    return (h * factor, w * factor)
+
+
+def train_overrides(table: str, row: str) -> dict:
+    steps = STEPS[table][row]
+    out = {**PRESETS[table], **DATA, "train.num_steps": steps, **_cadence(steps), "train.progress": False}
+    if row.endswith("_ft2x"):
+        ft = dict(FINETUNE_2X)
+        out["data.image_size"] = input_size(table, ft.pop("model_size"))
+        ft["train.init_from"] = str(run_dir(table, ft["train.init_from"]))
+        out.update(ft)
+    return out
+
+
+def eval_rows(table: str) -> list[tuple[str, str]]:
+    """``(name, checkpoint entry)`` of every learned row of a table (test-time rows after their run)."""
+    rows = []
+    for row in STEPS[table]:
+        rows.append((row, str(run_dir(table, row))))
+        for name, (src, factor) in TEST_TIME.items():
+            if src == row:
+                h, w = input_size(table, factor)
+                rows.append((name, f"{run_dir(table, row)}@{h}x{w}"))
+    return rows
+
+
+def data_overrides(table: str) -> dict:
+    return {**PRESETS[table], **DATA}
+
+
+def _done(workdir: Path, steps: int) -> bool:
+    summary = workdir / "train_summary.json"
+    if not summary.is_file():
+        return False
+    try:
+        return int(json.loads(summary.read_text())["step"]) >= steps
+    except (ValueError, KeyError):
+        return False
+
+
+class Runner:
+    def __init__(self, dry_run: bool, reeval: bool, python: str):
+        self.dry_run, self.reeval, self.python = dry_run, reeval, python
+        self.log = []
+
+    def sh(self, args: list[str]) -> None:
+        print("\n$ " + " ".join(shlex.quote(a) for a in args), flush=True)
+        if self.dry_run:
+            return
+        t0 = time.time()
+        subprocess.run(args, cwd=ROOT, check=True)
+        self.log.append((" ".join(args[:4]), time.time() - t0))
+        print(f"[paper] {time.time() - t0:.0f} s", flush=True)
+
+    def train(self, table: str, row: str) -> Path:
+        wd = run_dir(table, row)
+        if _done(ROOT / wd, STEPS[table][row]):
+            print(f"[paper] {wd}: trained to {STEPS[table][row]} steps already", flush=True)
+            return wd
+        self.sh([self.python, "train.py", f"--config={CONFIGS[row]}", f"--workdir={wd}",
+                 *_flags(train_overrides(table, row))])
+        return wd
+
+    def evaluate(self, config: str, out: Path, checkpoints: list[tuple[str, Path]], overrides: dict,
+                 manifest: Path | None = None, classical: bool = True) -> None:
+        if (ROOT / out / "results.json").is_file() and not self.reeval:
+            print(f"[paper] {out}: evaluated already (--reeval to redo)", flush=True)
+            return
+        ck = "(" + ",".join(f"'{n}={p}'" for n, p in checkpoints) + ",)"
+        if not checkpoints:
+            print(f"[paper] {out}: no trained run to evaluate, skipped", flush=True)
+            return
+        args = [self.python, "eval.py", f"--config={config}", "--only_checkpoints", f"--out={out}",
+                *_flags(overrides), f"--config.eval.checkpoints={ck}"]
+        if not classical:
+            args.append("--config.eval.classical=()")
+        if manifest is not None:
+            args.append(f"--manifest={manifest}")
+        self.sh(args)
+
+    def table(self, table: str) -> None:
+        rows = list(STEPS[table])
+        for row in rows:
+            self.train(table, row)
+        self.evaluate("configs/quickstart.py", Path("runs/paper") / table / "eval_test", eval_rows(table),
+                      data_overrides(table))
+
+    def generalization(self) -> None:
+        for src, dst in (("stereo", "odometry"), ("odometry", "stereo")):
+            rows = [r for r in STEPS[src] if (ROOT / run_dir(src, r) / "train_summary.json").is_file()]
+            # the target table's classical rows are the same pairs: not recomputed here
+            self.evaluate("configs/quickstart.py", Path("runs/paper/generalization") / f"{src}_to_{dst}",
+                          [(r, run_dir(src, r)) for r in rows], data_overrides(dst), classical=False)
+
+    def realdata(self) -> None:
+        ck = [(f"{t}/{r}", run_dir(t, r)) for t in STEPS for r in STEPS[t]
+              if (ROOT / run_dir(t, r) / "train_summary.json").is_file()]
+        # the PriorF row comes from the stereo training set
+        self.evaluate("configs/quickstart.py", Path("runs/paper/realdata"), ck, data_overrides("stereo"),
+                      manifest=REALDATA)
+
+
+# ----------------------------------------------------------------------------- report
+
+TARGET_COLS = (("M_ED_median", "M_ED med (px²)", "lower"), ("M_ED", "M_ED mean (px²)", "lower"),
+               ("M_EA", "M_EA (°)", "lower"), ("EA_coverage_points", "EA cov. points", "higher_eq"),
+               ("recall@0.01", "Recall@.01", "higher"), ("recall@0.05", "Recall@.05", "higher"))
+
+
+def _num(v) -> str:
+    if v is None:
+        return "–"
+    v = float(v)
+    if v != v:
+        return "nan"
+    return f"{v:.3g}" if abs(v) < 1000 else f"{v:.0f}"
+
+
+def _wins(a, b, how: str) -> bool:
+    if a is None or b is None or a != a or b != b:
+        return False
+    return a < b if how == "lower" else (a >= b if how == "higher_eq" else a > b)
+
+
+def compare_rows(methods: dict, mine: str, ref: str) -> list[str]:
+    """Cells ``value vs ref ✓/✗`` for each target column (✓: ``mine`` meets the target against ``ref``)."""
+    a, b = methods[mine]["aggregate"], methods[ref]["aggregate"]
+    return [f"{_num(a.get(k))} vs {_num(b.get(k))} {'✓' if _wins(a.get(k), b.get(k), how) else '✗'}"
+            for k, _, how in TARGET_COLS]
+
+
+def target_lines(results: dict) -> list[str]:
+    """The issue's targets, checked pair by pair of rows on each resolution of one results.json."""
+    out = []
+    for resolution, res in results["resolutions"].items():
+        methods = res["methods"]
+        learned = [n for n, e in methods.items() if e.get("kind") == "learned"]
+        e2e = [n for n in learned if n.startswith("e2e") and n != "e2e_no_le"]
+        if not e2e or "sift_ransac" not in methods:
+            continue
+        best = min(e2e, key=lambda n: methods[n]["aggregate"].get("M_ED_median", float("inf")))
+        pairs = [(best, "sift_ransac", "best E2E vs SIFT+RANSAC")]
+        pairs += [(best, "sift_magsac", "best E2E vs SIFT+MAGSAC++")] if "sift_magsac" in methods else []
+        pairs += [(best, "deepf", "best E2E vs DeepF")] if "deepf" in methods else []
+        pairs += [("e2e", "e2e_no_le", "l_e: E2E vs E2E without l_e")] if {"e2e", "e2e_no_le"} <= set(methods) else []
+        pairs += [("deepf_le", "deepf", "l_e: DeepF + l_e vs DeepF")] if {"deepf", "deepf_le"} <= set(methods) else []
+        magsac = f"{best}+MAGSAC"
+        if magsac in methods:
+            pairs.append((magsac, "sift_ransac", "best E2E's matches + MAGSAC++ vs SIFT+RANSAC"))
+        out += [f"**{resolution}** ({res.get('num_pairs')} pairs; best E2E by M_ED median: `{best}`)", "",
+                "| comparison | rows | " + " | ".join(c for _, c, _ in TARGET_COLS) + " |",
+                "|---|---|" + "---|" * len(TARGET_COLS)]
+        for mine, ref, title in pairs:
+            out.append(f"| {title} | `{mine}` vs `{ref}` | " + " | ".join(compare_rows(methods, mine, ref)) + " |")
+        out.append("")
+    return out
+
+
+def _val_curves(table: str, path: Path, root: Path = ROOT) -> bool:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
+    drawn = False
+    for row in STEPS[table]:
+        mpath = root / run_dir(table, row) / "metrics.jsonl"
+        if not mpath.is_file():
+            continue
+        recs = [json.loads(line) for line in mpath.read_text().splitlines() if line.strip()]
+        val = [r for r in recs if "val/M_ED_median" in r]
+        trn = [r for r in recs if "loss" in r]
+        if val:
+            axes[0].semilogy([r["step"] for r in val], [r["val/M_ED_median"] for r in val], "o-", label=row)
+            axes[1].plot([r["step"] for r in val], [r["val/recall@0.05"] for r in val], "o-", label=row)
+            drawn = True
+        del trn
+    if not drawn:
+        plt.close(fig)
+        return False
+    axes[0].set(xlabel="step", ylabel="val M_ED median (px², input size)", title=f"{table}: validation M_ED")
+    axes[1].set(xlabel="step", ylabel="val recall@0.05", title=f"{table}: validation recall", ylim=(0, 1.02))
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return True
+
+
+def _small_copy(src: Path, dst: Path, width: int = 1400) -> None:
+    import cv2
+
+    img = cv2.imread(str(src), cv2.IMREAD_COLOR)
+    if img is None:
+        raise FileNotFoundError(f"cannot read picture {src}")
+    if img.shape[1] > width:
+        img = cv2.resize(img, (width, round(img.shape[0] * width / img.shape[1])), interpolation=cv2.INTER_AREA)
+    cv2.imwrite(str(dst), img, [cv2.IMWRITE_JPEG_QUALITY, 80])
+
+
+def report(root: Path = ROOT, out: Path | None = None) -> Path:
+    """Write ``docs/paper/README.md`` (target checks + every results.md) and its figures.
+
+    Reads ``<root>/runs/paper/...``; writes to ``out`` (default ``<root>/docs/paper``).
+    """
+    import shutil
+
+    out = out or root / "docs" / "paper"
+    out.mkdir(parents=True, exist_ok=True)
+    lines = ["# The paper's experiments on the synthetic benchmark (generated)", "",
+             "Written by `python scripts/paper.py report` from the runs of `python scripts/paper.py all`; "
+             "see `docs/RESULTS.md` for the discussion. ✓ = the target holds (lower M_ED / M_EA, EA coverage "
+             "at least as high, higher recall).", ""]
+    evals = [(t, root / "runs" / "paper" / t / "eval_test") for t in STEPS]
+    evals += [(f"generalization: {p.name}", p) for p in sorted((root / "runs/paper/generalization").glob("*"))]
+    evals += [("realdata", root / "runs" / "paper" / "realdata")]
+    for title, d in evals:
+        rj = d / "results.json"
+        if not rj.is_file():
+            lines += [f"## {title}", "", f"Not evaluated yet ({d.relative_to(root)} has no results.json).", ""]
+            continue
+        results = json.loads(rj.read_text())
+        key = title.replace("generalization: ", "gen_")
+        lines += [f"## {title}", ""]
+        if title in STEPS:
+            lines += ["Training steps (batch 8): " + ", ".join(f"`{r}` {s}" for r, s in STEPS[title].items()), ""]
+            lines += ["Targets:", ""] + target_lines(results)
+            if _val_curves(title, out / f"{key}_val_curves.png", root):
+                lines += [f"![validation curves]({key}_val_curves.png)", ""]
+        for resolution in results["resolutions"]:
+            rc = d / f"recall_{resolution}.png"
+            if rc.is_file():
+                shutil.copyfile(rc, out / f"{key}_recall_{resolution}.png")
+                lines += [f"![recall {resolution}]({key}_recall_{resolution}.png)", ""]
+        pics = sorted((d / "pictures" / "native").glob("pair00[01]_all.png"))
+        for pic in pics:
+            name = f"{key}_{pic.stem}.jpg"
+            _small_copy(pic, out / name)
+            lines += [f"![epipolar lines, {pic.stem}]({name})", ""]
+        md = (d / "results.md").read_text().replace("\n# ", "\n### ").replace("\n## ", "\n#### ")
+        lines += ["<details><summary>full tables (results.md)</summary>", "", md.replace("# Evaluation", "### Evaluation", 1), "",
+                  "</details>", ""]
+    path = out / "README.md"
+    path.write_text("\n".join(lines))
+    print(f"wrote {path}")
+    return path
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("what", choices=["stereo", "odometry", "tum", "generalization", "realdata", "all", "report"])
+    p.add_argument("--dry_run", action="store_true", help="print the commands, run nothing")
+    p.add_argument("--reeval", action="store_true", help="evaluate again even where results.json exists")
+    p.add_argument("--python", default=sys.executable, help="interpreter for train.py / eval.py")
+    a = p.parse_args(argv)
+    if a.what == "report":
+        report()
+        return 0
+    r = Runner(a.dry_run, a.reeval, a.python)
+    todo = ["stereo", "odometry", "tum", "generalization", "realdata"] if a.what == "all" else [a.what]
+    for what in todo:
+        if what in STEPS:
+            r.table(what)
+        else:
+            getattr(r, what)()
+    for cmd, secs in r.log:
+        print(f"[paper] {secs:7.0f} s  {cmd}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,110 @@
+"""scripts/paper.py: the commands it would run are valid, and its target checks are right."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def paper():
+    spec = importlib.util.spec_from_file_location("paper_script", ROOT / "scripts" / "paper.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["paper_script"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _load_config(path: str):
+    spec = importlib.util.spec_from_file_location(Path(path).stem + "_cfg", ROOT / path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.path.insert(0, str(ROOT))
+    try:
+        spec.loader.exec_module(mod)
+    finally:
+        sys.path.remove(str(ROOT))
+    return mod.get_config()
+
+
+def test_every_override_names_a_config_field(paper):
+    """A misspelt override would fail train.py only after hours of other runs: catch it here."""
+    for table, rows in paper.STEPS.items():
+        for row in rows:
+            cfg = _load_config(paper.CONFIGS[row])
+            for key, value in paper.train_overrides(table, row).items():
+                node = cfg
+                for part in key.split("."):
+                    assert part in node, f"{table}/{row}: override {key} is not a field of {paper.CONFIGS[row]}"
+                    node = node[part]
+                if isinstance(node, (int, float, str, bool)) and not isinstance(value, tuple):
+                    assert type(node) is type(value) or isinstance(node, float), (key, node, value)
+
+
+def test_dry_run_prints_train_and_eval_commands(paper, capsys):
+    assert paper.main(["stereo", "--dry_run"]) == 0
+    out = capsys.readouterr().out
+    for row, steps in paper.STEPS["stereo"].items():
+        if not paper._done(ROOT / paper.run_dir("stereo", row), steps):
+            assert f"--workdir=runs/paper/stereo/{row}" in out
+    assert "eval.py --config=configs/quickstart.py --only_checkpoints" in out or "evaluated already" in out
+
+
+def _results(values: dict[str, dict[str, float]]) -> dict:
+    methods = {n: {"kind": "classical" if n.startswith("sift") else "learned", "aggregate": a}
+               for n, a in values.items()}
+    return {"resolutions": {"native": {"num_pairs": 3, "methods": methods}}}
+
+
+def test_target_lines_mark_wins_and_losses(paper):
+    base = {"M_ED": 2.0, "M_ED_median": 1.0, "M_EA": 1.0, "EA_coverage_points": 0.5,
+            "recall@0.01": 0.5, "recall@0.05": 0.9}
+    better = {k: (v / 2 if k.startswith("M_") else min(1.0, v + 0.1)) for k, v in base.items()}
+    worse = {k: (v * 2 if k.startswith("M_") else v - 0.1) for k, v in base.items()}
+    res = _results({"sift_ransac": base, "e2e_w8pt": better, "e2e": worse, "deepf": worse})
+    lines = paper.target_lines(res)
+    text = "\n".join(lines)
+    assert "best E2E by M_ED median: `e2e_w8pt`" in text
+    ransac = next(line for line in lines if line.startswith("| best E2E vs SIFT+RANSAC"))
+    assert ransac.count("✓") == len(paper.TARGET_COLS) and "✗" not in ransac
+    # equal EA coverage meets "at least as high"; equal recall does not meet "higher"
+    res = _results({"sift_ransac": base, "e2e_w8pt": dict(base)})
+    row = next(line for line in paper.target_lines(res) if line.startswith("| best E2E vs SIFT+RANSAC"))
+    cells = row.split("|")[3:-1]
+    marks = ["✓" in c for c in cells]
+    assert marks == [False, False, False, True, False, False]
+    # NaN never counts as a win
+    assert not paper._wins(float("nan"), 1.0, "lower")
+
+
+def test_report_from_a_finished_eval(paper, tmp_path):
+    """report() turns a results.json + pictures into docs/paper/README.md with small figures."""
+    import cv2
+
+    d = tmp_path / "runs" / "paper" / "stereo" / "eval_test"
+    (d / "pictures" / "native").mkdir(parents=True)
+    base = {"M_ED": 2.0, "M_ED_median": 1.0, "M_EA": 1.0, "EA_coverage_points": 0.5,
+            "recall@0.01": 0.5, "recall@0.05": 0.9}
+    (d / "results.json").write_text(json.dumps(_results({"sift_ransac": base, "e2e_w8pt": base})))
+    (d / "results.md").write_text("# Evaluation: x\n\n## Resolution: native\n\n| a |\n")
+    cv2.imwrite(str(d / "pictures" / "native" / "pair000_all.png"), np.zeros((100, 3000, 3), np.uint8))
+    run = tmp_path / "runs" / "paper" / "stereo" / "e2e_w8pt"
+    run.mkdir(parents=True)
+    (run / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in [
+        {"step": 10, "loss": 1.0}, {"step": 10, "val/M_ED_median": 3.0, "val/recall@0.05": 0.5},
+        {"step": 20, "val/M_ED_median": 2.0, "val/recall@0.05": 0.7}]))
+    path = paper.report(root=tmp_path)
+    text = path.read_text()
+    assert "best E2E vs SIFT+RANSAC" in text and "Not evaluated yet" in text  # odometry/tum missing
+    pic = cv2.imread(str(path.parent / "stereo_pair000_all.jpg"))
+    assert pic is not None and pic.shape[1] == 1400
+    assert (path.parent / "stereo_val_curves.png").is_file()
+    assert "### Evaluation: x" in text and "#### Resolution: native" in text
+    shutil.rmtree(tmp_path / "runs")
