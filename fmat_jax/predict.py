@@ -188,7 +188,8 @@ def load_predictor(path: str | Path, which: str = "auto", image_size: Any = None
       which: ``"auto"`` (best if kept, else latest), ``"best"`` or ``"latest"``.
       image_size: run the network at this input ``(H, W)`` (or ``"HxW"``) instead of its training
         size. Only for models whose parameters do not depend on the size (E2E with the ``w8pt``
-        head, SIFT+PointCN); a trained E2E-w8pt is often more precise at ~2× its training size.
+        head, SIFT+PointCN). It can help or hurt (docs/RESULTS.md measures 2×): fine-tuning at the
+        new size (``train.init_from``) is the reliable way.
     Raises:
       FileNotFoundError: the path does not exist or holds no checkpoint.
       ValueError: not a checkpoint, its parameters do not fit the model of its config, a bad

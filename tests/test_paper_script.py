@@ -108,3 +108,18 @@ def test_report_from_a_finished_eval(paper, tmp_path):
     assert (path.parent / "stereo_val_curves.png").is_file()
     assert "### Evaluation: x" in text and "#### Resolution: native" in text
     shutil.rmtree(tmp_path / "runs")
+
+
+def test_eval_rows_and_fine_tune_overrides(paper):
+    rows = dict(paper.eval_rows("stereo"))
+    assert rows["e2e_w8pt@2x"] == "runs/paper/stereo/e2e_w8pt@256x832"
+    assert list(rows)[:3] == ["e2e_w8pt", "e2e_w8pt@2x", "e2e_w8pt_ft2x"]
+    ft = paper.train_overrides("tum", "e2e_w8pt_ft2x") if "e2e_w8pt_ft2x" in paper.STEPS["tum"] else \
+        paper.train_overrides("odometry", "e2e_w8pt_ft2x")
+    assert ft["train.init_from"].endswith("/e2e_w8pt") and "model_size" not in ft
+    assert ft["data.image_size"] == tuple(2 * v for v in paper.input_size("odometry"))
+    # the fine-tuned run starts from a run of the same table, trained before it
+    for table, steps in paper.STEPS.items():
+        names = list(steps)
+        if "e2e_w8pt_ft2x" in names:
+            assert names.index("e2e_w8pt") < names.index("e2e_w8pt_ft2x")
