@@ -5,8 +5,9 @@
     python scripts/paper.py tum             # the same on tum_indoor (640x480, indoor, hand-held)
     python scripts/paper.py generalization  # the stereo models on the odometry test set, and the reverse
     python scripts/paper.py realdata        # every trained model on ../shared/realdata (synthetic training only)
-    python scripts/paper.py all             # all of the above, in that order
+    python scripts/paper.py all             # stereo, odometry, generalization, tum, realdata
     python scripts/paper.py report          # docs/paper/: target checks, tables, figures from the runs
+    python scripts/paper.py odometry tum report   # several, in the order given
     python scripts/paper.py stereo --dry_run   # print the commands, run nothing
 
 Every step is the documented ``train.py`` / ``eval.py`` command (printed before it runs), so
@@ -77,7 +78,7 @@ STEPS = {
     "stereo": {"e2e_w8pt": 800, "e2e_w8pt_ft2x": 300, "e2e": 800, "e2e_no_le": 800, "deepf": 800,
                "deepf_le": 800, "sift_pointcn": 800},
     "odometry": {"e2e_w8pt": 2800, "e2e_w8pt_ft2x": 300, "e2e": 800, "deepf": 800, "sift_pointcn": 800},
-    "tum": {"e2e_w8pt": 1200, "e2e": 800, "deepf": 800, "sift_pointcn": 800},
+    "tum": {"e2e_w8pt": 800, "e2e": 800, "deepf": 800, "sift_pointcn": 800},
 }
 
 
@@ -354,18 +355,20 @@ def report(root: Path = ROOT, out: Path | None = None) -> Path:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("what", choices=["stereo", "odometry", "tum", "generalization", "realdata", "all", "report"])
+    p.add_argument("what", nargs="+", choices=["stereo", "odometry", "tum", "generalization", "realdata", "all", "report"],
+                   help="tables / steps to run, in this order ('all': every one but report)")
     p.add_argument("--dry_run", action="store_true", help="print the commands, run nothing")
     p.add_argument("--reeval", action="store_true", help="evaluate again even where results.json exists")
     p.add_argument("--python", default=sys.executable, help="interpreter for train.py / eval.py")
     a = p.parse_args(argv)
-    if a.what == "report":
-        report()
-        return 0
     r = Runner(a.dry_run, a.reeval, a.python)
-    todo = ["stereo", "odometry", "tum", "generalization", "realdata"] if a.what == "all" else [a.what]
+    todo = []
+    for what in a.what:
+        todo += ["stereo", "odometry", "generalization", "tum", "realdata"] if what == "all" else [what]
     for what in todo:
-        if what in STEPS:
+        if what == "report":
+            report()
+        elif what in STEPS:
             r.table(what)
         else:
             getattr(r, what)()
