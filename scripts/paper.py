@@ -246,7 +246,12 @@ def target_lines(results: dict) -> list[str]:
         best = min(e2e, key=lambda n: methods[n]["aggregate"].get("M_ED_median", float("inf")))
         pairs = [(best, "sift_ransac", "best E2E vs SIFT+RANSAC")]
         pairs += [(best, "sift_magsac", "best E2E vs SIFT+MAGSAC++")] if "sift_magsac" in methods else []
-        pairs += [(best, "deepf", "best E2E vs DeepF")] if "deepf" in methods else []
+        deepfs = [n for n in ("deepf", "deepf_le") if n in methods]
+        if deepfs:
+            best_df = min(deepfs, key=lambda n: methods[n]["aggregate"].get("M_ED_median", float("inf")))
+            pairs.append((best, best_df, "best E2E vs best DeepF"))
+            if "e2e" in methods and "deepf" in methods:
+                pairs.append(("e2e", "deepf", "paper E2E vs paper DeepF"))
         pairs += [("e2e", "e2e_no_le", "l_e: E2E vs E2E without l_e")] if {"e2e", "e2e_no_le"} <= set(methods) else []
         pairs += [("deepf_le", "deepf", "l_e: DeepF + l_e vs DeepF")] if {"deepf", "deepf_le"} <= set(methods) else []
         magsac = f"{best}+MAGSAC"
@@ -258,6 +263,35 @@ def target_lines(results: dict) -> list[str]:
         for mine, ref, title in pairs:
             out.append(f"| {title} | `{mine}` vs `{ref}` | " + " | ".join(compare_rows(methods, mine, ref)) + " |")
         out.append("")
+    return out
+
+
+COMPACT_COLS = (("M_EC", "M_EC"), ("M_ED", "M_ED"), ("M_ED_median", "M_ED med"), ("M_EA", "M_EA"),
+                ("EA_coverage_points", "EA cov. pts"), ("EA_coverage_pairs", "EA cov. pairs"),
+                ("NSGD_median", "NSGD med"), ("recall@0.01", "R@.01"), ("recall@0.05", "R@.05"),
+                ("auc@5", "AUC@5"), ("failures", "fail"), ("ms_per_pair", "ms/pair"))
+
+
+def compact_table(results: dict, resolution: str, rows: list[str] | None = None) -> list[str]:
+    """Table 1 with the columns that separate methods, as markdown lines (rows: all by default)."""
+    methods = results["resolutions"][resolution]["methods"]
+    rows = [r for r in (rows or list(methods)) if r in methods]
+    out = ["| method | " + " | ".join(c for _, c in COMPACT_COLS) + " |",
+           "|---|" + "---:|" * len(COMPACT_COLS)]
+    for name in rows:
+        a = methods[name]["aggregate"]
+        cells = []
+        for k, _ in COMPACT_COLS:
+            v = a.get(k)
+            if k.startswith("EA_coverage") and v is not None:
+                cells.append(f"{100 * v:.0f}%")
+            elif k == "failures" and v is not None:
+                cells.append(str(int(v)))
+            elif k == "ms_per_pair" and methods[name].get("kind") in ("prior", "groundtruth"):
+                cells.append("–")
+            else:
+                cells.append(_num(v))
+        out.append(f"| {name} | " + " | ".join(cells) + " |")
     return out
 
 
@@ -332,6 +366,10 @@ def report(root: Path = ROOT, out: Path | None = None) -> Path:
         if title in STEPS:
             lines += ["Training steps (batch 8): " + ", ".join(f"`{r}` {s}" for r, s in STEPS[title].items()), ""]
             lines += ["Targets:", ""] + target_lines(results)
+            for resolution in results["resolutions"]:
+                lines += [f"Table 1, {resolution} resolution "
+                          f"({results['resolutions'][resolution].get('num_pairs')} pairs):", ""]
+                lines += compact_table(results, resolution) + [""]
             if _val_curves(title, out / f"{key}_val_curves.png", root):
                 lines += [f"![validation curves]({key}_val_curves.png)", ""]
         for resolution in results["resolutions"]:

@@ -68,7 +68,7 @@ def test_target_lines_mark_wins_and_losses(paper):
             "recall@0.01": 0.5, "recall@0.05": 0.9}
     better = {k: (v / 2 if k.startswith("M_") else min(1.0, v + 0.1)) for k, v in base.items()}
     worse = {k: (v * 2 if k.startswith("M_") else v - 0.1) for k, v in base.items()}
-    res = _results({"sift_ransac": base, "e2e_w8pt": better, "e2e": worse, "deepf": worse})
+    res = _results({"sift_ransac": base, "e2e_w8pt": better, "e2e": worse, "deepf": worse, "deepf_le": base})
     lines = paper.target_lines(res)
     text = "\n".join(lines)
     assert "best E2E by M_ED median: `e2e_w8pt`" in text
@@ -123,3 +123,15 @@ def test_eval_rows_and_fine_tune_overrides(paper):
         names = list(steps)
         if "e2e_w8pt_ft2x" in names:
             assert names.index("e2e_w8pt") < names.index("e2e_w8pt_ft2x")
+
+
+def test_best_deepf_and_compact_table(paper):
+    base = {"M_ED": 2.0, "M_ED_median": 1.0, "M_EA": 1.0, "EA_coverage_points": 0.5, "EA_coverage_pairs": 1.0,
+            "recall@0.01": 0.5, "recall@0.05": 0.9, "failures": 0.0, "ms_per_pair": 10.0}
+    res = _results({"sift_ransac": base, "e2e_w8pt": base, "e2e": base,
+                    "deepf": dict(base, M_ED_median=5.0), "deepf_le": dict(base, M_ED_median=3.0)})
+    text = "\n".join(paper.target_lines(res))
+    assert "`e2e_w8pt` vs `deepf_le`" in text and "`e2e` vs `deepf`" in text
+    table = paper.compact_table(res, "native")
+    assert table[0].startswith("| method | M_EC") and len(table) == 2 + 5
+    assert "| 50% | 100% |" in table[2]
