@@ -89,7 +89,7 @@ def _cadence(steps: int) -> dict:
 
 def _fmt(value) -> str:
     if isinstance(value, tuple):
-        return "(" + ",".join(str(v) for v in value) + ")"
+        return "(" + ",".join(repr(v) for v in value) + ",)" if value else "()"
     return str(value)
 
 
@@ -200,8 +200,10 @@ class Runner:
     def realdata(self) -> None:
         ck = [(f"{t}/{r}", run_dir(t, r)) for t in STEPS for r in STEPS[t]
               if (ROOT / run_dir(t, r) / "train_summary.json").is_file()]
-        # the PriorF row comes from the stereo training set
-        self.evaluate("configs/quickstart.py", Path("runs/paper/realdata"), ck, data_overrides("stereo"),
+        # the PriorF row comes from the stereo training set; native resolution only (the 416x128
+        # "input" table would squash these 4:3 and 3:2 photographs), 2 pairs of pictures
+        self.evaluate("configs/quickstart.py", Path("runs/paper/realdata"), ck,
+                      {**data_overrides("stereo"), "eval.resolutions": ("native",), "eval.num_pictures": 2},
                       manifest=REALDATA)
 
 

@@ -135,3 +135,11 @@ def test_best_deepf_and_compact_table(paper):
     table = paper.compact_table(res, "native")
     assert table[0].startswith("| method | M_EC") and len(table) == 2 + 5
     assert "| 50% | 100% |" in table[2]
+
+
+@pytest.mark.parametrize("value", [("native",), (192, 256), ("native", "input"), ()])
+def test_tuple_flags_round_trip(paper, value):
+    """What the script writes on the command line is read back as the same tuple (ml_collections literal_eval)."""
+    import ast
+
+    assert ast.literal_eval(paper._fmt(value)) == value
