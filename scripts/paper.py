@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import shlex
 import subprocess
 import sys
@@ -319,7 +320,7 @@ def _val_curves(table: str, path: Path, root: Path = ROOT) -> bool:
     if not drawn:
         plt.close(fig)
         return False
-    axes[0].set(xlabel="step", ylabel="val M_ED median (px², input size)", title=f"{table}: validation M_ED")
+    axes[0].set(xlabel="step", ylabel="val M_ED median (px², run's input size)", title=f"{table}: validation M_ED")
     axes[1].set(xlabel="step", ylabel="val recall@0.05", title=f"{table}: validation recall", ylim=(0, 1.02))
     for ax in axes:
         ax.grid(alpha=0.3)
@@ -338,7 +339,11 @@ def _small_copy(src: Path, dst: Path, width: int = 1400) -> None:
         raise FileNotFoundError(f"cannot read picture {src}")
     if img.shape[1] > width:
         img = cv2.resize(img, (width, round(img.shape[0] * width / img.shape[1])), interpolation=cv2.INTER_AREA)
-    cv2.imwrite(str(dst), img, [cv2.IMWRITE_JPEG_QUALITY, 80])
+    cv2.imwrite(str(dst), img, [cv2.IMWRITE_JPEG_QUALITY, 70])
+
+
+# epipolar-line pictures copied into the report (first test pair, native): the first three present
+PICTURE_ROWS = ("sift_ransac", "e2e_w8pt_ft2x", "odometry/e2e_w8pt_ft2x", "sift_pointcn", "odometry/sift_pointcn")
 
 
 def report(root: Path = ROOT, out: Path | None = None) -> Path:
@@ -379,11 +384,14 @@ def report(root: Path = ROOT, out: Path | None = None) -> Path:
             if rc.is_file():
                 shutil.copyfile(rc, out / f"{key}_recall_{resolution}.png")
                 lines += [f"![recall {resolution}]({key}_recall_{resolution}.png)", ""]
-        pics = sorted((d / "pictures" / "native").glob("pair00[01]_all.png"))
-        for pic in pics:
-            name = f"{key}_{pic.stem}.jpg"
-            _small_copy(pic, out / name)
-            lines += [f"![epipolar lines, {pic.stem}]({name})", ""]
+        shown = 0
+        for row in PICTURE_ROWS:
+            pic = d / "pictures" / "native" / f"pair000_{re.sub(r'[^A-Za-z0-9_.+-]', '_', row)}.png"
+            if pic.is_file() and shown < 3:
+                name = f"{key}_{pic.stem}.jpg"
+                _small_copy(pic, out / name, width=800)
+                lines += [f"![epipolar lines of {row}, first test pair]({name})", ""]
+                shown += 1
         md = (d / "results.md").read_text().replace("\n# ", "\n### ").replace("\n## ", "\n#### ")
         lines += ["<details><summary>full tables (results.md)</summary>", "", md.replace("# Evaluation", "### Evaluation", 1), "",
                   "</details>", ""]

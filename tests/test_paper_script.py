@@ -94,7 +94,7 @@ def test_report_from_a_finished_eval(paper, tmp_path):
             "recall@0.01": 0.5, "recall@0.05": 0.9}
     (d / "results.json").write_text(json.dumps(_results({"sift_ransac": base, "e2e_w8pt": base})))
     (d / "results.md").write_text("# Evaluation: x\n\n## Resolution: native\n\n| a |\n")
-    cv2.imwrite(str(d / "pictures" / "native" / "pair000_all.png"), np.zeros((100, 3000, 3), np.uint8))
+    cv2.imwrite(str(d / "pictures" / "native" / "pair000_e2e_w8pt_ft2x.png"), np.zeros((100, 3000, 3), np.uint8))
     run = tmp_path / "runs" / "paper" / "stereo" / "e2e_w8pt"
     run.mkdir(parents=True)
     (run / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in [
@@ -103,8 +103,8 @@ def test_report_from_a_finished_eval(paper, tmp_path):
     path = paper.report(root=tmp_path)
     text = path.read_text()
     assert "best E2E vs SIFT+RANSAC" in text and "Not evaluated yet" in text  # odometry/tum missing
-    pic = cv2.imread(str(path.parent / "stereo_pair000_all.jpg"))
-    assert pic is not None and pic.shape[1] == 1400
+    pic = cv2.imread(str(path.parent / "stereo_pair000_e2e_w8pt_ft2x.jpg"))
+    assert pic is not None and pic.shape[1] == 800
     assert (path.parent / "stereo_val_curves.png").is_file()
     assert "### Evaluation: x" in text and "#### Resolution: native" in text
     shutil.rmtree(tmp_path / "runs")
