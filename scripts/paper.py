@@ -373,10 +373,11 @@ def report(root: Path = ROOT, out: Path | None = None) -> Path:
         if title in STEPS:
             lines += ["Training steps (batch 8): " + ", ".join(f"`{r}` {s}" for r, s in STEPS[title].items()), ""]
             lines += ["Targets:", ""] + target_lines(results)
-            for resolution in results["resolutions"]:
-                lines += [f"Table 1, {resolution} resolution "
-                          f"({results['resolutions'][resolution].get('num_pairs')} pairs):", ""]
-                lines += compact_table(results, resolution) + [""]
+        for resolution in results["resolutions"]:
+            lines += [f"Table 1, {resolution} resolution "
+                      f"({results['resolutions'][resolution].get('num_pairs')} pairs):", ""]
+            lines += compact_table(results, resolution) + [""]
+        if title in STEPS:
             if _val_curves(title, out / f"{key}_val_curves.png", root):
                 lines += [f"![validation curves]({key}_val_curves.png)", ""]
         for resolution in results["resolutions"]:
