@@ -354,6 +354,8 @@ def report(root: Path = ROOT, out: Path | None = None) -> Path:
     import shutil
 
     out = out or root / "docs" / "paper"
+    for stale in list(out.glob("*.jpg")) + list(out.glob("*.png")) if out.is_dir() else []:
+        stale.unlink()  # generated folder: figures of an earlier report must not linger
     out.mkdir(parents=True, exist_ok=True)
     lines = ["# The paper's experiments on the synthetic benchmark (generated)", "",
              "Written by `python scripts/paper.py report` from the runs of `python scripts/paper.py all`; "
