@@ -18,7 +18,6 @@ from pathlib import Path
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
@@ -218,17 +217,14 @@ def load_predictor(path: str | Path, which: str = "auto", image_size: Any = None
 
 def _check_params(predictor: Predictor, path: Any) -> None:
     """Compare the restored parameter tree with the one the config's model expects."""
-    from fmat_jax.models import init_params
+    from fmat_jax.models import init_params, param_shape_differences
 
     expected = jax.eval_shape(
         lambda: init_params(predictor.model, jax.random.PRNGKey(0), predictor.image_size,
                             num_sift=predictor.num_sift)
     )
-    got = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), jnp.asarray(x).dtype), predictor.params)
-    e_paths = {jax.tree_util.keystr(k): v.shape for k, v in jax.tree_util.tree_flatten_with_path(expected)[0]}
-    g_paths = {jax.tree_util.keystr(k): v.shape for k, v in jax.tree_util.tree_flatten_with_path(got)[0]}
-    if e_paths != g_paths:
-        diff = sorted(set(e_paths.items()) ^ set(g_paths.items()))[:6]
+    diff = param_shape_differences(expected, predictor.params)
+    if diff:
         raise ValueError(
             f"{path}: the checkpoint's parameters do not fit the model of its config "
             f"({predictor.config.model.name}); first differences (path, shape): {diff}"

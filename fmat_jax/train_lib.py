@@ -133,11 +133,11 @@ def init_params_from(path: str | os.PathLike, like: Any) -> Any:
     """
     from fmat_jax.checkpoint import restore_for_inference
 
+    from fmat_jax.models import param_shape_differences
+
     params, _ = restore_for_inference(path)
-    want = {jax.tree_util.keystr(k): tuple(v.shape) for k, v in jax.tree_util.tree_flatten_with_path(like)[0]}
-    got = {jax.tree_util.keystr(k): tuple(np.shape(v)) for k, v in jax.tree_util.tree_flatten_with_path(params)[0]}
-    if want != got:
-        diff = sorted(set(want.items()) ^ set(got.items()))[:6]
+    diff = param_shape_differences(like, params)
+    if diff:
         raise ValueError(f"train.init_from={path}: its parameters do not fit this config's model; first "
                          f"differences (path, shape): {diff}")
     return jax.tree.map(lambda new, old: np.asarray(new, dtype=old.dtype), params, like)

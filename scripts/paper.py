@@ -311,12 +311,10 @@ def _val_curves(table: str, path: Path, root: Path = ROOT) -> bool:
             continue
         recs = [json.loads(line) for line in mpath.read_text().splitlines() if line.strip()]
         val = [r for r in recs if "val/M_ED_median" in r]
-        trn = [r for r in recs if "loss" in r]
         if val:
             axes[0].semilogy([r["step"] for r in val], [r["val/M_ED_median"] for r in val], "o-", label=row)
             axes[1].plot([r["step"] for r in val], [r["val/recall@0.05"] for r in val], "o-", label=row)
             drawn = True
-        del trn
     if not drawn:
         plt.close(fig)
         return False

@@ -39,6 +39,7 @@ __all__ = [
     "default_model_config",
     "tiny_model_config",
     "init_params",
+    "param_shape_differences",
     "dummy_inputs",
     "layers",
 ]
@@ -173,3 +174,15 @@ def init_params(
     if extra:
         raise ValueError(f"model {type(model).__name__}: unexpected variable collections {extra}")
     return variables["params"]
+
+
+def param_shape_differences(expected, got, limit: int = 6) -> list[tuple[str, tuple[int, ...]]]:
+    """The first ``limit`` (path, shape) entries in one parameter tree and not the other; [] if they fit.
+
+    ``expected`` / ``got``: pytrees of arrays or ``ShapeDtypeStruct`` (anything with a shape).
+    """
+    def shapes(tree):
+        return {jax.tree_util.keystr(k): tuple(jnp.shape(v)) for k, v in jax.tree_util.tree_flatten_with_path(tree)[0]}
+
+    a, b = shapes(expected), shapes(got)
+    return [] if a == b else sorted(set(a.items()) ^ set(b.items()))[:limit]
