@@ -13,22 +13,26 @@
 Every step is the documented ``train.py`` / ``eval.py`` command (printed before it runs), so
 any row can be re-run by hand. Runs live in ``runs/paper/<table>/<row>``; an interrupted table
 continues where it stopped when the same command is run again (train.py resumes from the last
-checkpoint; a finished run is not trained again, and evaluation is redone only with ``--reeval``).
+checkpoint; a finished run is not trained again, and an evaluation is redone when it lacks a row
+of the table, or with ``--reeval``).
 Budgets are the ``STEPS`` below: hours of 2-core CPU in all (see docs/RESULTS.md for the times).
 
 Row names follow the config names, which is how ``eval.py`` builds the ablation tables
 (``e2e`` vs ``e2e_no_le``, ``deepf`` vs ``deepf_le``):
 
-=============  =========================================================================
-e2e            the paper's E2E: fc head + rank-2 reconstruction, paper loss (configs/e2e_kitti.py)
-e2e_no_le      the same without the epipolar term l_e (configs/e2e_no_le.py)
-e2e_w8pt       E2E with the weighted 8-point head and auxiliary matcher losses (configs/quickstart.py)
-deepf          DeepF, F-entry loss only (configs/deepf.py)
-deepf_le       DeepF + l_e (configs/deepf_le.py)
-sift_pointcn   SIFT matches + PointCN + weighted 8-point (configs/sift_pointcn.py)
-e2e_w8pt_ft2x  e2e_w8pt fine-tuned at twice its input size (train.init_from; size-free model)
-e2e_w8pt@2x    e2e_w8pt evaluated at twice its input size, without retraining (eval-only row)
-=============  =========================================================================
+===================  =========================================================================
+e2e                  the paper's E2E: fc head + rank-2 reconstruction, paper loss (configs/e2e_kitti.py)
+e2e_no_le            the same without the epipolar term l_e (configs/e2e_no_le.py)
+e2e_w8pt             E2E with the weighted 8-point head and auxiliary matcher losses (configs/quickstart.py)
+deepf                DeepF, F-entry loss only (configs/deepf.py)
+deepf_le             DeepF + l_e (configs/deepf_le.py)
+sift_pointcn         SIFT matches + PointCN + weighted 8-point (configs/sift_pointcn.py)
+e2e_w8pt_ft2x        e2e_w8pt fine-tuned at twice its input size (train.init_from; size-free model)
+e2e_w8pt_ft2x_long   e2e_w8pt_ft2x trained further at 2x (a second cosine cycle)
+e2e_w8pt_long        e2e_w8pt trained further at its own size (a second cosine cycle)
+e2e_w8pt_long_ft2x   e2e_w8pt_long fine-tuned at twice its input size
+e2e_w8pt@2x          e2e_w8pt evaluated at twice its input size, without retraining (eval-only row)
+===================  =========================================================================
 """
 
 from __future__ import annotations
@@ -62,13 +66,30 @@ CONFIGS = {
     "deepf": "configs/deepf.py",
     "deepf_le": "configs/deepf_le.py",
     "sift_pointcn": "configs/sift_pointcn.py",
-    "e2e_w8pt_ft2x": "configs/quickstart.py",
 }
 
-# E2E-w8pt fine-tuned at twice its input size (a size-free model: same parameters), starting from
-# the table's e2e_w8pt run; the F terms are on from the start, at a lower learning rate
-FINETUNE_2X = {"model_size": 2, "train.init_from": "e2e_w8pt", "loss.f_loss_start": 0.0,
-               "optim.learning_rate": 3e-4, "optim.warmup_steps": 20}
+# rows that continue another row of the same table (train.init_from; the config is the source's):
+# row -> (source row, input size as a multiple of the table's, learning rate). The F terms are on
+# from the first step (the matcher is trained already), with a short warmup. Scaling the input only
+# works for a size-free model (E2E-w8pt: same parameters at any size).
+FINETUNE = {
+    # e2e_w8pt at twice its input size
+    "e2e_w8pt_ft2x": ("e2e_w8pt", 2, 3e-4),
+    # ... and that run trained further at 2x (a second cosine cycle, lower peak)
+    "e2e_w8pt_ft2x_long": ("e2e_w8pt_ft2x", 2, 2e-4),
+    # e2e_w8pt trained further at its own size (a second cosine cycle)
+    "e2e_w8pt_long": ("e2e_w8pt", 1, 5e-4),
+    # e2e_w8pt_long at twice its input size
+    "e2e_w8pt_long_ft2x": ("e2e_w8pt_long", 2, 3e-4),
+}
+FINETUNE_FIXED = {"loss.f_loss_start": 0.0, "optim.warmup_steps": 20}
+
+
+def config_of(row: str) -> str:
+    """The config file of a row (a fine-tune row uses its source's, recursively)."""
+    while row in FINETUNE:
+        row = FINETUNE[row][0]
+    return CONFIGS[row]
 
 # eval-only rows: a trained size-free run evaluated at another input size (no retraining)
 TEST_TIME = {"e2e_w8pt@2x": ("e2e_w8pt", 2)}
@@ -76,10 +97,12 @@ TEST_TIME = {"e2e_w8pt@2x": ("e2e_w8pt", 2)}
 # rows per table and their training steps (batch 8). 800 steps = 8 epochs of 800 pairs; the
 # weighted-8-point E2E gets more on the varying-F presets, where it is still improving at 800.
 STEPS = {
-    "stereo": {"e2e_w8pt": 800, "e2e_w8pt_ft2x": 300, "e2e": 800, "e2e_no_le": 800, "deepf": 800,
-               "deepf_le": 800, "sift_pointcn": 800},
-    "odometry": {"e2e_w8pt": 2800, "e2e_w8pt_ft2x": 300, "e2e": 800, "deepf": 800, "sift_pointcn": 800},
-    "tum": {"e2e_w8pt": 800, "e2e": 800, "deepf": 800, "sift_pointcn": 800},
+    "stereo": {"e2e_w8pt": 800, "e2e_w8pt_ft2x": 300, "e2e_w8pt_ft2x_long": 400, "e2e": 800,
+               "e2e_no_le": 800, "deepf": 800, "deepf_le": 800, "sift_pointcn": 800},
+    "odometry": {"e2e_w8pt": 2800, "e2e_w8pt_ft2x": 300, "e2e_w8pt_ft2x_long": 500, "e2e": 800,
+                 "deepf": 800, "sift_pointcn": 800},
+    "tum": {"e2e_w8pt": 800, "e2e_w8pt_long": 1600, "e2e_w8pt_long_ft2x": 300, "e2e": 800,
+            "deepf": 800, "sift_pointcn": 800},
 }
 
 
@@ -110,11 +133,12 @@ def input_size(table: str, factor: int = 1) -> tuple[int, int]:
 def train_overrides(table: str, row: str) -> dict:
     steps = STEPS[table][row]
     out = {**PRESETS[table], **DATA, "train.num_steps": steps, **_cadence(steps), "train.progress": False}
-    if row.endswith("_ft2x"):
-        ft = dict(FINETUNE_2X)
-        out["data.image_size"] = input_size(table, ft.pop("model_size"))
-        ft["train.init_from"] = str(run_dir(table, ft["train.init_from"]))
-        out.update(ft)
+    if row in FINETUNE:
+        src, factor, lr = FINETUNE[row]
+        if src not in STEPS[table] or list(STEPS[table]).index(src) > list(STEPS[table]).index(row):
+            raise ValueError(f"STEPS[{table!r}]: fine-tune row {row!r} needs its source {src!r} listed before it")
+        out["data.image_size"] = input_size(table, factor)
+        out.update({"train.init_from": str(run_dir(table, src)), "optim.learning_rate": lr, **FINETUNE_FIXED})
     return out
 
 
@@ -144,6 +168,15 @@ def _done(workdir: Path, steps: int) -> bool:
         return False
 
 
+def evaluated_rows(results_json: Path) -> set[str]:
+    """Method names present in every resolution of an eval.py results.json (empty if unreadable)."""
+    try:
+        res = json.loads(results_json.read_text())["resolutions"]
+        return set.intersection(*(set(r["methods"]) for r in res.values())) if res else set()
+    except (OSError, ValueError, KeyError, TypeError):
+        return set()
+
+
 class Runner:
     def __init__(self, dry_run: bool, reeval: bool, python: str):
         self.dry_run, self.reeval, self.python = dry_run, reeval, python
@@ -163,15 +196,19 @@ class Runner:
         if _done(ROOT / wd, STEPS[table][row]):
             print(f"[paper] {wd}: trained to {STEPS[table][row]} steps already", flush=True)
             return wd
-        self.sh([self.python, "train.py", f"--config={CONFIGS[row]}", f"--workdir={wd}",
+        self.sh([self.python, "train.py", f"--config={config_of(row)}", f"--workdir={wd}",
                  *_flags(train_overrides(table, row))])
         return wd
 
     def evaluate(self, config: str, out: Path, checkpoints: list[tuple[str, Path]], overrides: dict,
                  manifest: Path | None = None, classical: bool = True) -> None:
-        if (ROOT / out / "results.json").is_file() and not self.reeval:
-            print(f"[paper] {out}: evaluated already (--reeval to redo)", flush=True)
-            return
+        rj = ROOT / out / "results.json"
+        if rj.is_file() and not self.reeval:
+            missing = [n for n, _ in checkpoints if n not in evaluated_rows(rj)]
+            if not missing:
+                print(f"[paper] {out}: evaluated already (--reeval to redo)", flush=True)
+                return
+            print(f"[paper] {out}: rows {missing} are not in its results.json: evaluating again", flush=True)
         ck = "(" + ",".join(f"'{n}={p}'" for n, p in checkpoints) + ",)"
         if not checkpoints:
             print(f"[paper] {out}: no trained run to evaluate, skipped", flush=True)

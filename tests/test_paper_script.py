@@ -38,11 +38,11 @@ def test_every_override_names_a_config_field(paper):
     """A misspelt override would fail train.py only after hours of other runs: catch it here."""
     for table, rows in paper.STEPS.items():
         for row in rows:
-            cfg = _load_config(paper.CONFIGS[row])
+            cfg = _load_config(paper.config_of(row))
             for key, value in paper.train_overrides(table, row).items():
                 node = cfg
                 for part in key.split("."):
-                    assert part in node, f"{table}/{row}: override {key} is not a field of {paper.CONFIGS[row]}"
+                    assert part in node, f"{table}/{row}: override {key} is not a field of {paper.config_of(row)}"
                     node = node[part]
                 if isinstance(node, (int, float, str, bool)) and not isinstance(value, tuple):
                     assert type(node) is type(value) or isinstance(node, float), (key, node, value)
@@ -114,15 +114,30 @@ def test_eval_rows_and_fine_tune_overrides(paper):
     rows = dict(paper.eval_rows("stereo"))
     assert rows["e2e_w8pt@2x"] == "runs/paper/stereo/e2e_w8pt@256x832"
     assert list(rows)[:3] == ["e2e_w8pt", "e2e_w8pt@2x", "e2e_w8pt_ft2x"]
-    ft = paper.train_overrides("tum", "e2e_w8pt_ft2x") if "e2e_w8pt_ft2x" in paper.STEPS["tum"] else \
-        paper.train_overrides("odometry", "e2e_w8pt_ft2x")
-    assert ft["train.init_from"].endswith("/e2e_w8pt") and "model_size" not in ft
+    ft = paper.train_overrides("odometry", "e2e_w8pt_ft2x")
+    assert ft["train.init_from"] == "runs/paper/odometry/e2e_w8pt"
     assert ft["data.image_size"] == tuple(2 * v for v in paper.input_size("odometry"))
-    # the fine-tuned run starts from a run of the same table, trained before it
+    assert ft["loss.f_loss_start"] == 0.0 and ft["optim.learning_rate"] == 3e-4
+    # a chain: ft2x_long continues ft2x at the same (2x) size; long continues at the table's size
+    ft_long = paper.train_overrides("stereo", "e2e_w8pt_ft2x_long")
+    assert ft_long["train.init_from"] == "runs/paper/stereo/e2e_w8pt_ft2x"
+    assert ft_long["data.image_size"] == (256, 832)
+    assert paper.train_overrides("tum", "e2e_w8pt_long")["data.image_size"] == (192, 256)
+    assert paper.train_overrides("tum", "e2e_w8pt_long_ft2x")["data.image_size"] == (384, 512)
+    assert paper.config_of("e2e_w8pt_long_ft2x") == paper.CONFIGS["e2e_w8pt"]
+    assert "train.init_from" not in paper.train_overrides("stereo", "e2e_w8pt")
+    # every fine-tune row starts from a run of the same table, trained before it
     for table, steps in paper.STEPS.items():
         names = list(steps)
-        if "e2e_w8pt_ft2x" in names:
-            assert names.index("e2e_w8pt") < names.index("e2e_w8pt_ft2x")
+        for row in names:
+            if row in paper.FINETUNE:
+                assert names.index(paper.FINETUNE[row][0]) < names.index(row), (table, row)
+
+
+def test_fine_tune_row_before_its_source_is_an_error(paper, monkeypatch):
+    monkeypatch.setitem(paper.STEPS, "stereo", {"e2e_w8pt_ft2x": 300, "e2e_w8pt": 800})
+    with pytest.raises(ValueError, match="needs its source 'e2e_w8pt' listed before it"):
+        paper.train_overrides("stereo", "e2e_w8pt_ft2x")
 
 
 def test_best_deepf_and_compact_table(paper):
