@@ -228,6 +228,52 @@ class TestRenderPair:
         with pytest.raises(ValueError, match="image_scale"):
             S.render_pair("tum_indoor", 0, 0, image_scale=0.0)
 
+    def test_walkaround_cameras_fixate_one_point(self):
+        """Orbit motion: camera 2 stands at ~the same distance from the point camera 1 fixates, sees
+        it near its principal point (within the aiming error), after walking 3-25° about it; the
+        camera changes per drive, and F varies a lot from pair to pair."""
+        pre = S.PRESETS["walkaround"]
+        angles = []
+        for i in range(40):
+            g = S.pair_geometry(pre, 3, i)
+            o = S._orbit_draw(pre, S._pair_rngs(pre, 3, i)["pose"])
+            d = o["distance"]
+            T2 = g["R"] @ np.array([0.0, 0.0, d]) + g["t"]  # the fixated point in camera 2
+            assert abs(T2[2] / d - o["radial"]) < 0.06, (T2, d, o["radial"])
+            # off-axis angle of the point in camera 2: the aiming error plus the lift's parallax
+            off = np.degrees(np.arctan2(np.hypot(T2[0], T2[1]), T2[2]))
+            assert off <= pre.orbit_aim + np.degrees(np.arctan(pre.orbit_lift / 0.85)) + 1e-9, off
+            angles.append(np.degrees(np.arccos(np.clip((np.trace(g["R"]) - 1) / 2, -1, 1))))
+            np.testing.assert_array_equal(g["K1"], g["K2"])
+        angles = np.array(angles)
+        assert angles.min() > pre.orbit_angle[0] - pre.orbit_aim - 1e-9
+        assert angles.max() < pre.orbit_angle[1] + pre.orbit_aim + 1e-9 and angles.max() > 15.0
+        focals = {S.pair_geometry(pre, 3, k * pre.pairs_per_drive)["K1"][0, 0] for k in range(10)}
+        assert max(focals) / min(focals) > 1.3  # a different camera per drive
+        var = S.f_variation([S.pair_geometry(pre, 3, i)["F"] for i in range(20)], pre.size)
+        assert var["gap_px_mean"] > 30.0, var
+
+    def test_walkaround_scene_keeps_clear_of_both_cameras(self):
+        """Nothing of the object scene comes closer than 0.2 d to either camera (d: distance to the
+        fixated point): the z-buffers of both views, rendered small, never hold a nearer surface,
+        and image 1 sees a surface at every pixel."""
+        pre = S.PRESETS["walkaround"]
+        for i in range(12):
+            p = S.render_pair(pre, 5, i, image_scale=0.1, max_points=20, num_queries=50, return_depth=True)
+            d = S._orbit_draw(pre, S._pair_rngs(pre, 5, i)["pose"])["distance"]
+            assert np.all(np.isfinite(p["depth_map1"]))
+            assert p["depth_map1"].min() > 0.2 * d, (i, p["depth_map1"].min(), d)
+            assert np.nanmin(p["depth_map2"]) > 0.2 * d, (i, np.nanmin(p["depth_map2"]), d)
+
+    def test_object_scene_goes_with_orbit_motion(self):
+        with pytest.raises(ValueError, match="go together"):
+            S.Preset(name="bad", width=64, height=48, focal=50.0, scene="object", motion="handheld")
+        with pytest.raises(ValueError, match="go together"):
+            S.Preset(name="bad", width=64, height=48, focal=50.0, scene="room", motion="orbit")
+        with pytest.raises(ValueError, match="orbit_angle"):
+            S.Preset(name="bad", width=64, height=48, focal=50.0, scene="object", motion="orbit",
+                     orbit_angle=(10.0, 5.0))
+
     def test_describe_preset(self):
         text = S.describe_preset("kitti_stereo")
         assert "baseline = 0.54" in text and "1242" in text

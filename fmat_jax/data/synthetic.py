@@ -90,8 +90,8 @@ class Preset:
     width: int
     height: int
     focal: float
-    scene: str  # "street" | "room"
-    motion: str  # "stereo" | "forward" | "handheld"
+    scene: str  # "street" | "room" | "object"
+    motion: str  # "stereo" | "forward" | "handheld" | "orbit"
     principal_offset: tuple[float, float] = (0.0, 0.0)  # principal point minus image centre (px)
     pairs_per_drive: int = 20
     focal_jitter: float = 0.01  # relative, per drive
@@ -110,6 +110,17 @@ class Preset:
     # hand-held motion (motion == "handheld"), per pair
     translation_range: tuple[float, float] = (0.05, 0.30)
     rotation: float = 8.0  # max |angle| about each camera axis
+    # orbit motion (motion == "orbit", scene == "object"), per pair: camera 1 fixates a point of an
+    # object; camera 2 stands on an arc about that point (a photographer walking around it) and
+    # fixates it again, up to an aiming error. The scene is built around the fixated point.
+    orbit_distance: tuple[float, float] = (2.0, 10.0)  # camera 1 to the fixated point (m)
+    orbit_angle: tuple[float, float] = (3.0, 25.0)  # |angle| walked about the point (deg)
+    orbit_axis_tilt: float = 10.0  # max tilt of the walk's axis from the vertical (deg)
+    orbit_radial: float = 0.15  # max relative change of the distance to the point
+    orbit_lift: float = 0.05  # max height change of camera 2, relative to the distance
+    orbit_aim: float = 3.0  # max aiming error of camera 2 (deg)
+    orbit_pitch: tuple[float, float] = (0.0, 25.0)  # camera 1 looks down by this much (deg)
+    orbit_roll: float = 3.0  # max |roll| of camera 1 (deg)
     # scene
     num_boxes: tuple[int, int] = (3, 8)
     box_distance: tuple[float, float] = (5.0, 40.0)
@@ -127,11 +138,25 @@ class Preset:
     description: str = ""
 
     def __post_init__(self) -> None:
-        if self.scene not in ("street", "room"):
-            raise ValueError(f"Preset {self.name!r}: scene must be 'street' or 'room', got {self.scene!r}")
-        if self.motion not in ("stereo", "forward", "handheld"):
+        if self.scene not in ("street", "room", "object"):
             raise ValueError(
-                f"Preset {self.name!r}: motion must be 'stereo', 'forward' or 'handheld', got {self.motion!r}"
+                f"Preset {self.name!r}: scene must be 'street', 'room' or 'object', got {self.scene!r}"
+            )
+        if self.motion not in ("stereo", "forward", "handheld", "orbit"):
+            raise ValueError(
+                f"Preset {self.name!r}: motion must be 'stereo', 'forward', 'handheld' or 'orbit', "
+                f"got {self.motion!r}"
+            )
+        if (self.scene == "object") != (self.motion == "orbit"):
+            raise ValueError(
+                f"Preset {self.name!r}: scene 'object' and motion 'orbit' go together (the object scene "
+                f"is built around the point the orbit fixates); got scene {self.scene!r}, motion {self.motion!r}"
+            )
+        lo, hi = self.orbit_angle
+        if not (0.0 <= lo <= hi <= 40.0) or not (0.0 < self.orbit_distance[0] <= self.orbit_distance[1]):
+            raise ValueError(
+                f"Preset {self.name!r}: expected 0 <= orbit_angle low <= high <= 40 deg and 0 < orbit_distance "
+                f"low <= high; got {self.orbit_angle}, {self.orbit_distance}"
             )
         if self.width < 8 or self.height < 8 or self.focal <= 0 or self.pairs_per_drive < 1:
             raise ValueError(
@@ -191,6 +216,28 @@ PRESETS: dict[str, Preset] = {
         description=(
             "TUM-like hand-held RGB-D camera: 640x480, f≈525 px; a room with furniture 1-5 m away; 6-DoF "
             "motion 5-30 cm and up to ±8° per axis; weak-texture surfaces; motion blur"
+        ),
+    ),
+    "walkaround": Preset(
+        name="walkaround",
+        width=640,
+        height=480,
+        focal=700.0,
+        focal_jitter=0.35,  # a different camera / zoom per drive: f in [455, 945] px
+        pp_jitter=8.0,
+        pairs_per_drive=10,
+        scene="object",
+        motion="orbit",
+        num_boxes=(1, 4),
+        noise_sigma=(0.5, 2.5),
+        blur_sigma=(0.3, 0.9),
+        motion_blur_prob=0.15,
+        motion_blur_px=(1.0, 4.0),
+        description=(
+            "A photographer walking around an object in front of a facade (the photo-collection / SfM "
+            "case, e.g. Strecha's fountain or Middlebury's temple): 640x480, f 455-945 px per drive; "
+            "camera 2 on an arc of 3-25° about the point camera 1 fixates, 2-10 m away, re-aimed within 3°; "
+            "ground, a central object group, a facade with relief 1-3x the distance behind it, sky"
         ),
     ),
 }
@@ -289,10 +336,47 @@ def _drive_calibration(p: Preset, seed: int, drive: int) -> dict[str, Any]:
     return out
 
 
+def _orbit_draw(p: Preset, rng: np.random.Generator) -> dict[str, Any]:
+    """The random draws of one orbit pair, in a fixed order (the pose rng's first draws, so the
+    scene builder can repeat them from a fresh pose rng).
+
+    Returns ``distance`` (camera 1 to the fixated point), ``cam_to_world`` (camera 1's axes in the
+    level world frame: y down, z forward), ``axis_world`` (unit axis of the walk), ``angle``
+    (signed, deg), ``radial`` (factor on the distance), ``lift`` (metres, along the world's y),
+    ``aim`` (camera 2's aiming error, a rotation in its own frame).
+    """
+    d = rng.uniform(*p.orbit_distance)
+    pitch = rng.uniform(*p.orbit_pitch)
+    roll = rng.uniform(-p.orbit_roll, p.orbit_roll)
+    cam_to_world = _rot_x(-pitch) @ _rot_z(roll)  # positive pitch looks down (y is down)
+    az = rng.uniform(0.0, 2 * np.pi)
+    tilt_axis = np.array([np.cos(az), 0.0, np.sin(az)])
+    axis_world = _rodrigues(tilt_axis, rng.uniform(0.0, p.orbit_axis_tilt)) @ np.array([0.0, -1.0, 0.0])
+    angle = rng.uniform(*p.orbit_angle) * (1.0 if rng.random() < 0.5 else -1.0)
+    radial = 1.0 + rng.uniform(-p.orbit_radial, p.orbit_radial)
+    lift = rng.uniform(-p.orbit_lift, p.orbit_lift) * d
+    aim = _rodrigues(_unit_vector(rng), rng.uniform(0.0, p.orbit_aim))
+    return {"distance": d, "cam_to_world": cam_to_world, "axis_world": axis_world, "angle": angle,
+            "radial": radial, "lift": lift, "aim": aim}
+
+
+def _orbit_pose(o: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """Camera 2 of an orbit draw: the point ``T = (0, 0, d)`` of camera 1's frame is fixated by both;
+    camera 2 is camera 1 rotated about the axis through ``T`` by ``angle``, its distance to ``T``
+    scaled by ``radial``, lifted by ``lift``, then turned by the aiming error."""
+    w2c = o["cam_to_world"].T
+    T = np.array([0.0, 0.0, o["distance"]])
+    Q = _rodrigues(w2c @ o["axis_world"], o["angle"])
+    centre = T - o["radial"] * (Q @ T) + o["lift"] * (w2c @ np.array([0.0, 1.0, 0.0]))
+    return Q @ o["aim"], centre
+
+
 def _pair_motion(p: Preset, rng: np.random.Generator, calib: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
     """Camera 2's orientation ``R21`` (its axes in camera 1's frame) and centre ``C2`` (metres)."""
     if p.motion == "stereo":
         return calib["rig"]
+    if p.motion == "orbit":
+        return _orbit_pose(_orbit_draw(p, rng))
     if p.motion == "forward":
         s = rng.uniform(*p.forward_range)
         yaw = rng.uniform(-p.yaw, p.yaw)
@@ -599,6 +683,73 @@ def _room_scene(p: Preset, rng: np.random.Generator, nt: int) -> tuple[_Scene, n
         sc.add_box(rng, (cx, h - sy / 2.0, cz), (sx, sy, sz), rng.uniform(-90, 90),
                    tex_size_m=(0.5, 2.0), contrast=contrast(), num_textures=nt)
         n_boxes -= 1
+    return sc, cam_to_world.T
+
+
+def _object_scene(
+    p: Preset, rng: np.random.Generator, nt: int, orbit: Mapping[str, Any]
+) -> tuple[_Scene, np.ndarray]:
+    """Ground, a group of boxes about the fixated point, a facade with relief behind it, sky.
+    Built in the level world frame of camera 1 (at the origin; y down, z forward) in units of the
+    orbit's distance ``d``, and kept clear of both cameras: every object stays within 0.7 d of the
+    fixated point horizontally, while the cameras stand at >= 0.85 d from it (``orbit_radial`` <=
+    0.15), and the ground is >= 0.25 d below camera 1. Returns the scene and the world-to-camera-1
+    rotation."""
+    sc = _Scene()
+    d = float(orbit["distance"])
+    cam_to_world = orbit["cam_to_world"]
+    T = d * cam_to_world[:, 2]  # the fixated point
+    hb = rng.uniform(0.25, 0.7) * d  # height of the main object
+    ground = max(T[1] + rng.uniform(0.3, 0.7) * hb, 0.25 * d)
+    # ground (normal up)
+    sc.add(rng, (-15 * d, ground, -5 * d), (1, 0, 0), (0, 0, 1), (30 * d, 30 * d), (0, -1, 0),
+           closed=False, tex_size_m=(0.3 * d, 1.5 * d), contrast=(0.5, 1.2), num_textures=nt)
+    # the main object, on the ground under the fixated point; sometimes a smaller one on top
+    sx, sz = rng.uniform(0.15, 0.4) * d, rng.uniform(0.15, 0.4) * d
+    yaw = rng.uniform(-90.0, 90.0)
+    sc.add_box(rng, (T[0], ground - hb / 2.0, T[2]), (sx, hb, sz), yaw,
+               tex_size_m=(0.15 * d, 0.6 * d), num_textures=nt)
+    if rng.random() < 0.5:
+        tx, ty, tz = sx * rng.uniform(0.3, 0.8), rng.uniform(0.1, 0.4) * d, sz * rng.uniform(0.3, 0.8)
+        sc.add_box(rng, (T[0], ground - hb - ty / 2.0, T[2]), (tx, ty, tz), yaw + rng.uniform(-30, 30),
+                   tex_size_m=(0.1 * d, 0.4 * d), num_textures=nt)
+    # smaller objects about it
+    n_boxes = int(rng.integers(p.num_boxes[0], p.num_boxes[1] + 1))
+    for _ in range(n_boxes * 4):  # attempts
+        if n_boxes == 0:
+            break
+        bx, bz = rng.uniform(0.08, 0.3) * d, rng.uniform(0.08, 0.3) * d
+        by = rng.uniform(0.1, 0.8) * d
+        ang = rng.uniform(0.0, 2 * np.pi)
+        rad = rng.uniform(0.2, 0.55) * d
+        cx, cz = T[0] + rad * np.cos(ang), T[2] + rad * np.sin(ang)
+        if rad + 0.5 * np.hypot(bx, bz) > 0.7 * d:
+            continue
+        sc.add_box(rng, (cx, ground - by / 2.0, cz), (bx, by, bz), rng.uniform(-90, 90),
+                   tex_size_m=(0.1 * d, 0.5 * d), num_textures=nt)
+        n_boxes -= 1
+    # facade behind the point, facing the camera, with relief (pillars, window frames, ledges)
+    psi = np.deg2rad(rng.uniform(-35.0, 35.0))
+    depth = rng.uniform(1.0, 3.0) * d
+    back_dir = np.array([np.sin(psi), 0.0, np.cos(psi)])
+    along = np.array([np.cos(psi), 0.0, -np.sin(psi)])
+    height = rng.uniform(1.5, 3.0) * d
+    centre = np.array([T[0], ground, T[2]]) + depth * back_dir  # foot of the facade under T
+    half_w = 6.0 * d
+    sc.add(rng, centre - half_w * along - np.array([0.0, height, 0.0]), along, (0, 1, 0), (2 * half_w, height),
+           -back_dir, closed=False, tex_size_m=(0.3 * d, 1.5 * d), num_textures=nt)
+    for _ in range(int(rng.integers(3, 9))):
+        w, h = rng.uniform(0.1, 0.8) * d, rng.uniform(0.1, 0.8) * d
+        a = rng.uniform(-2.0, 2.0) * d
+        b = rng.uniform(0.0, height - h)
+        pr = rng.uniform(0.03, 0.2) * d
+        c = centre + a * along - np.array([0.0, b + h / 2.0, 0.0]) - (pr / 2.0) * back_dir
+        sc.add_box(rng, c, (w, h, pr), np.degrees(psi), tex_size_m=(0.1 * d, 0.5 * d), num_textures=nt)
+    # sky: emissive, behind everything
+    far = 40.0 * d
+    sc.add(rng, (-4000.0 * d, -4000.0 * d, far), (1, 0, 0), (0, 1, 0), (8000.0 * d, 8000.0 * d), (0, 0, -1),
+           closed=False, tex_size_m=(4.0 * d, 20.0 * d), contrast=(0.2, 0.6), base=(0.55, 0.85),
+           emissive=True, backdrop=True, num_textures=nt)
     return sc, cam_to_world.T
 
 
@@ -936,7 +1087,8 @@ def render_pair(
     """Renders pair ``index`` of the synthetic set ``(preset, seed)``.
 
     Args:
-      preset: a name of ``PRESETS`` (``"kitti_stereo"``, ``"kitti_odometry"``, ``"tum_indoor"``)
+      preset: a name of ``PRESETS`` (``"kitti_stereo"``, ``"kitti_odometry"``, ``"tum_indoor"``,
+        ``"walkaround"``)
         or a :class:`Preset`.
       seed: set seed (non-negative int); with ``index`` it fixes every random draw.
       index: pair index (non-negative int); drives group ``preset.pairs_per_drive`` indices.
@@ -970,6 +1122,10 @@ def render_pair(
     srng = rngs["scene"]
     if p.scene == "street":
         scene, world_to_cam1 = _street_scene(p, srng, len(pool))
+    elif p.scene == "object":
+        # the scene is built around the point the orbit fixates: repeat the pose's first draws
+        orbit = _orbit_draw(p, _pair_rngs(p, seed, index)["pose"])
+        scene, world_to_cam1 = _object_scene(p, srng, len(pool), orbit)
     else:
         scene, world_to_cam1 = _room_scene(p, srng, len(pool))
     light = _unit_vector(srng)
