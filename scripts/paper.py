@@ -3,9 +3,10 @@
     python scripts/paper.py stereo          # train every row of Table 1 on kitti_stereo, then evaluate
     python scripts/paper.py odometry        # the same on kitti_odometry (F varies pair to pair)
     python scripts/paper.py tum             # the same on tum_indoor (640x480, indoor, hand-held)
+    python scripts/paper.py walkaround      # E2E-w8pt and SIFT+PointCN on walkaround (object photo pairs)
     python scripts/paper.py generalization  # the stereo models on the odometry test set, and the reverse
     python scripts/paper.py realdata        # every trained model on ../shared/realdata (synthetic training only)
-    python scripts/paper.py all             # stereo, odometry, generalization, tum, realdata
+    python scripts/paper.py all             # stereo, odometry, generalization, tum, walkaround, realdata
     python scripts/paper.py report          # docs/paper/: target checks, tables, figures from the runs
     python scripts/paper.py odometry tum report   # several, in the order given
     python scripts/paper.py stereo --dry_run   # print the commands, run nothing
@@ -57,6 +58,8 @@ PRESETS = {
     "odometry": {"data.preset": "kitti_odometry"},
     # 640x480 images: a 4:3 input of about the same pixel count as KITTI's 416x128
     "tum": {"data.preset": "tum_indoor", "data.image_size": (192, 256)},
+    # photographer walking around an object (the photo-collection case of the real pairs), 640x480
+    "walkaround": {"data.preset": "walkaround", "data.image_size": (192, 256)},
 }
 
 CONFIGS = {
@@ -103,6 +106,8 @@ STEPS = {
                  "deepf": 800, "sift_pointcn": 800},
     "tum": {"e2e_w8pt": 800, "e2e_w8pt_long": 1600, "e2e_w8pt_long_ft2x": 300, "e2e": 800,
             "deepf": 800, "sift_pointcn": 800},
+    # not a table of the paper: the synthetic world closest to ../shared/realdata, for the transfer
+    "walkaround": {"e2e_w8pt": 1600, "sift_pointcn": 800},
 }
 
 
@@ -441,7 +446,7 @@ def report(root: Path = ROOT, out: Path | None = None) -> Path:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("what", nargs="+", choices=["stereo", "odometry", "tum", "generalization", "realdata", "all", "report"],
+    p.add_argument("what", nargs="+", choices=[*STEPS, "generalization", "realdata", "all", "report"],
                    help="tables / steps to run, in this order ('all': every one but report)")
     p.add_argument("--dry_run", action="store_true", help="print the commands, run nothing")
     p.add_argument("--reeval", action="store_true", help="evaluate again even where results.json exists")
@@ -450,7 +455,7 @@ def main(argv=None) -> int:
     r = Runner(a.dry_run, a.reeval, a.python)
     todo = []
     for what in a.what:
-        todo += ["stereo", "odometry", "generalization", "tum", "realdata"] if what == "all" else [what]
+        todo += ["stereo", "odometry", "generalization", "tum", "walkaround", "realdata"] if what == "all" else [what]
     for what in todo:
         if what == "report":
             report()
