@@ -1,6 +1,6 @@
 """The synthetic world, measured: rendering speed and how the classical pipeline does on each preset.
 
-    python benchmarks/bench_synthetic.py [--pairs 20] [--presets kitti_stereo,kitti_odometry,tum_indoor]
+    python benchmarks/bench_synthetic.py [--pairs 20] [--presets kitti_stereo,kitti_odometry,tum_indoor,walkaround]
 
 Renders ``--pairs`` test-split pairs per preset at native size (one process), then runs SIFT
 (ratio 0.8) + RANSAC and + MAGSAC++ on them and scores with NSGD and the GT correspondences'
@@ -27,7 +27,7 @@ from fmat_jax.data import synthetic  # noqa: E402
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--pairs", type=int, default=20)
-    ap.add_argument("--presets", default="kitti_stereo,kitti_odometry,tum_indoor")
+    ap.add_argument("--presets", default="kitti_stereo,kitti_odometry,tum_indoor,walkaround")
     ap.add_argument("--seed", type=int, default=12345)
     args = ap.parse_args()
     cfg = baselines.ClassicalConfig()

@@ -241,8 +241,9 @@ class Runner:
                           [(r, run_dir(src, r)) for r in rows], data_overrides(dst), classical=False)
 
     def realdata(self) -> None:
-        ck = [(f"{t}/{r}", run_dir(t, r)) for t in STEPS for r in STEPS[t]
-              if (ROOT / run_dir(t, r) / "train_summary.json").is_file()]
+        # every trained run, and the test-time rows of a table (a run at another input size)
+        ck = [(f"{t}/{name}", entry) for t in STEPS for name, entry in eval_rows(t)
+              if (ROOT / run_dir(t, name.split("@")[0]) / "train_summary.json").is_file()]
         # the PriorF row comes from the stereo training set; native resolution only (the 416x128
         # "input" table would squash these 4:3 and 3:2 photographs), 2 pairs of pictures
         self.evaluate("configs/quickstart.py", Path("runs/paper/realdata"), ck,
