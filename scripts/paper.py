@@ -341,6 +341,32 @@ def compact_table(results: dict, resolution: str, rows: list[str] | None = None)
     return out
 
 
+def per_set_table(results: dict, resolution: str = "native") -> list[str]:
+    """M_ED median, M_EA and recall@.05 of every method on each image set of a results.json, as
+    markdown lines. The set of a pair is the first path component of its label (``set/img1 | ...``),
+    which is how ../shared/realdata is laid out; [] when there is only one set."""
+    import numpy as np
+
+    methods = results["resolutions"][resolution]["methods"]
+    sets = sorted({p["label"].split("/")[0] for m in methods.values() for p in m.get("pairs", [])
+                   if "/" in p.get("label", "")})
+    if len(sets) < 2:
+        return []
+    out = ["| method | " + " | ".join(f"{s}: M_ED med | M_EA | R@.05 | fail" for s in sets) + " |",
+           "|---|" + "---:|---:|---:|---:|" * len(sets)]
+    for name, m in methods.items():
+        cells = []
+        for st in sets:
+            prs = [p for p in m.get("pairs", []) if p.get("label", "").split("/")[0] == st]
+            ok = [p for p in prs if not p.get("failed")]
+            med = float(np.median([p["M_ED"] for p in ok])) if ok else None
+            ea = [p["M_EA"] for p in ok if p.get("M_EA") is not None and p["M_EA"] == p["M_EA"]]
+            rec = sum(1 for p in prs if not p.get("failed") and p["NSGD"] < 0.05) / len(prs) if prs else None
+            cells += [_num(med), _num(float(np.mean(ea)) if ea else None), _num(rec), str(len(prs) - len(ok))]
+        out.append(f"| {name} | " + " | ".join(cells) + " |")
+    return out
+
+
 def _val_curves(table: str, path: Path, root: Path = ROOT) -> bool:
     import matplotlib
     matplotlib.use("Agg")
@@ -420,6 +446,10 @@ def report(root: Path = ROOT, out: Path | None = None) -> Path:
             lines += [f"Table 1, {resolution} resolution "
                       f"({results['resolutions'][resolution].get('num_pairs')} pairs):", ""]
             lines += compact_table(results, resolution) + [""]
+            by_set = per_set_table(results, resolution)
+            if by_set:
+                lines += [f"Per image set ({resolution}; M_EA over the pairs with EA-inliers, failures left out "
+                          "of M_ED and M_EA, counted in R@.05):", ""] + by_set + [""]
         if title in STEPS:
             if _val_curves(title, out / f"{key}_val_curves.png", root):
                 lines += [f"![validation curves]({key}_val_curves.png)", ""]

@@ -152,6 +152,27 @@ def test_best_deepf_and_compact_table(paper):
     assert "| 50% | 100% |" in table[2]
 
 
+def test_per_set_table(paper):
+    def pair(st, med, nsgd, failed=False):
+        return {"label": f"{st}/a.png | {st}/b.png", "failed": failed, "M_ED": med, "M_EA": 1.0, "NSGD": nsgd}
+
+    res = _results({"sift_ransac": {}, "e2e_w8pt": {}})
+    res["resolutions"]["native"]["methods"]["sift_ransac"]["pairs"] = [
+        pair("fountain", 1.0, 0.01), pair("fountain", 3.0, 0.01), pair("temple", 5.0, 0.2),
+        pair("temple", None, 1.0, failed=True)]
+    res["resolutions"]["native"]["methods"]["e2e_w8pt"]["pairs"] = [
+        pair("fountain", 7.0, 0.01), pair("fountain", 9.0, 0.01), pair("temple", 0.5, 0.01), pair("temple", 0.7, 0.01)]
+    lines = paper.per_set_table(res)
+    assert lines[0].startswith("| method | fountain: M_ED med") and "temple: M_ED med" in lines[0]
+    # fountain: median 2, recall 1, no failure; temple: median of the pair that did not fail, recall 0, 1 failure
+    assert lines[2] == "| sift_ransac | 2 | 1 | 1 | 0 | 5 | 1 | 0 | 1 |"
+    assert lines[3] == "| e2e_w8pt | 8 | 1 | 1 | 0 | 0.6 | 1 | 1 | 0 |"
+    # one set only: no table
+    for m in res["resolutions"]["native"]["methods"].values():
+        m["pairs"] = [p for p in m["pairs"] if p["label"].startswith("fountain")]
+    assert paper.per_set_table(res) == []
+
+
 @pytest.mark.parametrize("value", [("native",), (192, 256), ("native", "input"), ()])
 def test_tuple_flags_round_trip(paper, value):
     """What the script writes on the command line is read back as the same tuple (ml_collections literal_eval)."""
