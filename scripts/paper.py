@@ -30,6 +30,7 @@ deepf_le             DeepF + l_e (configs/deepf_le.py)
 sift_pointcn         SIFT matches + PointCN + weighted 8-point (configs/sift_pointcn.py)
 e2e_w8pt_ft2x        e2e_w8pt fine-tuned at twice its input size (train.init_from; size-free model)
 e2e_w8pt_ft2x_long   e2e_w8pt_ft2x trained further at 2x (a second cosine cycle)
+e2e_w8pt_ft3x        e2e_w8pt_ft2x fine-tuned at three times the input size
 e2e_w8pt_long        e2e_w8pt trained further at its own size (a second cosine cycle)
 e2e_w8pt_long_ft2x   e2e_w8pt_long fine-tuned at twice its input size
 e2e_w8pt@2x          e2e_w8pt evaluated at twice its input size, without retraining (eval-only row)
@@ -80,6 +81,8 @@ FINETUNE = {
     "e2e_w8pt_ft2x": ("e2e_w8pt", 2, 3e-4),
     # ... and that run trained further at 2x (a second cosine cycle, lower peak)
     "e2e_w8pt_ft2x_long": ("e2e_w8pt_ft2x", 2, 2e-4),
+    # e2e_w8pt_ft2x at three times the table's input size
+    "e2e_w8pt_ft3x": ("e2e_w8pt_ft2x", 3, 2e-4),
     # e2e_w8pt trained further at its own size (a second cosine cycle)
     "e2e_w8pt_long": ("e2e_w8pt", 1, 5e-4),
     # e2e_w8pt_long at twice its input size
@@ -100,9 +103,9 @@ TEST_TIME = {"e2e_w8pt@2x": ("e2e_w8pt", 2)}
 # rows per table and their training steps (batch 8). 800 steps = 8 epochs of 800 pairs; the
 # weighted-8-point E2E gets more on the varying-F presets, where it is still improving at 800.
 STEPS = {
-    "stereo": {"e2e_w8pt": 800, "e2e_w8pt_ft2x": 300, "e2e_w8pt_ft2x_long": 400, "e2e": 800,
-               "e2e_no_le": 800, "deepf": 800, "deepf_le": 800, "sift_pointcn": 800},
-    "odometry": {"e2e_w8pt": 2800, "e2e_w8pt_ft2x": 300, "e2e_w8pt_ft2x_long": 500, "e2e": 800,
+    "stereo": {"e2e_w8pt": 800, "e2e_w8pt_ft2x": 300, "e2e_w8pt_ft2x_long": 400, "e2e_w8pt_ft3x": 250,
+               "e2e": 800, "e2e_no_le": 800, "deepf": 800, "deepf_le": 800, "sift_pointcn": 800},
+    "odometry": {"e2e_w8pt": 2800, "e2e_w8pt_ft2x": 300, "e2e_w8pt_ft3x": 250, "e2e": 800,
                  "deepf": 800, "sift_pointcn": 800},
     "tum": {"e2e_w8pt": 800, "e2e_w8pt_long": 1600, "e2e_w8pt_long_ft2x": 300, "e2e": 800,
             "deepf": 800, "sift_pointcn": 800},

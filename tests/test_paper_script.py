@@ -119,6 +119,7 @@ def test_eval_rows_and_fine_tune_overrides(paper):
     assert ft["data.image_size"] == tuple(2 * v for v in paper.input_size("odometry"))
     assert ft["loss.f_loss_start"] == 0.0 and ft["optim.learning_rate"] == 3e-4
     # a chain: ft2x_long continues ft2x at the same (2x) size; long continues at the table's size
+    assert paper.train_overrides("odometry", "e2e_w8pt_ft3x")["data.image_size"] == (384, 1248)
     ft_long = paper.train_overrides("stereo", "e2e_w8pt_ft2x_long")
     assert ft_long["train.init_from"] == "runs/paper/stereo/e2e_w8pt_ft2x"
     assert ft_long["data.image_size"] == (256, 832)
