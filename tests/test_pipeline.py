@@ -516,3 +516,22 @@ class TestSources:
         assert m.sum() > 0
         d = gtm.symmetric_epipolar_sq(ex["F"].astype(float), ex["points1"][m].astype(float), ex["points2"][m].astype(float))
         assert np.median(d) < 1e-3
+
+    def test_mixed_synthetic_presets(self, tmp_path):
+        """``preset = "a+b"``: each split takes half its pairs from each preset, interleaved, and
+        they are the first pairs of each preset's own set."""
+        pytest.importorskip("fmat_jax.data.render")
+        from fmat_jax.data.sources import load_splits, synthetic_presets
+
+        base = dict(source="synthetic", seed=0, image_scale=0.1, cache_dir=str(tmp_path), progress=False)
+        mixed = load_splits(dict(base, preset="tum_indoor + walkaround", num_train=3, num_val=2, num_test=0))
+        assert [len(mixed[k]) for k in ("train", "val", "test")] == [3, 2, 0]
+        assert [r.extra["preset"] for r in mixed["train"]] == ["tum_indoor", "walkaround", "tum_indoor"]
+        assert [r.extra["index"] for r in mixed["train"]] == [0, 0, 1]
+        single = load_splits(dict(base, preset="walkaround", num_train=1, num_val=1, num_test=0))
+        np.testing.assert_array_equal(single["train"][0].F, mixed["train"][1].F)
+        np.testing.assert_array_equal(single["val"][0].F, mixed["val"][1].F)
+        assert synthetic_presets("kitti_stereo") == ["kitti_stereo"]
+        for bad in ("tum_indoor+", "walkaround+walkaround", "walkaround+kitti"):
+            with pytest.raises(ValueError, match="data.preset"):
+                synthetic_presets(bad)

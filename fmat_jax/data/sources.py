@@ -8,7 +8,10 @@ all sources        ``source`` ("synthetic" | "manifest" | "kitti_raw" | "fmbench
                    ``num_train`` / ``num_val`` / ``num_test`` (1600 / 200 / 200; real sources keep
                    at most that many, evenly spaced), ``cache_dir`` ("cache"), ``progress`` (True)
 synthetic          ``preset``, ``image_scale`` (1.0), ``render_workers`` (1): rendered (or reused)
-                   by ``render.render_splits`` into ``cache_dir``
+                   by ``render.render_splits`` into ``cache_dir``. ``preset = "a+b"`` mixes
+                   presets: every split takes ``num // k`` pairs of each of the ``k`` presets
+                   (the first ones get the remainder), interleaved a, b, a, b, …; they are the
+                   same pairs as the first ones of each preset's own set (same cache)
 manifest           ``manifest_train`` / ``manifest_val`` / ``manifest_test`` (unset or "" → empty)
 kitti_raw          ``root``, ``date``, ``drives`` (list → split by ``split_fractions``, or a dict
                    ``{split: [drives]}``), ``mode`` ("stereo" | "temporal"), ``step`` (1),
@@ -113,6 +116,33 @@ def _gt(cfg: Any, splits: dict[str, list[PairRecord]]) -> dict[str, list[PairRec
     return {s: ensure_gt_matches(r, cache, **kw) if r else [] for s, r in splits.items()}
 
 
+def _interleave(lists: Sequence[list]) -> list:
+    """Round-robin merge ``[a0, b0, a1, b1, …]`` of lists of any lengths (the rest of the longer ones last)."""
+    out = []
+    for i in range(max((len(x) for x in lists), default=0)):
+        out.extend(x[i] for x in lists if i < len(x))
+    return out
+
+
+def synthetic_presets(preset: Any) -> list[str]:
+    """The preset names of ``data.preset``: one name, or several joined by ``+`` (a mixed set).
+
+    Raises:
+      ValueError: an empty or repeated name, or one that is not a preset (naming the known ones).
+    """
+    from fmat_jax.data.synthetic import get_preset
+
+    names = [n.strip() for n in str(preset).split("+")]
+    if any(not n for n in names) or len(set(names)) != len(names):
+        raise ValueError(f"data.preset: expected a preset name or distinct names joined by '+', got {preset!r}")
+    for n in names:
+        try:
+            get_preset(n)
+        except ValueError as e:
+            raise ValueError(f"data.preset {preset!r}: {e}") from None
+    return names
+
+
 def _synthetic(cfg: Any) -> dict[str, list[PairRecord]]:
     from fmat_jax.data.render import render_splits  # heavy; only needed here
 
@@ -120,16 +150,22 @@ def _synthetic(cfg: Any) -> dict[str, list[PairRecord]]:
     preset = _get(cfg, "preset")
     if preset is None:
         raise ValueError("data.preset: required for source 'synthetic'")
-    manifests = render_splits(
-        preset,
-        int(_get(cfg, "seed", 0)),
-        Path(_get(cfg, "cache_dir", "cache")),
-        sizes=tuple(sizes[s] for s in SPLITS),
-        image_scale=float(_get(cfg, "image_scale", 1.0)),
-        progress=bool(_get(cfg, "progress", True)),
-        workers=int(_get(cfg, "render_workers", 1)),
-    )
-    return {s: read_manifest(manifests[s]) if s in manifests and sizes[s] > 0 else [] for s in SPLITS}
+    names = synthetic_presets(preset)
+    k = len(names)
+    per_preset = []
+    for i, name in enumerate(names):
+        n = {s: sizes[s] // k + (1 if i < sizes[s] % k else 0) for s in SPLITS}
+        manifests = render_splits(
+            name,
+            int(_get(cfg, "seed", 0)),
+            Path(_get(cfg, "cache_dir", "cache")),
+            sizes=tuple(n[s] for s in SPLITS),
+            image_scale=float(_get(cfg, "image_scale", 1.0)),
+            progress=bool(_get(cfg, "progress", True)),
+            workers=int(_get(cfg, "render_workers", 1)),
+        )
+        per_preset.append({s: read_manifest(manifests[s]) if s in manifests and n[s] > 0 else [] for s in SPLITS})
+    return {s: _interleave([p[s] for p in per_preset]) for s in SPLITS}
 
 
 def _manifest(cfg: Any) -> dict[str, list[PairRecord]]:
