@@ -4,9 +4,10 @@
     python scripts/paper.py odometry        # the same on kitti_odometry (F varies pair to pair)
     python scripts/paper.py tum             # the same on tum_indoor (640x480, indoor, hand-held)
     python scripts/paper.py walkaround      # E2E-w8pt and SIFT+PointCN on walkaround (object photo pairs)
+    python scripts/paper.py photos          # SIFT+PointCN on walkaround + tum_indoor mixed
     python scripts/paper.py generalization  # the stereo models on the odometry test set, and the reverse
     python scripts/paper.py realdata        # every trained model on ../shared/realdata (synthetic training only)
-    python scripts/paper.py all             # stereo, odometry, generalization, tum, walkaround, realdata
+    python scripts/paper.py all             # stereo, odometry, generalization, tum, walkaround, photos, realdata
     python scripts/paper.py report          # docs/paper/: target checks, tables, figures from the runs
     python scripts/paper.py odometry tum report   # several, in the order given
     python scripts/paper.py stereo --dry_run   # print the commands, run nothing
@@ -61,6 +62,8 @@ PRESETS = {
     "tum": {"data.preset": "tum_indoor", "data.image_size": (192, 256)},
     # photographer walking around an object (the photo-collection case of the real pairs), 640x480
     "walkaround": {"data.preset": "walkaround", "data.image_size": (192, 256)},
+    # both 640x480 photo-like worlds mixed (half the pairs of every split from each)
+    "photos": {"data.preset": "walkaround+tum_indoor", "data.image_size": (192, 256)},
 }
 
 CONFIGS = {
@@ -111,6 +114,8 @@ STEPS = {
             "deepf": 800, "sift_pointcn": 800},
     # not a table of the paper: the synthetic world closest to ../shared/realdata, for the transfer
     "walkaround": {"e2e_w8pt": 1600, "sift_pointcn": 800},
+    # not a table of the paper: walkaround + tum_indoor mixed, for the real pairs (fountain + temple)
+    "photos": {"sift_pointcn": 800},
 }
 
 
@@ -489,7 +494,7 @@ def main(argv=None) -> int:
     r = Runner(a.dry_run, a.reeval, a.python)
     todo = []
     for what in a.what:
-        todo += ["stereo", "odometry", "generalization", "tum", "walkaround", "realdata"] if what == "all" else [what]
+        todo += ["stereo", "odometry", "generalization", "tum", "walkaround", "photos", "realdata"] if what == "all" else [what]
     for what in todo:
         if what == "report":
             report()
