@@ -108,7 +108,7 @@ TEST_TIME = {"e2e_w8pt@2x": ("e2e_w8pt", 2)}
 STEPS = {
     "stereo": {"e2e_w8pt": 800, "e2e_w8pt_ft2x": 300, "e2e_w8pt_ft2x_long": 400, "e2e_w8pt_ft3x": 250,
                "e2e": 800, "e2e_no_le": 800, "deepf": 800, "deepf_le": 800, "sift_pointcn": 800},
-    "odometry": {"e2e_w8pt": 2800, "e2e_w8pt_ft2x": 300, "e2e_w8pt_ft3x": 250, "e2e": 800,
+    "odometry": {"e2e_w8pt": 2800, "e2e_w8pt_ft2x": 300, "e2e_w8pt_ft3x": 150, "e2e": 800,
                  "deepf": 800, "sift_pointcn": 800},
     "tum": {"e2e_w8pt": 800, "e2e_w8pt_long": 1600, "e2e_w8pt_long_ft2x": 300, "e2e": 800,
             "deepf": 800, "sift_pointcn": 800},
@@ -421,6 +421,19 @@ def _small_copy(src: Path, dst: Path, width: int = 1400) -> None:
 PICTURE_ROWS = ("sift_ransac", "e2e_w8pt_ft2x", "odometry/e2e_w8pt_ft2x", "sift_pointcn", "odometry/sift_pointcn")
 
 
+def _steps_cell(root: Path, table: str, row: str) -> str:
+    """```row` N`` (steps trained, from its train_summary.json; a fine-tune row names its source),
+    or the planned budget marked "not trained yet"."""
+    planned = STEPS[table][row]
+    summary = root / run_dir(table, row) / "train_summary.json"
+    try:
+        done = int(json.loads(summary.read_text())["step"])
+    except (OSError, ValueError, KeyError):
+        return f"`{row}` {planned} (not trained yet)"
+    extra = f" after `{FINETUNE[row][0]}`, at {FINETUNE[row][1]}x" if row in FINETUNE else ""
+    return f"`{row}` {done}{extra}" + ("" if done >= planned else f" (of {planned} planned)")
+
+
 def report(root: Path = ROOT, out: Path | None = None) -> Path:
     """Write ``docs/paper/README.md`` (target checks + every results.md) and its figures.
 
@@ -448,7 +461,7 @@ def report(root: Path = ROOT, out: Path | None = None) -> Path:
         key = title.replace("generalization: ", "gen_")
         lines += [f"## {title}", ""]
         if title in STEPS:
-            lines += ["Training steps (batch 8): " + ", ".join(f"`{r}` {s}" for r, s in STEPS[title].items()), ""]
+            lines += ["Training steps (batch 8): " + ", ".join(_steps_cell(root, title, r) for r in STEPS[title]), ""]
             lines += ["Targets:", ""] + target_lines(results)
         for resolution in results["resolutions"]:
             lines += [f"Table 1, {resolution} resolution "

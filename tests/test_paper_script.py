@@ -100,8 +100,16 @@ def test_report_from_a_finished_eval(paper, tmp_path):
     (run / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in [
         {"step": 10, "loss": 1.0}, {"step": 10, "val/M_ED_median": 3.0, "val/recall@0.05": 0.5},
         {"step": 20, "val/M_ED_median": 2.0, "val/recall@0.05": 0.7}]))
+    (run / "train_summary.json").write_text(json.dumps({"step": 20}))
+    ft = tmp_path / "runs" / "paper" / "stereo" / "e2e_w8pt_ft2x"
+    ft.mkdir(parents=True)
+    (ft / "train_summary.json").write_text(json.dumps({"step": 300}))
     path = paper.report(root=tmp_path)
     text = path.read_text()
+    # steps as trained (a stopped run says so), fine-tune rows with their source, missing runs marked
+    assert f"`e2e_w8pt` 20 (of {paper.STEPS['stereo']['e2e_w8pt']} planned)" in text
+    assert "`e2e_w8pt_ft2x` 300 after `e2e_w8pt`, at 2x" in text
+    assert f"`deepf` {paper.STEPS['stereo']['deepf']} (not trained yet)" in text
     assert "best E2E vs SIFT+RANSAC" in text and "Not evaluated yet" in text  # odometry/tum missing
     pic = cv2.imread(str(path.parent / "stereo_pair000_e2e_w8pt_ft2x.jpg"))
     assert pic is not None and pic.shape[1] == 800
