@@ -418,7 +418,8 @@ def _small_copy(src: Path, dst: Path, width: int = 1400) -> None:
 
 
 # epipolar-line pictures copied into the report (first test pair, native): the first three present
-PICTURE_ROWS = ("sift_ransac", "e2e_w8pt_ft2x", "odometry/e2e_w8pt_ft2x", "sift_pointcn", "odometry/sift_pointcn")
+PICTURE_ROWS = ("sift_ransac", "e2e_w8pt_ft3x", "e2e_w8pt_ft2x", "walkaround/e2e_w8pt", "walkaround/sift_pointcn",
+                "odometry/e2e_w8pt_ft2x", "sift_pointcn", "odometry/sift_pointcn")
 
 
 def _steps_cell(root: Path, table: str, row: str) -> str:
