@@ -132,7 +132,6 @@ def init_params_from(path: str | os.PathLike, like: Any) -> Any:
         (the first differing paths and shapes are named).
     """
     from fmat_jax.checkpoint import restore_for_inference
-
     from fmat_jax.models import param_shape_differences
 
     params, _ = restore_for_inference(path)

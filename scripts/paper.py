@@ -171,14 +171,17 @@ def data_overrides(table: str) -> dict:
     return {**PRESETS[table], **DATA}
 
 
-def _done(workdir: Path, steps: int) -> bool:
-    summary = workdir / "train_summary.json"
-    if not summary.is_file():
-        return False
+def trained_steps(workdir: Path) -> int | None:
+    """Steps a run reached, from its train_summary.json (None: no summary, or unreadable)."""
     try:
-        return int(json.loads(summary.read_text())["step"]) >= steps
-    except (ValueError, KeyError):
-        return False
+        return int(json.loads((workdir / "train_summary.json").read_text())["step"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _done(workdir: Path, steps: int) -> bool:
+    done = trained_steps(workdir)
+    return done is not None and done >= steps
 
 
 def evaluated_rows(results_json: Path) -> set[str]:
@@ -217,7 +220,8 @@ class Runner:
                  manifest: Path | None = None, classical: bool = True) -> None:
         rj = ROOT / out / "results.json"
         if rj.is_file() and not self.reeval:
-            missing = [n for n, _ in checkpoints if n not in evaluated_rows(rj)]
+            have = evaluated_rows(rj)
+            missing = [n for n, _ in checkpoints if n not in have]
             if not missing:
                 print(f"[paper] {out}: evaluated already (--reeval to redo)", flush=True)
                 return
@@ -426,10 +430,8 @@ def _steps_cell(root: Path, table: str, row: str) -> str:
     """```row` N`` (steps trained, from its train_summary.json; a fine-tune row names its source),
     or the planned budget marked "not trained yet"."""
     planned = STEPS[table][row]
-    summary = root / run_dir(table, row) / "train_summary.json"
-    try:
-        done = int(json.loads(summary.read_text())["step"])
-    except (OSError, ValueError, KeyError):
+    done = trained_steps(root / run_dir(table, row))
+    if done is None:
         return f"`{row}` {planned} (not trained yet)"
     extra = f" after `{FINETUNE[row][0]}`, at {FINETUNE[row][1]}x" if row in FINETUNE else ""
     return f"`{row}` {done}{extra}" + ("" if done >= planned else f" (of {planned} planned)")

@@ -1124,7 +1124,7 @@ def render_pair(
         scene, world_to_cam1 = _street_scene(p, srng, len(pool))
     elif p.scene == "object":
         # the scene is built around the point the orbit fixates: repeat the pose's first draws
-        orbit = _orbit_draw(p, _pair_rngs(p, seed, index)["pose"])
+        orbit = _orbit_draw(p, rngs["pose"])  # pair_geometry drew from its own copy of this stream
         scene, world_to_cam1 = _object_scene(p, srng, len(pool), orbit)
     else:
         scene, world_to_cam1 = _room_scene(p, srng, len(pool))
