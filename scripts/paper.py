@@ -86,6 +86,10 @@ FINETUNE = {
     "e2e_w8pt_ft2x_long": ("e2e_w8pt_ft2x", 2, 2e-4),
     # e2e_w8pt_ft2x at three times the table's input size
     "e2e_w8pt_ft3x": ("e2e_w8pt_ft2x", 3, 2e-4),
+    # ... and that run trained further at 3x (a second cosine cycle, lower peak)
+    "e2e_w8pt_ft3x_long": ("e2e_w8pt_ft3x", 3, 1.5e-4),
+    # ... and a third cosine cycle at 3x (lower peak again)
+    "e2e_w8pt_ft3x_long2": ("e2e_w8pt_ft3x_long", 3, 1e-4),
     # e2e_w8pt trained further at its own size (a second cosine cycle)
     "e2e_w8pt_long": ("e2e_w8pt", 1, 5e-4),
     # e2e_w8pt_long at twice its input size
@@ -108,8 +112,9 @@ TEST_TIME = {"e2e_w8pt@2x": ("e2e_w8pt", 2)}
 STEPS = {
     "stereo": {"e2e_w8pt": 800, "e2e_w8pt_ft2x": 300, "e2e_w8pt_ft2x_long": 400, "e2e_w8pt_ft3x": 250,
                "e2e": 800, "e2e_no_le": 800, "deepf": 800, "deepf_le": 800, "sift_pointcn": 800},
-    "odometry": {"e2e_w8pt": 2800, "e2e_w8pt_ft2x": 300, "e2e_w8pt_ft3x": 150, "e2e": 800,
-                 "deepf": 800, "sift_pointcn": 800},
+    "odometry": {"e2e_w8pt": 2800, "e2e_w8pt_ft2x": 300, "e2e_w8pt_ft3x": 150,
+                 "e2e_w8pt_ft3x_long": 250, "e2e_w8pt_ft3x_long2": 250, "e2e": 800, "deepf": 800,
+                 "sift_pointcn": 800},
     "tum": {"e2e_w8pt": 800, "e2e_w8pt_long": 1600, "e2e_w8pt_long_ft2x": 300, "e2e": 800,
             "deepf": 800, "sift_pointcn": 800},
     # not a table of the paper: the synthetic world closest to ../shared/realdata, for the transfer
@@ -422,8 +427,9 @@ def _small_copy(src: Path, dst: Path, width: int = 1400) -> None:
 
 
 # epipolar-line pictures copied into the report (first test pair, native): the first three present
-PICTURE_ROWS = ("sift_ransac", "e2e_w8pt_ft3x", "e2e_w8pt_ft2x", "walkaround/e2e_w8pt", "walkaround/sift_pointcn",
-                "odometry/e2e_w8pt_ft2x", "sift_pointcn", "odometry/sift_pointcn")
+PICTURE_ROWS = ("sift_ransac", "e2e_w8pt_ft3x_long", "e2e_w8pt_ft3x", "e2e_w8pt_long_ft2x", "e2e_w8pt_ft2x",
+                "walkaround/e2e_w8pt", "walkaround/sift_pointcn", "odometry/e2e_w8pt_ft2x", "sift_pointcn",
+                "odometry/sift_pointcn")
 
 
 def _steps_cell(root: Path, table: str, row: str) -> str:
