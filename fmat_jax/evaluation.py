@@ -9,10 +9,13 @@ Rows ("methods") of the tables:
   images; a failure, ``ok=False``, is recorded as a failure, never dropped);
 * every trained run: the ``workdir`` run (named ``run_name``, e.g. the config file stem) and the
   ``config.eval.checkpoints`` entries ``"name=path"``, through :func:`fmat_jax.predict.load_predictor`
-  (the run's own saved config builds its model);
+  (the run's own saved config builds its model; ``"name=path@HxW"`` runs it at another input size,
+  ``"name=path?consensus_hypotheses=512&consensus_threshold_px=2"`` with other values of the
+  parameter-free head fields, :data:`fmat_jax.predict.INFERENCE_FIELDS`);
 * ``<run>+MAGSAC`` (``config.eval.net_magsac``): the run's putative correspondences with weight
   above ``config.eval.net_min_weight`` fed to MAGSAC++ (:func:`fmat_jax.baselines.estimate_from_matches`)
-  — whether the network's *matches* are good, independently of its F head;
+  — whether the network's *matches* are good, independently of its F head (not for entries with
+  head overrides: their matches are those of the same run without them);
 * ``PriorF``: one constant F of the mean *training* geometry (see :func:`compute_prior`), the
   score a network reaches by memorizing the training distribution without looking at the images;
 * ``GroundTruth``: F_gt itself, the floor set by the noise of the GT points.
@@ -65,7 +68,7 @@ from fmat_jax.data.gt_matches import ensure_gt_matches, symmetric_epipolar_sq
 from fmat_jax.data.manifest import PairRecord, load_matches, read_manifest
 from fmat_jax.data.pipeline import load_native, rescale_fundamental_np, resize_matrix_np, transform_points_np
 from fmat_jax.data.sources import SPLITS, load_splits
-from fmat_jax.predict import Predictor, load_predictor
+from fmat_jax.predict import Predictor, load_predictor, parse_overrides
 
 __all__ = [
     "RESOLUTIONS",
@@ -568,12 +571,15 @@ def load_runs(config: ml_collections.ConfigDict, workdir: str | os.PathLike | No
     for entry in _eval_settings(config)["checkpoints"]:
         name, sep, path = str(entry).partition("=")
         if not sep or not name.strip() or not path.strip():
-            raise ValueError(f"eval.checkpoints: expected entries 'name=path' or 'name=path@HxW', found {entry!r}")
-        path, size = path.strip(), None
+            raise ValueError(f"eval.checkpoints: expected entries 'name=path', 'name=path@HxW' or "
+                             f"'name=path[@HxW]?field=value&...', found {entry!r}")
+        path, _, query = path.strip().partition("?")
+        overrides = parse_overrides(query, f"eval.checkpoints entry {entry!r}")
+        size = None
         m = re.fullmatch(r"(.+)@(\d+x\d+)", path)
         if m:
             path, size = m.group(1), m.group(2)
-        runs.append((name.strip(), path, load_predictor(path, image_size=size)))
+        runs.append((name.strip(), path, load_predictor(path, image_size=size, overrides=overrides)))
     names = [r[0] for r in runs]
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:
@@ -963,7 +969,7 @@ def evaluate(
         methods.append(_Learned(name, predictor))
     if e["net_magsac"]:
         for name, _, predictor in runs:
-            if _has_matches(predictor):
+            if _has_matches(predictor) and not predictor.overrides:  # same matches as the plain entry
                 methods.append(_LearnedMagsac(f"{name}+MAGSAC", predictor, cfg, e["net_min_weight"]))
     if prior is not None:
         methods.append(_Prior(PRIOR, prior))

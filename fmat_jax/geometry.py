@@ -36,6 +36,8 @@ __all__ = [
     "enforce_rank2",
     "hartley_normalize",
     "weighted_eight_point",
+    "sampson_residual",
+    "consensus_eight_point",
     "epipolar_lines",
     "resize_matrix",
     "rescale_fundamental",
@@ -335,6 +337,119 @@ def weighted_eight_point(
     if rank2:
         Fn = enforce_rank2(Fn)
     return normalize_maxabs(T2.T @ Fn @ T1)
+
+
+def sampson_residual(F: jax.Array, pts1: jax.Array, pts2: jax.Array) -> jax.Array:
+    """Sampson distance (first-order geometric error, H&Z eq. 11.9), not squared.
+
+    :func:`fmat_jax.metrics.sampson_distance` is its square (with F max-abs normalized first).
+
+    Args:
+      F: ``(3, 3)``; pts1, pts2: ``(N, 2)`` in the coordinates of ``F``.
+    Returns:
+      ``(N,)`` ``|x2ᵀ F x1| / sqrt((F x1)₀² + (F x1)₁² + (Fᵀ x2)₀² + (Fᵀ x2)₁²)`` (``+1e-12``
+      inside both roots, so it is finite and differentiable at zero residual and for F = 0).
+    """
+    F = _float(_check_shape(F, (3, 3), "F"))
+    pts1 = _float(_check_shape(pts1, (None, 2), "pts1"))
+    pts2 = _float(_check_shape(pts2, (None, 2), "pts2"))
+    _check_same_length(pts1, pts2, "pts1", "pts2")
+    x1, x2 = to_homogeneous(pts1), to_homogeneous(pts2)
+    l2 = x1 @ F.T
+    l1 = x2 @ F
+    r = jnp.sum(x2 * l2, axis=1)
+    den = l2[:, 0] ** 2 + l2[:, 1] ** 2 + l1[:, 0] ** 2 + l1[:, 1] ** 2
+    return jnp.sqrt(r**2 / (den + _TINY) + _TINY)
+
+
+def consensus_eight_point(
+    pts1: jax.Array,
+    pts2: jax.Array,
+    weights: jax.Array,
+    key: jax.Array,
+    *,
+    hypotheses: int = 512,
+    threshold: float = 2.0,
+    top: int = 8,
+    refine_iters: int = 4,
+    rank2: bool = True,
+) -> tuple[jax.Array, jax.Array]:
+    """Weight-guided hypothesize-and-verify 8-point with local refinement, all in ``jnp``.
+
+    A fixed-budget RANSAC whose sampling and scoring use learned weights, so it jits, vmaps
+    and has a gradient through its final refit:
+
+    1. ``hypotheses`` minimal sets of 8 correspondences, drawn without replacement with
+       probability ∝ ``weights`` (Gumbel top-k; the weight-guided sampling of NG-RANSAC,
+       Brachmann & Rother 2019), each solved by the normalized 8-point (H&Z Alg. 11.1).
+    2. Score of a hypothesis: ``Σ_i w_i max(0, 1 − (d_i/τ)²)``, ``d_i`` the Sampson distance
+       (H&Z eq. 11.9, :func:`sampson_residual`) and ``τ = threshold`` (MSAC's truncated
+       quadratic, Torr & Zisserman 2000, weighted by the learned weights).
+    3. The ``top`` best are refined by ``refine_iters`` rounds of :func:`weighted_eight_point`
+       with weights ``w_i max(0, 1 − (d_i/τ)²)`` under the current estimate (the local
+       optimization of LO-RANSAC, Chum et al. 2003), re-scored, and the best is returned.
+
+    The choice of hypothesis is piecewise constant in the inputs; the gradient flows through
+    the chosen hypothesis and its refinement (finite for degenerate input, as for
+    :func:`weighted_eight_point`). Fewer than 8 non-zero weights, or none, still give a
+    finite F (the sets then contain zero-weight points).
+
+    Args:
+      pts1, pts2: ``(N, 2)`` correspondences, ``N >= 8``, in the units of ``threshold``.
+      weights: ``(N,)`` non-negative (negative values are treated as 0).
+      key: PRNG key of the sampling (a fixed key gives a deterministic estimator).
+      hypotheses: number of minimal sets (static).
+      threshold: ``τ``, inlier scale of the Sampson distance in the points' units.
+      top: how many of the best hypotheses are refined (static, ``<= hypotheses``).
+      refine_iters: refinement rounds per refined hypothesis (static, ``>= 0``).
+      rank2: rank-2 projection in every 8-point solve.
+    Returns:
+      ``(F, w_final)``: ``(3, 3)`` max-abs normalized F and the ``(N,)`` weights
+      ``w_i max(0, 1 − (d_i/τ)²)`` of its correspondences.
+    Raises:
+      ValueError: bad shapes, ``N < 8``, or bad ``hypotheses`` / ``top`` / ``refine_iters`` /
+        ``threshold``.
+    """
+    pts1 = _float(_check_shape(pts1, (None, 2), "pts1"))
+    pts2 = _float(_check_shape(pts2, (None, 2), "pts2"))
+    weights = _check_shape(weights, (None,), "weights")
+    _check_same_length(pts1, pts2, "pts1", "pts2")
+    _check_same_length(pts1, weights, "pts1", "weights")
+    n = pts1.shape[0]
+    if n < 8:
+        raise ValueError(f"consensus_eight_point: needs at least 8 correspondences, got {n}")
+    if int(hypotheses) < 1 or not 1 <= int(top) <= int(hypotheses) or int(refine_iters) < 0:
+        raise ValueError(f"consensus_eight_point: expected hypotheses >= 1, 1 <= top <= hypotheses and "
+                         f"refine_iters >= 0; got hypotheses={hypotheses}, top={top}, refine_iters={refine_iters}")
+    if not isinstance(threshold, jax.Array) and not float(threshold) > 0:
+        raise ValueError(f"consensus_eight_point: threshold must be > 0, got {threshold}")
+    dtype = jnp.result_type(pts1, pts2)
+    w = jnp.maximum(weights.astype(dtype), 0.0)
+    # sampling: Gumbel top-k of log w = 8 draws without replacement, p ∝ w
+    logw = jnp.log(jnp.maximum(jax.lax.stop_gradient(w), 1e-30))
+    gumbel = jax.random.gumbel(key, (int(hypotheses), n), dtype)
+    _, idx = jax.lax.top_k(logw[None, :] + gumbel, 8)  # (K, 8)
+    ones = jnp.ones(8, dtype)
+    Fk = jax.vmap(lambda i: weighted_eight_point(pts1[i], pts2[i], ones, rank2=rank2))(idx)
+
+    def kernel(F):
+        d = sampson_residual(F, pts1, pts2)
+        return w * jnp.maximum(1.0 - (d / threshold) ** 2, 0.0)
+
+    def score(F):
+        return jnp.sum(kernel(F))
+
+    s = jax.vmap(score)(jax.lax.stop_gradient(Fk))
+    _, best = jax.lax.top_k(s, int(top))
+
+    def refine(F):
+        for _ in range(int(refine_iters)):
+            F = weighted_eight_point(pts1, pts2, kernel(F), rank2=rank2)
+        return F
+
+    Fr = jax.vmap(refine)(Fk[best])
+    F = Fr[jnp.argmax(jax.vmap(score)(jax.lax.stop_gradient(Fr)))]
+    return F, kernel(F)
 
 
 def epipolar_lines(F: jax.Array, pts: jax.Array) -> jax.Array:

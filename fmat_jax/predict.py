@@ -24,7 +24,12 @@ import numpy as np
 from fmat_jax.checkpoint import restore_for_inference
 from fmat_jax.models import build_model
 
-__all__ = ["Predictor", "load_predictor", "preprocess_image"]
+__all__ = ["Predictor", "load_predictor", "preprocess_image", "INFERENCE_FIELDS", "parse_overrides"]
+
+# model fields that change only the parameter-free F head, so a trained checkpoint can be run
+# with other values (``load_predictor(overrides=...)``, eval entries ``name=path?field=value``)
+INFERENCE_FIELDS = ("reweight_iters", "reweight_sigma", "rank2", "consensus_hypotheses",
+                    "consensus_threshold_px", "consensus_top", "consensus_refine_iters")
 
 
 def _as_image(img: Any, name: str) -> np.ndarray:
@@ -73,10 +78,13 @@ class Predictor:
       config: the run's config (``ConfigDict``).
       image_size: model input ``(H, W)``.
       step: the checkpoint step.
+      overrides: the head fields set at load time (``load_predictor(overrides=...)``), else ``{}``.
     """
 
-    def __init__(self, params: Any, config: ml_collections.ConfigDict, step: int | None = None):
+    def __init__(self, params: Any, config: ml_collections.ConfigDict, step: int | None = None,
+                 overrides: dict[str, Any] | None = None):
         self.config = config
+        self.overrides = dict(overrides or {})
         self.params = params
         self.step = step
         self.model = build_model(config.model)
@@ -179,7 +187,32 @@ def parse_image_size(value: Any, name: str = "image_size") -> tuple[int, int]:
     return h, w
 
 
-def load_predictor(path: str | Path, which: str = "auto", image_size: Any = None) -> Predictor:
+def parse_overrides(text: str, name: str = "overrides") -> dict[str, Any]:
+    """``"field=value&field=value"`` → dict of :data:`INFERENCE_FIELDS` values (int, float or bool).
+
+    Raises:
+      ValueError: a malformed item, a field outside :data:`INFERENCE_FIELDS`, or a bad value, naming ``name``.
+    """
+    out: dict[str, Any] = {}
+    for item in filter(None, str(text).split("&")):
+        key, sep, value = item.partition("=")
+        key, value = key.strip(), value.strip()
+        if not sep or not key or not value:
+            raise ValueError(f"{name}: expected 'field=value' items joined by '&', found {item!r}")
+        if key not in INFERENCE_FIELDS:
+            raise ValueError(f"{name}: {key!r} cannot be changed after training; expected one of {list(INFERENCE_FIELDS)}")
+        if value.lower() in ("true", "false"):
+            out[key] = value.lower() == "true"
+            continue
+        try:
+            out[key] = int(value) if value.lstrip("+-").isdigit() else float(value)
+        except ValueError:
+            raise ValueError(f"{name}: {key}={value!r} is not a number or true/false") from None
+    return out
+
+
+def load_predictor(path: str | Path, which: str = "auto", image_size: Any = None,
+                   overrides: dict[str, Any] | None = None) -> Predictor:
     """Restore a run for inference (no optimizer state needed).
 
     Args:
@@ -189,6 +222,9 @@ def load_predictor(path: str | Path, which: str = "auto", image_size: Any = None
         size. Only for models whose parameters do not depend on the size (E2E with the ``w8pt``
         head, SIFT+PointCN). It can help or hurt (docs/RESULTS.md measures 2×): fine-tuning at the
         new size (``train.init_from``) is the reliable way.
+      overrides: model fields of :data:`INFERENCE_FIELDS` to run with instead of the trained
+        values (e.g. ``{"consensus_hypotheses": 512}``: the consensus F head of
+        ``geometry.consensus_eight_point`` on the network's own matches and weights).
     Raises:
       FileNotFoundError: the path does not exist or holds no checkpoint.
       ValueError: not a checkpoint, its parameters do not fit the model of its config, a bad
@@ -202,7 +238,16 @@ def load_predictor(path: str | Path, which: str = "auto", image_size: Any = None
     if image_size is not None:
         size = parse_image_size(image_size)
         config.data.image_size = list(size)
-    predictor = Predictor(params, config, meta.get("step"))
+    for key, value in (overrides or {}).items():
+        if key not in INFERENCE_FIELDS:
+            raise ValueError(f"{path}: override {key!r} cannot be changed after training; expected one of "
+                             f"{list(INFERENCE_FIELDS)}")
+        from fmat_jax.models import default_model_config
+
+        if key not in default_model_config(config.model.name):
+            raise ValueError(f"{path}: the {config.model.name} model has no field {key!r} to override")
+        config.model[key] = value
+    predictor = Predictor(params, config, meta.get("step"), overrides)
     try:
         _check_params(predictor, path)
     except ValueError as e:

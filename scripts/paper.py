@@ -34,7 +34,10 @@ e2e_w8pt_ft2x_long   e2e_w8pt_ft2x trained further at 2x (a second cosine cycle)
 e2e_w8pt_ft3x        e2e_w8pt_ft2x fine-tuned at three times the input size
 e2e_w8pt_long        e2e_w8pt trained further at its own size (a second cosine cycle)
 e2e_w8pt_long_ft2x   e2e_w8pt_long fine-tuned at twice its input size
+e2e_w8pt_long_ft2x_cons  e2e_w8pt_long_ft2x trained further at 2x with the consensus head in the loop
 e2e_w8pt@2x          e2e_w8pt evaluated at twice its input size, without retraining (eval-only row)
+<row>+cons           a trained w8pt row evaluated with the consensus F head (CONSENSUS below) on its
+                     own matches and weights, without retraining (eval-only row)
 ===================  =========================================================================
 """
 
@@ -94,7 +97,11 @@ FINETUNE = {
     "e2e_w8pt_long": ("e2e_w8pt", 1, 5e-4),
     # e2e_w8pt_long at twice its input size
     "e2e_w8pt_long_ft2x": ("e2e_w8pt_long", 2, 3e-4),
+    # e2e_w8pt_long_ft2x trained further at 2x with the consensus head in the loop
+    "e2e_w8pt_long_ft2x_cons": ("e2e_w8pt_long_ft2x", 2, 2e-4),
 }
+# extra config overrides of some fine-tune rows (the consensus head: see CONSENSUS below)
+FINETUNE_EXTRA = {"e2e_w8pt_long_ft2x_cons": {}}
 FINETUNE_FIXED = {"loss.f_loss_start": 0.0, "optim.warmup_steps": 20}
 
 
@@ -104,8 +111,21 @@ def config_of(row: str) -> str:
         row = FINETUNE[row][0]
     return CONFIGS[row]
 
-# eval-only rows: a trained size-free run evaluated at another input size (no retraining)
-TEST_TIME = {"e2e_w8pt@2x": ("e2e_w8pt", 2)}
+# the consensus F head (geometry.consensus_eight_point) on a w8pt run's own matches and weights;
+# settings chosen on the tum_indoor *val* split with e2e_w8pt_long_ft2x: the lowest median M_ED of
+# the 12-point grid of `python benchmarks/consensus_sweep.py --run runs/paper/tum/e2e_w8pt_long_ft2x
+# --preset tum_indoor --split val` (docs/RESULTS.md §8.4)
+CONSENSUS = {"consensus_hypotheses": 512, "consensus_threshold_px": 2.0, "consensus_top": 8,
+             "consensus_refine_iters": 8}
+# trained with 1024 hypotheses, the choice of an earlier prototype of the sweep (RESULTS §8.4)
+FINETUNE_EXTRA["e2e_w8pt_long_ft2x_cons"] = {"model.consensus_hypotheses": 1024, "model.consensus_threshold_px": 2.0,
+                                             "model.consensus_top": 8, "model.consensus_refine_iters": 8}
+
+# eval-only rows: a trained size-free run evaluated at another input size and/or with other
+# values of its parameter-free head fields (no retraining): name -> (source row, size factor, head)
+TEST_TIME = {"e2e_w8pt@2x": ("e2e_w8pt", 2, {})}
+for _row in ("e2e_w8pt", "e2e_w8pt_long", "e2e_w8pt_long_ft2x", "e2e_w8pt_ft3x", "e2e_w8pt_ft3x_long2"):
+    TEST_TIME[f"{_row}+cons"] = (_row, 1, CONSENSUS)
 
 # rows per table and their training steps (batch 8). 800 steps = 8 epochs of 800 pairs; the
 # weighted-8-point E2E gets more on the varying-F presets, where it is still improving at 800.
@@ -115,7 +135,7 @@ STEPS = {
     "odometry": {"e2e_w8pt": 2800, "e2e_w8pt_ft2x": 300, "e2e_w8pt_ft3x": 150,
                  "e2e_w8pt_ft3x_long": 250, "e2e_w8pt_ft3x_long2": 250, "e2e": 800, "deepf": 800,
                  "sift_pointcn": 800},
-    "tum": {"e2e_w8pt": 800, "e2e_w8pt_long": 1600, "e2e_w8pt_long_ft2x": 300, "e2e": 800,
+    "tum": {"e2e_w8pt": 800, "e2e_w8pt_long": 1600, "e2e_w8pt_long_ft2x": 300, "e2e_w8pt_long_ft2x_cons": 300, "e2e": 800,
             "deepf": 800, "sift_pointcn": 800},
     # not a table of the paper: the synthetic world closest to ../shared/realdata, for the transfer
     "walkaround": {"e2e_w8pt": 1600, "sift_pointcn": 800},
@@ -156,8 +176,14 @@ def train_overrides(table: str, row: str) -> dict:
         if src not in STEPS[table] or list(STEPS[table]).index(src) > list(STEPS[table]).index(row):
             raise ValueError(f"STEPS[{table!r}]: fine-tune row {row!r} needs its source {src!r} listed before it")
         out["data.image_size"] = input_size(table, factor)
-        out.update({"train.init_from": str(run_dir(table, src)), "optim.learning_rate": lr, **FINETUNE_FIXED})
+        out.update({"train.init_from": str(run_dir(table, src)), "optim.learning_rate": lr, **FINETUNE_FIXED,
+                    **FINETUNE_EXTRA.get(row, {})})
     return out
+
+
+def source_row(name: str) -> str:
+    """The trained row behind an eval row (itself, or a test-time row's source)."""
+    return TEST_TIME[name][0] if name in TEST_TIME else name
 
 
 def eval_rows(table: str) -> list[tuple[str, str]]:
@@ -165,10 +191,15 @@ def eval_rows(table: str) -> list[tuple[str, str]]:
     rows = []
     for row in STEPS[table]:
         rows.append((row, str(run_dir(table, row))))
-        for name, (src, factor) in TEST_TIME.items():
+        for name, (src, factor, head) in TEST_TIME.items():
             if src == row:
-                h, w = input_size(table, factor)
-                rows.append((name, f"{run_dir(table, row)}@{h}x{w}"))
+                entry = str(run_dir(table, row))
+                if factor != 1:
+                    h, w = input_size(table, factor)
+                    entry += f"@{h}x{w}"
+                if head:
+                    entry += "?" + "&".join(f"{k}={v}" for k, v in head.items())
+                rows.append((name, entry))
     return rows
 
 
@@ -260,7 +291,7 @@ class Runner:
     def realdata(self) -> None:
         # every trained run, and the test-time rows of a table (a run at another input size)
         ck = [(f"{t}/{name}", entry) for t in STEPS for name, entry in eval_rows(t)
-              if (ROOT / run_dir(t, name.split("@")[0]) / "train_summary.json").is_file()]
+              if (ROOT / run_dir(t, source_row(name)) / "train_summary.json").is_file()]
         # the PriorF row comes from the stereo training set; native resolution only (the 416x128
         # "input" table would squash these 4:3 and 3:2 photographs), 2 pairs of pictures
         self.evaluate("configs/quickstart.py", Path("runs/paper/realdata"), ck,

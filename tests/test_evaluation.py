@@ -264,3 +264,14 @@ def test_checkpoint_entries_may_name_an_input_size(tiny_run, tiny_cache):
     c.eval.checkpoints = (f"odd={tiny_run}@60x190",)
     with pytest.raises(ValueError, match="multiples of 8"):
         evaluation.load_runs(c, None)
+
+
+def test_checkpoint_entries_may_set_head_fields(tiny_run, tiny_cache):
+    c = make_tiny_config(tiny_cache)
+    c.eval.checkpoints = (f"cons={tiny_run}@64x192?consensus_hypotheses=32&consensus_threshold_px=1.5",)
+    (name, path, pred), = evaluation.load_runs(c, None)[0]
+    assert (name, path, pred.image_size) == ("cons", str(tiny_run), (64, 192))
+    assert pred.model.consensus_hypotheses == 32 and pred.model.consensus_threshold_px == 1.5
+    c.eval.checkpoints = (f"bad={tiny_run}?descriptor_dim=8",)
+    with pytest.raises(ValueError, match="entry 'bad=.*'descriptor_dim' cannot be changed after training"):
+        evaluation.load_runs(c, None)

@@ -305,6 +305,142 @@ class TestWeightedEightPoint:
             g.weighted_eight_point(jnp.zeros((8, 2)), jnp.zeros((9, 2)), jnp.ones(8))
 
 
+class TestSampsonResidual:
+    def test_against_numpy(self):
+        rng = np.random.default_rng(40)
+        K1, K2, R, t = random_camera_pair(rng)
+        p1, p2, _ = project_scene(rng, K1, K2, R, t, n=30, noise=2.0)
+        F = np_fundamental(K1, K2, R, t)
+        x1, x2 = np.c_[p1, np.ones(30)], np.c_[p2, np.ones(30)]
+        l2, l1 = x1 @ F.T, x2 @ F
+        ref = np.abs(np.sum(x2 * l2, 1)) / np.sqrt(l2[:, 0] ** 2 + l2[:, 1] ** 2 + l1[:, 0] ** 2 + l1[:, 1] ** 2)
+        np.testing.assert_allclose(np.asarray(g.sampson_residual(F, p1, p2)), ref, rtol=1e-8, atol=1e-5)
+        # scale and sign of F change nothing
+        np.testing.assert_allclose(np.asarray(g.sampson_residual(-3.0 * F, p1, p2)), ref, rtol=1e-8, atol=1e-5)
+
+    def test_finite_gradient_at_zero_residual_and_zero_F(self):
+        rng = np.random.default_rng(41)
+        K1, K2, R, t = random_camera_pair(rng)
+        p1, p2, _ = project_scene(rng, K1, K2, R, t, n=10)
+        F = jnp.asarray(np_fundamental(K1, K2, R, t))
+        for F_ in (F, jnp.zeros((3, 3))):
+            gr = jax.grad(lambda f: jnp.sum(g.sampson_residual(f, p1, p2)))(F_)
+            assert np.all(np.isfinite(np.asarray(gr)))
+
+
+def _outlier_scene(rng, n=200, outliers=0.5, noise=0.0, forward=False):
+    K1, K2, R, t = random_camera_pair(rng, forward=forward)
+    p1, p2, _ = project_scene(rng, K1, K2, R, t, n=n, noise=noise)
+    k = int(n * outliers)
+    p2 = p2.copy()
+    p2[:k] = rng.uniform(0, 640, (k, 2))
+    inlier = np.r_[np.zeros(k, bool), np.ones(n - k, bool)]
+    return p1, p2, inlier, np_fundamental(K1, K2, R, t)
+
+
+@jax.jit
+def _consensus_value_and_grad(p1, p2, w):
+    def loss(p1_, p2_, w_):
+        return jnp.sum(g.consensus_eight_point(p1_, p2_, w_, jax.random.PRNGKey(5), hypotheses=16, top=2)[0] ** 2)
+
+    return jax.value_and_grad(loss, argnums=(0, 1, 2))(p1, p2, w)
+
+
+class TestConsensusEightPoint:
+    def test_recovers_gt_through_half_outliers_where_the_8_point_fails(self):
+        rng = np.random.default_rng(42)
+        for forward in (False, True):
+            p1, p2, inlier, F_gt = _outlier_scene(rng, forward=forward)
+            w = np.ones(len(p1))
+            F, w_final = g.consensus_eight_point(p1, p2, w, jax.random.PRNGKey(0), hypotheses=512, threshold=1.0)
+            assert same_up_to_scale(F, F_gt) < 1e-6, forward
+            F_plain = g.weighted_eight_point(p1, p2, w)  # the plain 8-point fails: inliers pixels off
+            assert np.median(np.asarray(g.sampson_residual(F_plain, p1[inlier], p2[inlier]))) > 1.0
+            assert np.max(np.asarray(g.sampson_residual(F, p1[inlier], p2[inlier]))) < 1e-5
+            # the final weights keep the inliers and drop the outliers
+            w_final = np.asarray(w_final)
+            assert np.all(w_final[inlier] > 0.99) and np.mean(w_final[~inlier] > 0) < 0.05
+
+    def test_agrees_with_opencv_ransac_on_noisy_points(self):
+        rng = np.random.default_rng(43)
+        p1, p2, inlier, F_gt = _outlier_scene(rng, n=300, outliers=0.4, noise=0.5)
+        F = np.asarray(g.consensus_eight_point(p1, p2, np.ones(300), jax.random.PRNGKey(1), hypotheses=512,
+                                               threshold=1.5)[0])
+        Fcv, _ = cv2.findFundamentalMat(p1, p2, cv2.FM_RANSAC, 1.0, 0.999, 10000)
+        d_ours = np.median(np.asarray(g.sampson_residual(F, p1[inlier], p2[inlier])))
+        d_cv = np.median(np.asarray(g.sampson_residual(Fcv, p1[inlier], p2[inlier])))
+        assert d_ours < 1.0 and d_ours < 1.5 * d_cv + 0.05, (d_ours, d_cv)
+
+    def test_weights_guide_the_sampling(self):
+        """80% outliers: uniform sampling with 64 sets misses, weights on the inliers find F."""
+        rng = np.random.default_rng(44)
+        p1, p2, inlier, F_gt = _outlier_scene(rng, n=200, outliers=0.8)
+        key = jax.random.PRNGKey(2)
+        F_u, _ = g.consensus_eight_point(p1, p2, np.ones(200), key, hypotheses=64, threshold=1.0, refine_iters=0)
+        F_w, _ = g.consensus_eight_point(p1, p2, np.where(inlier, 1.0, 0.05), key, hypotheses=64, threshold=1.0)
+        assert same_up_to_scale(F_u, F_gt) > 1e-3
+        assert same_up_to_scale(F_w, F_gt) < 1e-6
+
+    def test_fixed_key_is_deterministic_and_jit_vmap_agree(self):
+        rng = np.random.default_rng(45)
+        data = [_outlier_scene(rng, n=64, outliers=0.3, noise=0.3)[:2] for _ in range(3)]
+        P1, P2 = (np.stack(x) for x in zip(*data))
+        W = rng.uniform(0.2, 1.0, (3, 64))
+        keys = jax.random.split(jax.random.PRNGKey(3), 3)
+        f = lambda a, b, w, k: g.consensus_eight_point(a, b, w, k, hypotheses=16, top=2, refine_iters=1)[0]
+        batched = np.asarray(jax.vmap(f)(P1, P2, W, keys))
+        jitted = jax.jit(f)
+        eager = np.asarray(f(P1[0], P2[0], W[0], keys[0]))  # op by op: slow, once
+        np.testing.assert_allclose(np.asarray(jitted(P1[0], P2[0], W[0], keys[0])), eager, atol=1e-10)
+        for i in range(3):
+            one = np.asarray(jitted(P1[i], P2[i], W[i], keys[i]))
+            np.testing.assert_array_equal(np.asarray(jitted(P1[i], P2[i], W[i], keys[i])), one)
+            np.testing.assert_allclose(batched[i], one, atol=1e-10)
+
+    def test_gradient_through_the_refit(self):
+        """Noise-free inliers, far outliers: the chosen set is locally constant, so finite differences apply."""
+        rng = np.random.default_rng(46)
+        p1, p2, inlier, _ = _outlier_scene(rng, n=40, outliers=0.25, noise=0.2)
+        w = rng.uniform(0.5, 1.0, 40)
+        key = jax.random.PRNGKey(4)
+        f = jax.jit(lambda q, w_: g.consensus_eight_point(jnp.asarray(p1), q, w_, key, hypotheses=64, threshold=3.0,
+                                                          refine_iters=2)[0])
+        check_grads(lambda w_: f(jnp.asarray(p2), w_), (jnp.asarray(w),), order=1, modes=("rev",), atol=1e-4, rtol=1e-3)
+        check_grads(lambda q: f(q, jnp.asarray(w)), (jnp.asarray(p2),), order=1, modes=("rev",), atol=1e-4, rtol=1e-3)
+
+    @pytest.mark.parametrize("case", ["zero_weights", "few_weights", "collinear", "duplicated"])
+    def test_degenerate_finite_value_and_gradient(self, case):
+        rng = np.random.default_rng(47)
+        p1, p2, _, _ = _outlier_scene(rng, n=20, outliers=0.0)
+        w = np.ones(20)
+        if case == "zero_weights":
+            w = np.zeros(20)
+        elif case == "few_weights":
+            w = np.r_[np.ones(5), np.zeros(15)]
+        elif case == "collinear":
+            s = np.linspace(0, 1, 20)[:, None]
+            p1 = np.array([10.0, 20.0]) + s * np.array([300.0, 100.0])
+            p2 = np.array([15.0, 25.0]) + s * np.array([280.0, 90.0])
+        elif case == "duplicated":
+            p1, p2 = np.repeat(p1[:1], 20, axis=0), np.repeat(p2[:1], 20, axis=0)
+
+        val, grads = _consensus_value_and_grad(jnp.asarray(p1), jnp.asarray(p2), jnp.asarray(w))
+        assert np.isfinite(float(val))
+        for gr in grads:
+            assert np.all(np.isfinite(np.asarray(gr))), case
+
+    def test_bad_input(self):
+        key = jax.random.PRNGKey(0)
+        with pytest.raises(ValueError, match="at least 8 correspondences, got 7"):
+            g.consensus_eight_point(jnp.zeros((7, 2)), jnp.zeros((7, 2)), jnp.ones(7), key)
+        with pytest.raises(ValueError, match="top <= hypotheses"):
+            g.consensus_eight_point(jnp.zeros((8, 2)), jnp.zeros((8, 2)), jnp.ones(8), key, hypotheses=4, top=8)
+        with pytest.raises(ValueError, match="threshold must be > 0"):
+            g.consensus_eight_point(jnp.zeros((8, 2)), jnp.zeros((8, 2)), jnp.ones(8), key, threshold=0.0)
+        with pytest.raises(ValueError, match="weights: expected shape"):
+            g.consensus_eight_point(jnp.zeros((8, 2)), jnp.zeros((8, 2)), jnp.ones((8, 1)), key)
+
+
 class TestEpipolarLinesAndRescale:
     def test_lines_contain_points(self):
         rng = np.random.default_rng(20)

@@ -545,3 +545,43 @@ def test_sampson_distance_hand_computed():
     p2 = np.array([[4.0, 5.0], [3.0, 4.0]], np.float32)
     # residual y1 - y2, gradient norm sqrt(2): distance |y1 - y2| / sqrt(2)
     np.testing.assert_allclose(_jit(layers.sampson_distance)(F, p1, p2), [0.0, 2.0 / np.sqrt(2.0)], atol=1e-5)
+
+
+def test_consensus_head_ignores_outliers_the_8_point_takes():
+    """A third of the matches wrong, all with weight 1: the 8-point head is off, the consensus head is not."""
+    rng = np.random.default_rng(9)
+    pose = _random_F(rng)
+    n, k = 90, 30
+    p1, p2 = _exact_matches(rng, n, pose)
+    p2_bad = p2.copy()
+    p2_bad[:k] = rng.uniform(0, [W, H], (k, 2))
+    w = np.ones((2, n), np.float32)
+    args = (np.stack([p1, p1]).astype(np.float32), np.stack([p2_bad, p2_bad]).astype(np.float32), w)
+
+    def inlier_residual(Fh):  # pixels, on the right matches
+        return np.median(np.asarray(layers.sampson_distance(jnp.asarray(Fh), p1[k:], p2[k:])))
+
+    plain = _jit(lambda a, b, c: layers.weighted_eight_point_head(a, b, c, width=W, height=H, reweight_iters=0))
+    cons = _jit(lambda a, b, c: layers.weighted_eight_point_head(
+        a, b, c, width=W, height=H, consensus_hypotheses=128, consensus_threshold_px=1.0))
+    assert inlier_residual(plain(*args)[0][0]) > 1.0
+    Fc, wf = cons(*args)
+    # each pair of the batch has its own sampling key; both find the geometry
+    assert inlier_residual(Fc[0]) < 0.1 and inlier_residual(Fc[1]) < 0.1
+    # the final weights keep the right matches and drop most wrong ones (some lie near a line by chance)
+    wf = np.asarray(wf)
+    assert wf.shape == (2, n) and wf[:, k:].min() > 0.8 and np.mean(wf[:, :k] > 0) < 0.25
+
+
+def test_consensus_head_in_the_models():
+    """E2E and SIFT+PointCN take the consensus fields; an fc head with them is refused."""
+    for name in ("e2e", "sift_pointcn"):
+        model = models.build_model(models.tiny_model_config(name, consensus_hypotheses=8, consensus_top=2,
+                                                            consensus_refine_iters=1))
+        params = models.init_params(model, _key(), (H, W), num_sift=M, compiler_options=FAST_COMPILE)
+        out = _jit(model.apply)({"params": params}, _inputs(name))
+        assert out["F"].shape == (B, 3, 3) and _finite_tree(out["F"])
+        np.testing.assert_allclose(np.abs(np.asarray(out["F"])).max(axis=(1, 2)), 1.0, atol=1e-5)
+    fc = models.build_model(models.tiny_model_config("e2e", head="fc", consensus_hypotheses=8))
+    with pytest.raises(ValueError, match="consensus_hypotheses.*needs head='w8pt'"):
+        jax.eval_shape(fc.init, _key(), models.dummy_inputs(fc, (H, W)))

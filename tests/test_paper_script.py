@@ -121,7 +121,17 @@ def test_report_from_a_finished_eval(paper, tmp_path):
 def test_eval_rows_and_fine_tune_overrides(paper):
     rows = dict(paper.eval_rows("stereo"))
     assert rows["e2e_w8pt@2x"] == "runs/paper/stereo/e2e_w8pt@256x832"
-    assert list(rows)[:3] == ["e2e_w8pt", "e2e_w8pt@2x", "e2e_w8pt_ft2x"]
+    assert list(rows)[:4] == ["e2e_w8pt", "e2e_w8pt@2x", "e2e_w8pt+cons", "e2e_w8pt_ft2x"]
+    # the consensus rows: the same run with the head fields of CONSENSUS, which eval.py can parse
+    from fmat_jax.predict import parse_overrides
+
+    path, _, query = rows["e2e_w8pt_ft3x+cons"].partition("?")
+    assert path == "runs/paper/stereo/e2e_w8pt_ft3x" and parse_overrides(query) == paper.CONSENSUS
+    assert paper.source_row("e2e_w8pt_ft3x+cons") == "e2e_w8pt_ft3x" and paper.source_row("e2e_w8pt@2x") == "e2e_w8pt"
+    assert paper.source_row("deepf") == "deepf"
+    cons = paper.train_overrides("tum", "e2e_w8pt_long_ft2x_cons")
+    assert cons["model.consensus_hypotheses"] == 1024 and cons["model.consensus_threshold_px"] == 2.0
+    assert cons["train.init_from"] == "runs/paper/tum/e2e_w8pt_long_ft2x" and cons["data.image_size"] == (384, 512)
     ft = paper.train_overrides("odometry", "e2e_w8pt_ft2x")
     assert ft["train.init_from"] == "runs/paper/odometry/e2e_w8pt"
     assert ft["data.image_size"] == tuple(2 * v for v in paper.input_size("odometry"))

@@ -252,3 +252,42 @@ def test_fc_head_cannot_change_its_input_size(tmp_path, tiny_cache):
     load_predictor(tmp_path)  # its own size: fine
     with pytest.raises(ValueError, match="cannot run at image_size.*trained at"):
         load_predictor(tmp_path, image_size=(64, 192))
+
+
+def test_overrides_switch_on_the_consensus_head(trained_run, test_pair):
+    """The parameter-free head fields can change after training; the result is the geometry function's."""
+    from fmat_jax import geometry
+
+    workdir, c = trained_run
+    cons = load_predictor(workdir, overrides={"consensus_hypotheses": 16, "consensus_top": 2,
+                                              "consensus_refine_iters": 1, "consensus_threshold_px": 3.0})
+    assert cons.config.model.consensus_hypotheses == 16 and cons.model.consensus_hypotheses == 16
+    out = cons.forward(_inputs(cons, test_pair["image1"], test_pair["image2"])[0])
+    F_ref, w_ref = geometry.consensus_eight_point(out["pts1"][0], out["pts2"][0], out["weights"][0],
+                                                  jax.random.fold_in(jax.random.PRNGKey(0), 0), hypotheses=16,
+                                                  threshold=3.0, top=2, refine_iters=1)
+    np.testing.assert_allclose(out["F"][0], np.asarray(F_ref), atol=1e-5)
+    np.testing.assert_allclose(out["weights_final"][0], np.asarray(w_ref), atol=1e-5)
+    plain = load_predictor(workdir)
+    assert plain.config.model.get("consensus_hypotheses", 0) == 0  # the saved config is untouched
+
+
+@pytest.mark.parametrize("overrides, match", [({"pointcn_blocks": 3}, "cannot be changed after training"),
+                                              ({"head": "fc"}, "cannot be changed after training")])
+def test_overrides_of_trained_fields_raise(trained_run, overrides, match):
+    with pytest.raises(ValueError, match=match):
+        load_predictor(trained_run[0], overrides=overrides)
+
+
+def test_parse_overrides():
+    from fmat_jax.predict import parse_overrides
+
+    assert parse_overrides("consensus_hypotheses=512&consensus_threshold_px=2.5&rank2=false") == {
+        "consensus_hypotheses": 512, "consensus_threshold_px": 2.5, "rank2": False}
+    assert parse_overrides("") == {}
+    with pytest.raises(ValueError, match="entry X: expected 'field=value'"):
+        parse_overrides("consensus_hypotheses", "entry X")
+    with pytest.raises(ValueError, match="'encoder_channels' cannot be changed after training"):
+        parse_overrides("encoder_channels=3")
+    with pytest.raises(ValueError, match="is not a number or true/false"):
+        parse_overrides("reweight_sigma=small")

@@ -50,7 +50,10 @@ and the design below is our choice.
    * ``"w8pt"`` — the weighted 8-point problem the paper says its FC layers approximate:
      :func:`~fmat_jax.models.layers.weighted_eight_point_head` (``geometry.weighted_eight_point``
      plus ``reweight_iters`` rounds of Sampson-residual reweighting with scale
-     ``reweight_sigma``).
+     ``reweight_sigma``), or with ``consensus_hypotheses > 0`` a consensus head on the same
+     weights (:func:`~fmat_jax.geometry.consensus_eight_point`: weight-guided minimal sets,
+     MSAC scoring, refinement of the best; no parameters, so a trained w8pt checkpoint can be
+     evaluated with it, see ``predict.load_predictor(overrides=...)``).
 
 Outputs of ``E2E.apply(variables, inputs)`` (``B`` pairs, ``N`` keypoints, ``C`` cells):
 
@@ -138,6 +141,14 @@ def default_config() -> ml_collections.ConfigDict:
     c.reweight_sigma = 0.01
     # w8pt: rank-2 projection inside the 8-point
     c.rank2 = True
+    # w8pt: > 0 replaces the 8-point + reweighting by a consensus head of this many weight-guided
+    # minimal sets (geometry.consensus_eight_point; no parameters, so any w8pt checkpoint can use it)
+    c.consensus_hypotheses = 0
+    # consensus head: MSAC inlier scale of the Sampson distance, model-input pixels
+    c.consensus_threshold_px = 2.0
+    # consensus head: hypotheses refined, and refinement rounds of each
+    c.consensus_top = 8
+    c.consensus_refine_iters = 4
     return c
 
 
@@ -161,10 +172,17 @@ class E2E(nn.Module):
     reweight_iters: int = 2
     reweight_sigma: float = 0.01
     rank2: bool = True
+    consensus_hypotheses: int = 0
+    consensus_threshold_px: float = 2.0
+    consensus_top: int = 8
+    consensus_refine_iters: int = 4
 
     def _check_fields(self) -> None:
         if self.head not in ("w8pt", "fc"):
             raise ValueError(f"model.head: expected 'w8pt' or 'fc', got {self.head!r}")
+        if self.consensus_hypotheses > 0 and self.head != "w8pt":
+            raise ValueError(f"model.consensus_hypotheses: the consensus head replaces the w8pt head's 8-point; "
+                             f"it needs head='w8pt', got head={self.head!r}")
         if self.refine_window < 1 or self.refine_window % 2 == 0:
             raise ValueError(f"model.refine_window: expected an odd number >= 1, got {self.refine_window}")
 
@@ -236,6 +254,8 @@ class E2E(nn.Module):
             F, weights_final = layers.weighted_eight_point_head(
                 pts1, pts2, weights, width=w, height=h,
                 reweight_iters=self.reweight_iters, reweight_sigma=self.reweight_sigma, rank2=self.rank2,
+                consensus_hypotheses=self.consensus_hypotheses, consensus_threshold_px=self.consensus_threshold_px,
+                consensus_top=self.consensus_top, consensus_refine_iters=self.consensus_refine_iters,
             )
         return {
             "F": F,

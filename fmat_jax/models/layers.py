@@ -463,20 +463,14 @@ def fc_head_to_pixels(params: jax.Array, width: int, height: int) -> jax.Array:
 
 
 def sampson_distance(F: jax.Array, pts1: jax.Array, pts2: jax.Array) -> jax.Array:
-    """Sampson distance (first-order geometric error, H&Z eq. 11.9), not squared.
+    """Sampson distance (H&Z eq. 11.9), not squared: :func:`fmat_jax.geometry.sampson_residual`.
 
     Args:
       F: ``(3, 3)``; pts1, pts2: ``(N, 2)`` in the coordinates of ``F``.
     Returns:
-      ``(N,)`` ``|x2ᵀ F x1| / sqrt((F x1)₀² + (F x1)₁² + (Fᵀ x2)₀² + (Fᵀ x2)₁²)``.
+      ``(N,)``.
     """
-    x1 = jnp.concatenate([pts1, jnp.ones_like(pts1[:, :1])], axis=1)
-    x2 = jnp.concatenate([pts2, jnp.ones_like(pts2[:, :1])], axis=1)
-    l2 = x1 @ F.T
-    l1 = x2 @ F
-    r = jnp.sum(x2 * l2, axis=1)
-    den = l2[:, 0] ** 2 + l2[:, 1] ** 2 + l1[:, 0] ** 2 + l1[:, 1] ** 2
-    return jnp.sqrt(r**2 / (den + 1e-12) + 1e-12)
+    return geometry.sampson_residual(F, pts1, pts2)
 
 
 def weighted_eight_point_head(
@@ -489,8 +483,12 @@ def weighted_eight_point_head(
     reweight_iters: int = 2,
     reweight_sigma: float = 0.01,
     rank2: bool = True,
+    consensus_hypotheses: int = 0,
+    consensus_threshold_px: float = 2.0,
+    consensus_top: int = 8,
+    consensus_refine_iters: int = 4,
 ) -> tuple[jax.Array, jax.Array]:
-    """Differentiable weighted 8-point head with iterative reweighting.
+    """Differentiable weighted 8-point head with iterative reweighting, or a consensus head.
 
     ``F⁰ = geometry.weighted_eight_point(pts1, pts2, w)`` (weighted Hartley normalization,
     smallest eigenvector of ``XᵀWX``, optional rank-2 projection, de-normalization); then
@@ -507,10 +505,21 @@ def weighted_eight_point_head(
       reweight_iters: number of reweighting iterations (0: plain weighted 8-point).
       reweight_sigma: ``σ`` of the kernel in [-1, 1] units (0.01 ≈ 2 px across 416 px).
       rank2: rank-2 projection inside the 8-point.
+      consensus_hypotheses: ``K > 0`` replaces the 8-point + reweighting above by
+        :func:`fmat_jax.geometry.consensus_eight_point` on the model-input pixels: ``K``
+        weight-guided minimal sets, MSAC scoring at ``consensus_threshold_px``, the
+        ``consensus_top`` best refined by ``consensus_refine_iters`` rounds (``reweight_iters``
+        and ``reweight_sigma`` are then unused). The sampling key is fixed (``PRNGKey(0)``
+        folded with the pair's index in the batch), so the head is deterministic.
     Returns:
       ``(F, w_final)``: ``(B, 3, 3)`` max-abs normalized F in pixels and the ``(B, N)`` weights
       of the last estimate.
     """
+    if consensus_hypotheses > 0:
+        keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(0), i))(jnp.arange(pts1.shape[0]))
+        return jax.vmap(lambda a, b, w_, k: geometry.consensus_eight_point(
+            a, b, w_, k, hypotheses=int(consensus_hypotheses), threshold=float(consensus_threshold_px),
+            top=int(consensus_top), refine_iters=int(consensus_refine_iters), rank2=rank2))(pts1, pts2, weights, keys)
     T = normalization_matrix(width, height)
     Tinv = jnp.linalg.inv(T)
     p1n, p2n = normalize_points(pts1, width, height), normalize_points(pts2, width, height)

@@ -44,6 +44,14 @@ def default_config() -> ml_collections.ConfigDict:
     c.reweight_sigma = 0.01
     # rank-2 projection inside the 8-point
     c.rank2 = True
+    # w8pt: > 0 replaces the 8-point + reweighting by a consensus head of this many weight-guided
+    # minimal sets (geometry.consensus_eight_point; no parameters, so any w8pt checkpoint can use it)
+    c.consensus_hypotheses = 0
+    # consensus head: MSAC inlier scale of the Sampson distance, model-input pixels
+    c.consensus_threshold_px = 2.0
+    # consensus head: hypotheses refined, and refinement rounds of each
+    c.consensus_top = 8
+    c.consensus_refine_iters = 4
     return c
 
 
@@ -60,6 +68,10 @@ class SiftPointCN(nn.Module):
     reweight_iters: int = 2
     reweight_sigma: float = 0.01
     rank2: bool = True
+    consensus_hypotheses: int = 0
+    consensus_threshold_px: float = 2.0
+    consensus_top: int = 8
+    consensus_refine_iters: int = 4
 
     @nn.compact
     def __call__(self, inputs: dict) -> dict[str, jax.Array]:
@@ -82,6 +94,8 @@ class SiftPointCN(nn.Module):
         F, weights_final = layers.weighted_eight_point_head(
             pts1, pts2, weights, width=w, height=h,
             reweight_iters=self.reweight_iters, reweight_sigma=self.reweight_sigma, rank2=self.rank2,
+                consensus_hypotheses=self.consensus_hypotheses, consensus_threshold_px=self.consensus_threshold_px,
+                consensus_top=self.consensus_top, consensus_refine_iters=self.consensus_refine_iters,
         )
         return {
             "F": F,
