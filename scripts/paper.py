@@ -124,7 +124,8 @@ FINETUNE_EXTRA["e2e_w8pt_long_ft2x_cons"] = {"model.consensus_hypotheses": 1024,
 # eval-only rows: a trained size-free run evaluated at another input size and/or with other
 # values of its parameter-free head fields (no retraining): name -> (source row, size factor, head)
 TEST_TIME = {"e2e_w8pt@2x": ("e2e_w8pt", 2, {})}
-for _row in ("e2e_w8pt", "e2e_w8pt_long", "e2e_w8pt_long_ft2x", "e2e_w8pt_ft3x", "e2e_w8pt_ft3x_long2"):
+# (sift_pointcn too: the SIFT + learned-outlier-rejection baseline gets the same head, for a fair row)
+for _row in ("e2e_w8pt", "e2e_w8pt_long", "e2e_w8pt_long_ft2x", "e2e_w8pt_ft3x", "e2e_w8pt_ft3x_long2", "sift_pointcn"):
     TEST_TIME[f"{_row}+cons"] = (_row, 1, CONSENSUS)
 
 # rows per table and their training steps (batch 8). 800 steps = 8 epochs of 800 pairs; the
@@ -328,16 +329,21 @@ def compare_rows(methods: dict, mine: str, ref: str) -> list[str]:
             for k, _, how in TARGET_COLS]
 
 
+def best_e2e(methods: dict) -> str | None:
+    """The end-to-end row (``e2e*`` or ``<table>/e2e*``, not the l_e ablation) of lowest median M_ED."""
+    e2e = [n for n, e in methods.items() if e.get("kind") == "learned"
+           and n.split("/")[-1].startswith("e2e") and n.split("/")[-1] != "e2e_no_le"]
+    return min(e2e, key=lambda n: methods[n]["aggregate"].get("M_ED_median", float("inf"))) if e2e else None
+
+
 def target_lines(results: dict) -> list[str]:
     """The issue's targets, checked pair by pair of rows on each resolution of one results.json."""
     out = []
     for resolution, res in results["resolutions"].items():
         methods = res["methods"]
-        learned = [n for n, e in methods.items() if e.get("kind") == "learned"]
-        e2e = [n for n in learned if n.startswith("e2e") and n != "e2e_no_le"]
-        if not e2e or "sift_ransac" not in methods:
+        best = best_e2e(methods)
+        if best is None or "sift_ransac" not in methods:
             continue
-        best = min(e2e, key=lambda n: methods[n]["aggregate"].get("M_ED_median", float("inf")))
         pairs = [(best, "sift_ransac", "best E2E vs SIFT+RANSAC")]
         pairs += [(best, "sift_magsac", "best E2E vs SIFT+MAGSAC++")] if "sift_magsac" in methods else []
         deepfs = [n for n in ("deepf", "deepf_le") if n in methods]
@@ -458,6 +464,7 @@ def _small_copy(src: Path, dst: Path, width: int = 1400) -> None:
 
 
 # epipolar-line pictures copied into the report (first test pair, native): the first three present
+# pictures of the report: SIFT+RANSAC, the best E2E row of the table, then the first of these
 PICTURE_ROWS = ("sift_ransac", "e2e_w8pt_ft3x_long", "e2e_w8pt_ft3x", "e2e_w8pt_long_ft2x", "e2e_w8pt_ft2x",
                 "walkaround/e2e_w8pt", "walkaround/sift_pointcn", "odometry/e2e_w8pt_ft2x", "sift_pointcn",
                 "odometry/sift_pointcn")
@@ -520,7 +527,9 @@ def report(root: Path = ROOT, out: Path | None = None) -> Path:
                 shutil.copyfile(rc, out / f"{key}_recall_{resolution}.png")
                 lines += [f"![recall {resolution}]({key}_recall_{resolution}.png)", ""]
         shown = 0
-        for row in PICTURE_ROWS:
+        native = results["resolutions"].get("native", {}).get("methods", {})
+        best = best_e2e(native)
+        for row in dict.fromkeys(["sift_ransac", *([best] if best else []), *PICTURE_ROWS]):
             pic = d / "pictures" / "native" / f"pair000_{re.sub(r'[^A-Za-z0-9_.+-]', '_', row)}.png"
             if pic.is_file() and shown < 3:
                 name = f"{key}_{pic.stem}.jpg"

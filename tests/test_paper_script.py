@@ -198,3 +198,14 @@ def test_tuple_flags_round_trip(paper, value):
     import ast
 
     assert ast.literal_eval(paper._fmt(value)) == value
+
+
+def test_best_e2e_ignores_baselines_and_the_le_ablation(paper):
+    def m(kind, med):
+        return {"kind": kind, "aggregate": {"M_ED_median": med}}
+
+    methods = {"sift_ransac": m("classical", 0.1), "e2e_no_le": m("learned", 0.2), "deepf": m("learned", 0.3),
+               "e2e_w8pt": m("learned", 5.0), "e2e_w8pt+cons": m("learned", 2.0), "e2e_w8pt+MAGSAC": m("learned+magsac", 1.0)}
+    assert paper.best_e2e(methods) == "e2e_w8pt+cons"
+    assert paper.best_e2e({"tum/e2e_w8pt": m("learned", 3.0), "walkaround/e2e_w8pt": m("learned", 1.0)}) == "walkaround/e2e_w8pt"
+    assert paper.best_e2e({"sift_ransac": m("classical", 0.1)}) is None
