@@ -8,7 +8,8 @@ The putative correspondences are the batch's SIFT ratio-test matches (``sift1``,
   to the valid (``sift_mask > 0``) matches of each pair → ``logits``.
 * ``weights = relu(tanh(logits)) · sift_mask`` (padded matches get weight 0).
 * :func:`~fmat_jax.models.layers.weighted_eight_point_head`: the weighted 8-point with
-  ``reweight_iters`` rounds of Sampson reweighting.
+  ``reweight_iters`` rounds of Sampson reweighting, or with ``consensus_hypotheses > 0`` the
+  consensus head (:func:`~fmat_jax.geometry.consensus_eight_point`) on the same weights.
 
 Images are only read for their size (the coordinate normalization). Outputs: ``F``
 ``(B, 3, 3)`` (pixels, max-abs normalized), ``pts1``/``pts2`` = the SIFT matches, ``logits``,
@@ -44,8 +45,8 @@ def default_config() -> ml_collections.ConfigDict:
     c.reweight_sigma = 0.01
     # rank-2 projection inside the 8-point
     c.rank2 = True
-    # w8pt: > 0 replaces the 8-point + reweighting by a consensus head of this many weight-guided
-    # minimal sets (geometry.consensus_eight_point; no parameters, so any w8pt checkpoint can use it)
+    # > 0 replaces the weighted 8-point + reweighting by a consensus head of this many weight-guided
+    # minimal sets (geometry.consensus_eight_point; no parameters, so any checkpoint can use it)
     c.consensus_hypotheses = 0
     # consensus head: MSAC inlier scale of the Sampson distance, model-input pixels
     c.consensus_threshold_px = 2.0
@@ -94,8 +95,8 @@ class SiftPointCN(nn.Module):
         F, weights_final = layers.weighted_eight_point_head(
             pts1, pts2, weights, width=w, height=h,
             reweight_iters=self.reweight_iters, reweight_sigma=self.reweight_sigma, rank2=self.rank2,
-                consensus_hypotheses=self.consensus_hypotheses, consensus_threshold_px=self.consensus_threshold_px,
-                consensus_top=self.consensus_top, consensus_refine_iters=self.consensus_refine_iters,
+            consensus_hypotheses=self.consensus_hypotheses, consensus_threshold_px=self.consensus_threshold_px,
+            consensus_top=self.consensus_top, consensus_refine_iters=self.consensus_refine_iters,
         )
         return {
             "F": F,
