@@ -19,6 +19,25 @@ def _float64_strict():
         yield
 
 
+def _degenerate(case, p1, p2):
+    """``(p1, p2, w)``: the correspondences made degenerate in the way ``case`` names, and their weights."""
+    n = len(p1)
+    w = np.ones(n)
+    if case == "zero_weights":
+        w = np.zeros(n)
+    elif case == "few_weights":
+        w = np.r_[np.ones(5), np.zeros(n - 5)]
+    elif case == "collinear":
+        s = np.linspace(0, 1, n)[:, None]
+        p1 = np.array([10.0, 20.0]) + s * np.array([300.0, 100.0])
+        p2 = np.array([15.0, 25.0]) + s * np.array([280.0, 90.0])
+    elif case == "duplicated":
+        p1, p2 = np.repeat(p1[:1], n, axis=0), np.repeat(p2[:1], n, axis=0)
+    elif case == "single_point":
+        w = np.r_[1.0, np.zeros(n - 1)]
+    return p1, p2, w
+
+
 def _residual(F, pts1, pts2):
     x1 = np.c_[pts1, np.ones(len(pts1))]
     x2 = np.c_[pts2, np.ones(len(pts2))]
@@ -263,21 +282,7 @@ class TestWeightedEightPoint:
     def test_degenerate_finite_value_and_gradient(self, case):
         rng = np.random.default_rng(18)
         K1, K2, R, t = random_camera_pair(rng)
-        p1, p2, _ = project_scene(rng, K1, K2, R, t, n=20)
-        w = np.ones(20)
-        if case == "zero_weights":
-            w = np.zeros(20)
-        elif case == "few_weights":
-            w = np.r_[np.ones(5), np.zeros(15)]
-        elif case == "collinear":
-            s = np.linspace(0, 1, 20)[:, None]
-            p1 = np.array([10.0, 20.0]) + s * np.array([300.0, 100.0])
-            p2 = np.array([15.0, 25.0]) + s * np.array([280.0, 90.0])
-        elif case == "duplicated":
-            p1 = np.repeat(p1[:1], 20, axis=0)
-            p2 = np.repeat(p2[:1], 20, axis=0)
-        elif case == "single_point":
-            w = np.r_[1.0, np.zeros(19)]
+        p1, p2, w = _degenerate(case, *project_scene(rng, K1, K2, R, t, n=20)[:2])
 
         def loss(p1_, p2_, w_):
             return jnp.sum(g.weighted_eight_point(p1_, p2_, w_) ** 2)
@@ -411,18 +416,7 @@ class TestConsensusEightPoint:
     @pytest.mark.parametrize("case", ["zero_weights", "few_weights", "collinear", "duplicated"])
     def test_degenerate_finite_value_and_gradient(self, case):
         rng = np.random.default_rng(47)
-        p1, p2, _, _ = _outlier_scene(rng, n=20, outliers=0.0)
-        w = np.ones(20)
-        if case == "zero_weights":
-            w = np.zeros(20)
-        elif case == "few_weights":
-            w = np.r_[np.ones(5), np.zeros(15)]
-        elif case == "collinear":
-            s = np.linspace(0, 1, 20)[:, None]
-            p1 = np.array([10.0, 20.0]) + s * np.array([300.0, 100.0])
-            p2 = np.array([15.0, 25.0]) + s * np.array([280.0, 90.0])
-        elif case == "duplicated":
-            p1, p2 = np.repeat(p1[:1], 20, axis=0), np.repeat(p2[:1], 20, axis=0)
+        p1, p2, w = _degenerate(case, *_outlier_scene(rng, n=20, outliers=0.0)[:2])
 
         val, grads = _consensus_value_and_grad(jnp.asarray(p1), jnp.asarray(p2), jnp.asarray(w))
         assert np.isfinite(float(val))
