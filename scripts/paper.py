@@ -36,8 +36,8 @@ e2e_w8pt_long        e2e_w8pt trained further at its own size (a second cosine c
 e2e_w8pt_long_ft2x   e2e_w8pt_long fine-tuned at twice its input size
 e2e_w8pt_long_ft2x_cons  e2e_w8pt_long_ft2x trained further at 2x with the consensus head in the loop
 e2e_w8pt@2x          e2e_w8pt evaluated at twice its input size, without retraining (eval-only row)
-<row>+cons           a trained w8pt row evaluated with the consensus F head (CONSENSUS below) on its
-                     own matches and weights, without retraining (eval-only row)
+<row>+cons           a trained w8pt or sift_pointcn row evaluated with the consensus F head
+                     (CONSENSUS below) on its own matches and weights, without retraining (eval-only)
 ===================  =========================================================================
 """
 
@@ -100,8 +100,11 @@ FINETUNE = {
     # e2e_w8pt_long_ft2x trained further at 2x with the consensus head in the loop
     "e2e_w8pt_long_ft2x_cons": ("e2e_w8pt_long_ft2x", 2, 2e-4),
 }
-# extra config overrides of some fine-tune rows (the consensus head: see CONSENSUS below)
-FINETUNE_EXTRA = {"e2e_w8pt_long_ft2x_cons": {}}
+# extra config overrides of some fine-tune rows: the consensus head in the training loop, with
+# 1024 hypotheses (the choice of an earlier prototype of the sweep, docs/RESULTS.md §8.7; the
+# eval-only rows use CONSENSUS below)
+FINETUNE_EXTRA = {"e2e_w8pt_long_ft2x_cons": {"model.consensus_hypotheses": 1024, "model.consensus_threshold_px": 2.0,
+                                              "model.consensus_top": 8, "model.consensus_refine_iters": 8}}
 FINETUNE_FIXED = {"loss.f_loss_start": 0.0, "optim.warmup_steps": 20}
 
 
@@ -114,12 +117,9 @@ def config_of(row: str) -> str:
 # the consensus F head (geometry.consensus_eight_point) on a w8pt run's own matches and weights;
 # settings chosen on the tum_indoor *val* split with e2e_w8pt_long_ft2x: the lowest median M_ED of
 # the 12-point grid of `python benchmarks/consensus_sweep.py --run runs/paper/tum/e2e_w8pt_long_ft2x
-# --preset tum_indoor --split val` (docs/RESULTS.md §8.4)
+# --preset tum_indoor --split val` (docs/RESULTS.md §8.7)
 CONSENSUS = {"consensus_hypotheses": 512, "consensus_threshold_px": 2.0, "consensus_top": 8,
              "consensus_refine_iters": 8}
-# trained with 1024 hypotheses, the choice of an earlier prototype of the sweep (RESULTS §8.4)
-FINETUNE_EXTRA["e2e_w8pt_long_ft2x_cons"] = {"model.consensus_hypotheses": 1024, "model.consensus_threshold_px": 2.0,
-                                             "model.consensus_top": 8, "model.consensus_refine_iters": 8}
 
 # eval-only rows: a trained size-free run evaluated at another input size and/or with other
 # values of its parameter-free head fields (no retraining): name -> (source row, size factor, head)
@@ -136,8 +136,8 @@ STEPS = {
     "odometry": {"e2e_w8pt": 2800, "e2e_w8pt_ft2x": 300, "e2e_w8pt_ft3x": 150,
                  "e2e_w8pt_ft3x_long": 250, "e2e_w8pt_ft3x_long2": 250, "e2e": 800, "deepf": 800,
                  "sift_pointcn": 800},
-    "tum": {"e2e_w8pt": 800, "e2e_w8pt_long": 1600, "e2e_w8pt_long_ft2x": 300, "e2e_w8pt_long_ft2x_cons": 300, "e2e": 800,
-            "deepf": 800, "sift_pointcn": 800},
+    "tum": {"e2e_w8pt": 800, "e2e_w8pt_long": 1600, "e2e_w8pt_long_ft2x": 300, "e2e_w8pt_long_ft2x_cons": 300,
+            "e2e": 800, "deepf": 800, "sift_pointcn": 800},
     # not a table of the paper: the synthetic world closest to ../shared/realdata, for the transfer
     "walkaround": {"e2e_w8pt": 1600, "sift_pointcn": 800},
     # not a table of the paper: walkaround + tum_indoor mixed, for the real pairs (fountain + temple)
@@ -290,7 +290,7 @@ class Runner:
                           [(r, run_dir(src, r)) for r in rows], data_overrides(dst), classical=False)
 
     def realdata(self) -> None:
-        # every trained run, and the test-time rows of a table (a run at another input size)
+        # every trained run, and the test-time rows of a table (another input size or head)
         ck = [(f"{t}/{name}", entry) for t in STEPS for name, entry in eval_rows(t)
               if (ROOT / run_dir(t, source_row(name)) / "train_summary.json").is_file()]
         # the PriorF row comes from the stereo training set; native resolution only (the 416x128
@@ -464,7 +464,7 @@ def _small_copy(src: Path, dst: Path, width: int = 1400) -> None:
 
 
 # epipolar-line pictures copied into the report (first test pair, native): the first three present
-# pictures of the report: SIFT+RANSAC, the best E2E row of the table, then the first of these
+# of SIFT+RANSAC, the table's best E2E row (best_e2e), then these
 PICTURE_ROWS = ("sift_ransac", "e2e_w8pt_ft3x_long", "e2e_w8pt_ft3x", "e2e_w8pt_long_ft2x", "e2e_w8pt_ft2x",
                 "walkaround/e2e_w8pt", "walkaround/sift_pointcn", "odometry/e2e_w8pt_ft2x", "sift_pointcn",
                 "odometry/sift_pointcn")
