@@ -9,7 +9,7 @@ to the native pixels and scores it with ``fmat_jax.evaluation.pair_metrics``. It
 per setting and names the one with the lowest median M_ED (ties: fewer hypotheses). Use the
 ``val`` split: choosing on ``test`` would tune on the numbers being reported.
 
-Usage (the choice of ``scripts/paper.py``'s ``CONSENSUS``, docs/RESULTS.md §8.4)::
+Usage (the choice of ``scripts/paper.py``'s ``CONSENSUS``, docs/RESULTS.md §8.7)::
 
     python benchmarks/consensus_sweep.py --run runs/paper/tum/e2e_w8pt_long_ft2x --preset tum_indoor \
         --split val --num_pairs 100
@@ -96,13 +96,12 @@ def main(argv: list[str] | None = None) -> int:
               f"{a['recall@0.01']:.3f} | {a['recall@0.05']:.3f} | {time.perf_counter() - t:.0f} |", flush=True)
 
     show("as trained", None, lambda p1, p2, w, F: F)
-    heads = {}
     for K, tau, it in itertools.product(_ints(args.hypotheses), _floats(args.thresholds), _ints(args.refine_iters)):
         setting = {"consensus_hypotheses": K, "consensus_threshold_px": tau, "consensus_top": args.top,
                    "consensus_refine_iters": it}
-        heads[(K, tau, it)] = jax.jit(lambda p1, p2, w, s=setting: layers.weighted_eight_point_head(
+        head = jax.jit(lambda p1, p2, w, s=setting: layers.weighted_eight_point_head(
             p1, p2, w, width=W, height=H, **s)[0][0])
-        show(f"K={K} τ={tau:g} iters={it}", setting, lambda p1, p2, w, F, h=heads[(K, tau, it)]: h(p1, p2, w))
+        show(f"K={K} τ={tau:g} iters={it}", setting, lambda p1, p2, w, F, h=head: h(p1, p2, w))
     grid = [r for r in results if r["setting"] is not None]
     best = min(grid, key=lambda r: (r["M_ED_median"], r["setting"]["consensus_hypotheses"]))
     print(f"\nlowest median M_ED on {args.split}: {best['name']} -> {json.dumps(best['setting'])}")

@@ -187,6 +187,11 @@ def parse_image_size(value: Any, name: str = "image_size") -> tuple[int, int]:
     return h, w
 
 
+def _check_inference_field(key: str, where: str) -> None:
+    if key not in INFERENCE_FIELDS:
+        raise ValueError(f"{where}: {key!r} cannot be changed after training; expected one of {list(INFERENCE_FIELDS)}")
+
+
 def parse_overrides(text: str, name: str = "overrides") -> dict[str, Any]:
     """``"field=value&field=value"`` → dict of :data:`INFERENCE_FIELDS` values (int, float or bool).
 
@@ -199,8 +204,7 @@ def parse_overrides(text: str, name: str = "overrides") -> dict[str, Any]:
         key, value = key.strip(), value.strip()
         if not sep or not key or not value:
             raise ValueError(f"{name}: expected 'field=value' items joined by '&', found {item!r}")
-        if key not in INFERENCE_FIELDS:
-            raise ValueError(f"{name}: {key!r} cannot be changed after training; expected one of {list(INFERENCE_FIELDS)}")
+        _check_inference_field(key, name)
         if value.lower() in ("true", "false"):
             out[key] = value.lower() == "true"
             continue
@@ -238,15 +242,15 @@ def load_predictor(path: str | Path, which: str = "auto", image_size: Any = None
     if image_size is not None:
         size = parse_image_size(image_size)
         config.data.image_size = list(size)
-    for key, value in (overrides or {}).items():
-        if key not in INFERENCE_FIELDS:
-            raise ValueError(f"{path}: override {key!r} cannot be changed after training; expected one of "
-                             f"{list(INFERENCE_FIELDS)}")
+    if overrides:
         from fmat_jax.models import default_model_config
 
-        if key not in default_model_config(config.model.name):
-            raise ValueError(f"{path}: the {config.model.name} model has no field {key!r} to override")
-        config.model[key] = value
+        fields = default_model_config(config.model.name)
+        for key, value in overrides.items():
+            _check_inference_field(key, f"{path}: override")
+            if key not in fields:
+                raise ValueError(f"{path}: the {config.model.name} model has no field {key!r} to override")
+            config.model[key] = value
     predictor = Predictor(params, config, meta.get("step"), overrides)
     try:
         _check_params(predictor, path)
