@@ -22,14 +22,13 @@ import ml_collections
 import numpy as np
 
 from fmat_jax.checkpoint import restore_for_inference
-from fmat_jax.models import build_model
+from fmat_jax.models import build_model, layers
 
 __all__ = ["Predictor", "load_predictor", "preprocess_image", "INFERENCE_FIELDS", "parse_overrides"]
 
 # model fields that change only the parameter-free F head, so a trained checkpoint can be run
 # with other values (``load_predictor(overrides=...)``, eval entries ``name=path?field=value``)
-INFERENCE_FIELDS = ("reweight_iters", "reweight_sigma", "rank2", "consensus_hypotheses",
-                    "consensus_threshold_px", "consensus_top", "consensus_refine_iters")
+INFERENCE_FIELDS = layers.W8PT_HEAD_FIELDS
 
 
 def _as_image(img: Any, name: str) -> np.ndarray:

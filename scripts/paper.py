@@ -99,6 +99,11 @@ FINETUNE = {
     "e2e_w8pt_long_ft2x": ("e2e_w8pt_long", 2, 3e-4),
     # e2e_w8pt_long_ft2x trained further at 2x with the consensus head in the loop
     "e2e_w8pt_long_ft2x_cons": ("e2e_w8pt_long_ft2x", 2, 2e-4),
+    # ... and that run at 2.5x with the head in the loop: tum_indoor's native 480x640, so that no
+    # resize stands between the network's matches and the native-pixel metrics (docs/RESULTS.md §8.8)
+    "e2e_w8pt_native_cons": ("e2e_w8pt_long_ft2x_cons", 2.5, 1.5e-4),
+    # ... trained further at 2.5x (a second cosine cycle, lower peak; its validation was still falling)
+    "e2e_w8pt_native_cons_long": ("e2e_w8pt_native_cons", 2.5, 1e-4),
 }
 # extra config overrides of some fine-tune rows: the consensus head in the training loop, with
 # 1024 hypotheses (the choice of an earlier prototype of the sweep, docs/RESULTS.md §8.7; the
@@ -127,6 +132,9 @@ TEST_TIME = {"e2e_w8pt@2x": ("e2e_w8pt", 2, {})}
 # (sift_pointcn too: the SIFT + learned-outlier-rejection baseline gets the same head, for a fair row)
 for _row in ("e2e_w8pt", "e2e_w8pt_long", "e2e_w8pt_long_ft2x", "e2e_w8pt_ft3x", "e2e_w8pt_ft3x_long2", "sift_pointcn"):
     TEST_TIME[f"{_row}+cons"] = (_row, 1, CONSENSUS)
+# the native-size fine-tune trains with the eval-time head (CONSENSUS), not the K=1024 of its source
+for _row in ("e2e_w8pt_native_cons", "e2e_w8pt_native_cons_long"):
+    FINETUNE_EXTRA[_row] = {f"model.{k}": v for k, v in CONSENSUS.items()}
 
 # rows per table and their training steps (batch 8). 800 steps = 8 epochs of 800 pairs; the
 # weighted-8-point E2E gets more on the varying-F presets, where it is still improving at 800.
@@ -137,7 +145,8 @@ STEPS = {
                  "e2e_w8pt_ft3x_long": 250, "e2e_w8pt_ft3x_long2": 250, "e2e": 800, "deepf": 800,
                  "sift_pointcn": 800},
     "tum": {"e2e_w8pt": 800, "e2e_w8pt_long": 1600, "e2e_w8pt_long_ft2x": 300, "e2e_w8pt_long_ft2x_cons": 300,
-            "e2e": 800, "deepf": 800, "sift_pointcn": 800},
+            "e2e_w8pt_native_cons": 200,
+            "e2e_w8pt_native_cons_long": 300, "e2e": 800, "deepf": 800, "sift_pointcn": 800},
     # not a table of the paper: the synthetic world closest to ../shared/realdata, for the transfer
     "walkaround": {"e2e_w8pt": 1600, "sift_pointcn": 800},
     # not a table of the paper: walkaround + tum_indoor mixed, for the real pairs (fountain + temple)
@@ -164,9 +173,13 @@ def run_dir(table: str, row: str) -> Path:
     return Path("runs") / "paper" / table / row
 
 
-def input_size(table: str, factor: int = 1) -> tuple[int, int]:
+def input_size(table: str, factor: float = 1) -> tuple[int, int]:
+    """A table's model input ``(H, W)`` times ``factor`` (both sides must stay multiples of 8)."""
     h, w = PRESETS[table].get("data.image_size", (128, 416))
-    return (h * factor, w * factor)
+    size = (round(h * factor), round(w * factor))
+    if any(v % 8 or v != h_ * factor for v, h_ in zip(size, (h, w))):
+        raise ValueError(f"input_size({table!r}, {factor}): {h}x{w} times {factor} is not a whole multiple of 8")
+    return size
 
 
 def train_overrides(table: str, row: str) -> dict:
@@ -284,7 +297,7 @@ class Runner:
 
     def generalization(self) -> None:
         for src, dst in (("stereo", "odometry"), ("odometry", "stereo")):
-            rows = [r for r in STEPS[src] if (ROOT / run_dir(src, r) / "train_summary.json").is_file()]
+            rows = [r for r in STEPS[src] if trained_steps(ROOT / run_dir(src, r)) is not None]
             # the target table's classical rows are the same pairs: not recomputed here
             self.evaluate("configs/quickstart.py", Path("runs/paper/generalization") / f"{src}_to_{dst}",
                           [(r, run_dir(src, r)) for r in rows], data_overrides(dst), classical=False)
@@ -292,7 +305,7 @@ class Runner:
     def realdata(self) -> None:
         # every trained run, and the test-time rows of a table (another input size or head)
         ck = [(f"{t}/{name}", entry) for t in STEPS for name, entry in eval_rows(t)
-              if (ROOT / run_dir(t, source_row(name)) / "train_summary.json").is_file()]
+              if trained_steps(ROOT / run_dir(t, source_row(name))) is not None]
         # the PriorF row comes from the stereo training set; native resolution only (the 416x128
         # "input" table would squash these 4:3 and 3:2 photographs), 2 pairs of pictures
         self.evaluate("configs/quickstart.py", Path("runs/paper/realdata"), ck,
@@ -421,6 +434,15 @@ def per_set_table(results: dict, resolution: str = "native") -> list[str]:
     return out
 
 
+def start_step(table: str, row: str) -> int:
+    """Steps trained before a row's first step: the sum over its chain of fine-tune sources."""
+    total = 0
+    while row in FINETUNE:
+        row = FINETUNE[row][0]
+        total += STEPS[table][row]
+    return total
+
+
 def _val_curves(table: str, path: Path, root: Path = ROOT) -> bool:
     import matplotlib
     matplotlib.use("Agg")
@@ -435,14 +457,17 @@ def _val_curves(table: str, path: Path, root: Path = ROOT) -> bool:
         recs = [json.loads(line) for line in mpath.read_text().splitlines() if line.strip()]
         val = [r for r in recs if "val/M_ED_median" in r]
         if val:
-            axes[0].semilogy([r["step"] for r in val], [r["val/M_ED_median"] for r in val], "o-", label=row)
-            axes[1].plot([r["step"] for r in val], [r["val/recall@0.05"] for r in val], "o-", label=row)
+            x = [start_step(table, row) + r["step"] for r in val]
+            axes[0].semilogy(x, [r["val/M_ED_median"] for r in val], "o-", label=row)
+            axes[1].plot(x, [r["val/recall@0.05"] for r in val], "o-", label=row)
             drawn = True
     if not drawn:
         plt.close(fig)
         return False
-    axes[0].set(xlabel="step", ylabel="val M_ED median (px², run's input size)", title=f"{table}: validation M_ED")
-    axes[1].set(xlabel="step", ylabel="val recall@0.05", title=f"{table}: validation recall", ylim=(0, 1.02))
+    # a fine-tune row's curve starts where its source's training ended
+    xlabel = "training step (a fine-tune continues at its source's last step)"
+    axes[0].set(xlabel=xlabel, ylabel="val M_ED median (px², run's input size)", title=f"{table}: validation M_ED")
+    axes[1].set(xlabel=xlabel, ylabel="val recall@0.05", title=f"{table}: validation recall", ylim=(0, 1.02))
     for ax in axes:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)

@@ -585,3 +585,26 @@ def test_consensus_head_in_the_models():
     fc = models.build_model(models.tiny_model_config("e2e", head="fc", consensus_hypotheses=8))
     with pytest.raises(ValueError, match="consensus_hypotheses.*needs head='w8pt'"):
         jax.eval_shape(fc.init, _key(), models.dummy_inputs(fc, (H, W)))
+
+
+def test_w8pt_head_fields_declared_once():
+    """The head fields of E2E / SIFT+PointCN, their configs and weighted_eight_point_head agree."""
+    import dataclasses
+    import inspect
+
+    sig = inspect.signature(layers.weighted_eight_point_head).parameters
+    assert {k: sig[k].default for k in layers.W8PT_HEAD_FIELDS} == layers.W8PT_HEAD_DEFAULTS
+    for name in ("e2e", "sift_pointcn"):
+        cls = models.MODELS[name][0]
+        assert issubclass(cls, layers.W8ptHeadFields)
+        fields = {f.name: f.default for f in dataclasses.fields(cls)}
+        assert {k: fields[k] for k in layers.W8PT_HEAD_FIELDS} == layers.W8PT_HEAD_DEFAULTS
+        cfg = models.default_model_config(name)
+        assert {k: cfg[k] for k in layers.W8PT_HEAD_FIELDS} == layers.W8PT_HEAD_DEFAULTS
+    # a field reaches the head: one round of reweighting vs none changes F
+    model0 = models.build_model(models.tiny_model_config("sift_pointcn"))
+    model1 = models.build_model(models.tiny_model_config("sift_pointcn", reweight_iters=1))
+    params = models.init_params(model0, _key(), (H, W), num_sift=M, compiler_options=FAST_COMPILE)
+    F0 = _jit(model0.apply)({"params": params}, _inputs("sift_pointcn"))["F"]
+    F1 = _jit(model1.apply)({"params": params}, _inputs("sift_pointcn"))["F"]
+    assert not np.allclose(np.asarray(F0), np.asarray(F1), atol=1e-6)

@@ -132,6 +132,10 @@ def test_eval_rows_and_fine_tune_overrides(paper):
     cons = paper.train_overrides("tum", "e2e_w8pt_long_ft2x_cons")
     assert cons["model.consensus_hypotheses"] == 1024 and cons["model.consensus_threshold_px"] == 2.0
     assert cons["train.init_from"] == "runs/paper/tum/e2e_w8pt_long_ft2x" and cons["data.image_size"] == (384, 512)
+    # the native-size row: 2.5x tum's 192x256 is its native 480x640, trained with the eval-time head
+    native = paper.train_overrides("tum", "e2e_w8pt_native_cons")
+    assert native["data.image_size"] == (480, 640) and native["train.init_from"] == "runs/paper/tum/e2e_w8pt_long_ft2x_cons"
+    assert {k: native[f"model.{k}"] for k in paper.CONSENSUS} == paper.CONSENSUS
     ft = paper.train_overrides("odometry", "e2e_w8pt_ft2x")
     assert ft["train.init_from"] == "runs/paper/odometry/e2e_w8pt"
     assert ft["data.image_size"] == tuple(2 * v for v in paper.input_size("odometry"))
@@ -151,6 +155,22 @@ def test_eval_rows_and_fine_tune_overrides(paper):
         for row in names:
             if row in paper.FINETUNE:
                 assert names.index(paper.FINETUNE[row][0]) < names.index(row), (table, row)
+
+
+def test_start_step_of_fine_tune_chains(paper):
+    assert paper.start_step("odometry", "e2e_w8pt") == 0
+    assert paper.start_step("odometry", "e2e_w8pt_ft2x") == 2800
+    assert paper.start_step("odometry", "e2e_w8pt_ft3x_long2") == 2800 + 300 + 150 + 250
+    assert paper.start_step("tum", "e2e_w8pt_native_cons") == 800 + 1600 + 300 + 300
+
+
+def test_input_size_factors(paper):
+    assert paper.input_size("tum") == (192, 256) and paper.input_size("tum", 2.5) == (480, 640)
+    assert paper.input_size("stereo", 3) == (384, 1248)
+    with pytest.raises(ValueError, match=r"192x256 times 1.1 is not a whole multiple of 8"):
+        paper.input_size("tum", 1.1)
+    with pytest.raises(ValueError, match="not a whole multiple of 8"):
+        paper.input_size("stereo", 1.0625)  # 136 x 442: whole, but 442 is not a multiple of 8
 
 
 def test_fine_tune_row_before_its_source_is_an_error(paper, monkeypatch):

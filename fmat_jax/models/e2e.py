@@ -135,24 +135,12 @@ def default_config() -> ml_collections.ConfigDict:
     c.head = "w8pt"
     # hidden widths of the fc head
     c.fc_hidden = (512, 256)
-    # w8pt: rounds of Sampson reweighting after the first estimate
-    c.reweight_iters = 2
-    # w8pt: reweighting kernel scale in [-1, 1] units (0.01 ~ 2 px across 416 px)
-    c.reweight_sigma = 0.01
-    # w8pt: rank-2 projection inside the 8-point
-    c.rank2 = True
-    # w8pt: > 0 replaces the 8-point + reweighting by a consensus head of this many weight-guided
-    # minimal sets (geometry.consensus_eight_point; no parameters, so any w8pt checkpoint can use it)
-    c.consensus_hypotheses = 0
-    # consensus head: MSAC inlier scale of the Sampson distance, model-input pixels
-    c.consensus_threshold_px = 2.0
-    # consensus head: hypotheses refined, and refinement rounds of each
-    c.consensus_top = 8
-    c.consensus_refine_iters = 4
+    # the w8pt head's fields (layers.W8PT_HEAD_FIELDS: reweighting, rank-2, consensus head; unused by fc)
+    layers.add_w8pt_head_config(c)
     return c
 
 
-class E2E(nn.Module):
+class E2E(layers.W8ptHeadFields):
     """The end-to-end network (see the module docstring for the design and outputs).
 
     Call with the batch dict: ``image1``, ``image2`` ``(B, H, W)`` in [0, 1] (``H``, ``W``
@@ -169,13 +157,7 @@ class E2E(nn.Module):
     cn_eps: float = 1e-3
     head: str = "w8pt"
     fc_hidden: Sequence[int] = (512, 256)
-    reweight_iters: int = 2
-    reweight_sigma: float = 0.01
-    rank2: bool = True
-    consensus_hypotheses: int = 0
-    consensus_threshold_px: float = 2.0
-    consensus_top: int = 8
-    consensus_refine_iters: int = 4
+    # (and the w8pt head's fields, layers.W8PT_HEAD_FIELDS, from layers.W8ptHeadFields)
 
     def _check_fields(self) -> None:
         if self.head not in ("w8pt", "fc"):
@@ -251,12 +233,7 @@ class E2E(nn.Module):
             F = layers.fc_head_to_pixels(layers.FCHead(tuple(self.fc_hidden), name="fc_head")(fc_in), w, h)
             weights_final = weights
         else:
-            F, weights_final = layers.weighted_eight_point_head(
-                pts1, pts2, weights, width=w, height=h,
-                reweight_iters=self.reweight_iters, reweight_sigma=self.reweight_sigma, rank2=self.rank2,
-                consensus_hypotheses=self.consensus_hypotheses, consensus_threshold_px=self.consensus_threshold_px,
-                consensus_top=self.consensus_top, consensus_refine_iters=self.consensus_refine_iters,
-            )
+            F, weights_final = self.w8pt_head(pts1, pts2, weights, width=w, height=h)
         return {
             "F": F,
             "pts1": pts1,

@@ -23,6 +23,7 @@ from collections.abc import Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import ml_collections
 
 from fmat_jax import geometry
 
@@ -48,6 +49,10 @@ __all__ = [
     "sampson_distance",
     "fc_head_to_pixels",
     "weighted_eight_point_head",
+    "W8PT_HEAD_DEFAULTS",
+    "W8PT_HEAD_FIELDS",
+    "W8ptHeadFields",
+    "add_w8pt_head_config",
 ]
 
 _ACT_SLOPE = 0.1  # leaky-ReLU slope of the convolutional encoders
@@ -533,3 +538,55 @@ def weighted_eight_point_head(
         w = weights / (1.0 + r / reweight_sigma)
         F = est(pts1, pts2, w)
     return F, w
+
+
+# The keyword fields of weighted_eight_point_head that the models expose as their own fields (E2E's
+# w8pt head and SIFT + PointCN), with their defaults. They have no parameters, so a trained
+# checkpoint can be run with other values (fmat_jax.predict.INFERENCE_FIELDS).
+W8PT_HEAD_DEFAULTS = {
+    # rounds of Sampson reweighting after the first weighted 8-point estimate
+    "reweight_iters": 2,
+    # reweighting kernel scale in [-1, 1] units (0.01 ~ 2 px across 416 px)
+    "reweight_sigma": 0.01,
+    # rank-2 projection inside the 8-point
+    "rank2": True,
+    # > 0 replaces the weighted 8-point + reweighting by a consensus head of this many weight-guided
+    # minimal sets (geometry.consensus_eight_point; no parameters, so any checkpoint can use it)
+    "consensus_hypotheses": 0,
+    # consensus head: MSAC inlier scale of the Sampson distance, model-input pixels
+    "consensus_threshold_px": 2.0,
+    # consensus head: hypotheses refined, and refinement rounds of each
+    "consensus_top": 8,
+    "consensus_refine_iters": 4,
+}
+W8PT_HEAD_FIELDS = tuple(W8PT_HEAD_DEFAULTS)
+
+
+def add_w8pt_head_config(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """Add :data:`W8PT_HEAD_DEFAULTS` to a model config (in place; returned)."""
+    for name, default in W8PT_HEAD_DEFAULTS.items():
+        setattr(c, name, default)
+    return c
+
+
+class W8ptHeadFields(nn.Module):
+    """Base of the modules that end in :func:`weighted_eight_point_head`: its fields, declared once.
+
+    The fields and defaults are :data:`W8PT_HEAD_DEFAULTS` (a test checks that they agree);
+    :meth:`w8pt_head` calls the head with them. Subclasses add their own fields after these
+    (all fields have defaults).
+    """
+
+    reweight_iters: int = 2
+    reweight_sigma: float = 0.01
+    rank2: bool = True
+    consensus_hypotheses: int = 0
+    consensus_threshold_px: float = 2.0
+    consensus_top: int = 8
+    consensus_refine_iters: int = 4
+
+    def w8pt_head(self, pts1: jax.Array, pts2: jax.Array, weights: jax.Array, *, width: int,
+                  height: int) -> tuple[jax.Array, jax.Array]:
+        """:func:`weighted_eight_point_head` with this module's head fields."""
+        return weighted_eight_point_head(pts1, pts2, weights, width=width, height=height,
+                                         **{name: getattr(self, name) for name in W8PT_HEAD_FIELDS})

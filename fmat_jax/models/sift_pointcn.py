@@ -39,24 +39,12 @@ def default_config() -> ml_collections.ConfigDict:
     c.pointcn_blocks = 6
     # context-norm epsilon added to the variance
     c.cn_eps = 1e-3
-    # rounds of Sampson reweighting after the first weighted 8-point estimate
-    c.reweight_iters = 2
-    # reweighting kernel scale in [-1, 1] units (0.01 ~ 2 px across 416 px)
-    c.reweight_sigma = 0.01
-    # rank-2 projection inside the 8-point
-    c.rank2 = True
-    # > 0 replaces the weighted 8-point + reweighting by a consensus head of this many weight-guided
-    # minimal sets (geometry.consensus_eight_point; no parameters, so any checkpoint can use it)
-    c.consensus_hypotheses = 0
-    # consensus head: MSAC inlier scale of the Sampson distance, model-input pixels
-    c.consensus_threshold_px = 2.0
-    # consensus head: hypotheses refined, and refinement rounds of each
-    c.consensus_top = 8
-    c.consensus_refine_iters = 4
+    # the weighted 8-point head's fields (layers.W8PT_HEAD_FIELDS: reweighting, rank-2, consensus head)
+    layers.add_w8pt_head_config(c)
     return c
 
 
-class SiftPointCN(nn.Module):
+class SiftPointCN(layers.W8ptHeadFields):
     """SIFT matches → PointCN → weighted 8-point (see the module docstring).
 
     Call with ``image1``, ``image2`` ``(B, H, W)`` and ``sift1``, ``sift2`` ``(B, M, 2)`` in
@@ -66,13 +54,7 @@ class SiftPointCN(nn.Module):
     pointcn_channels: int = 128
     pointcn_blocks: int = 6
     cn_eps: float = 1e-3
-    reweight_iters: int = 2
-    reweight_sigma: float = 0.01
-    rank2: bool = True
-    consensus_hypotheses: int = 0
-    consensus_threshold_px: float = 2.0
-    consensus_top: int = 8
-    consensus_refine_iters: int = 4
+    # (and the head's fields, layers.W8PT_HEAD_FIELDS, from layers.W8ptHeadFields)
 
     @nn.compact
     def __call__(self, inputs: dict) -> dict[str, jax.Array]:
@@ -92,12 +74,7 @@ class SiftPointCN(nn.Module):
         x = jnp.concatenate([layers.normalize_points(pts1, w, h), layers.normalize_points(pts2, w, h)], axis=-1)
         logits = layers.PointCN(self.pointcn_channels, self.pointcn_blocks, self.cn_eps, name="pointcn")(x, mask)
         weights = nn.relu(jnp.tanh(logits)) * mask
-        F, weights_final = layers.weighted_eight_point_head(
-            pts1, pts2, weights, width=w, height=h,
-            reweight_iters=self.reweight_iters, reweight_sigma=self.reweight_sigma, rank2=self.rank2,
-            consensus_hypotheses=self.consensus_hypotheses, consensus_threshold_px=self.consensus_threshold_px,
-            consensus_top=self.consensus_top, consensus_refine_iters=self.consensus_refine_iters,
-        )
+        F, weights_final = self.w8pt_head(pts1, pts2, weights, width=w, height=h)
         return {
             "F": F,
             "pts1": pts1,
