@@ -145,8 +145,8 @@ STEPS = {
                  "e2e_w8pt_ft3x_long": 250, "e2e_w8pt_ft3x_long2": 250, "e2e": 800, "deepf": 800,
                  "sift_pointcn": 800},
     "tum": {"e2e_w8pt": 800, "e2e_w8pt_long": 1600, "e2e_w8pt_long_ft2x": 300, "e2e_w8pt_long_ft2x_cons": 300,
-            "e2e_w8pt_native_cons": 200,
-            "e2e_w8pt_native_cons_long": 300, "e2e": 800, "deepf": 800, "sift_pointcn": 800},
+            "e2e_w8pt_native_cons": 200, "e2e_w8pt_native_cons_long": 300, "e2e": 800, "deepf": 800,
+            "sift_pointcn": 800},
     # not a table of the paper: the synthetic world closest to ../shared/realdata, for the transfer
     "walkaround": {"e2e_w8pt": 1600, "sift_pointcn": 800},
     # not a table of the paper: walkaround + tum_indoor mixed, for the real pairs (fountain + temple)
@@ -177,7 +177,7 @@ def input_size(table: str, factor: float = 1) -> tuple[int, int]:
     """A table's model input ``(H, W)`` times ``factor`` (both sides must stay multiples of 8)."""
     h, w = PRESETS[table].get("data.image_size", (128, 416))
     size = (round(h * factor), round(w * factor))
-    if any(v % 8 or v != h_ * factor for v, h_ in zip(size, (h, w))):
+    if any(v % 8 or v != side * factor for v, side in zip(size, (h, w))):
         raise ValueError(f"input_size({table!r}, {factor}): {h}x{w} times {factor} is not a whole multiple of 8")
     return size
 

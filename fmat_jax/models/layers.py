@@ -18,6 +18,7 @@ runs over the correspondences of one pair, and per-image standardization uses on
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import flax.linen as nn
@@ -540,48 +541,28 @@ def weighted_eight_point_head(
     return F, w
 
 
-# The keyword fields of weighted_eight_point_head that the models expose as their own fields (E2E's
-# w8pt head and SIFT + PointCN), with their defaults. They have no parameters, so a trained
-# checkpoint can be run with other values (fmat_jax.predict.INFERENCE_FIELDS).
-W8PT_HEAD_DEFAULTS = {
-    # rounds of Sampson reweighting after the first weighted 8-point estimate
-    "reweight_iters": 2,
-    # reweighting kernel scale in [-1, 1] units (0.01 ~ 2 px across 416 px)
-    "reweight_sigma": 0.01,
-    # rank-2 projection inside the 8-point
-    "rank2": True,
-    # > 0 replaces the weighted 8-point + reweighting by a consensus head of this many weight-guided
-    # minimal sets (geometry.consensus_eight_point; no parameters, so any checkpoint can use it)
-    "consensus_hypotheses": 0,
-    # consensus head: MSAC inlier scale of the Sampson distance, model-input pixels
-    "consensus_threshold_px": 2.0,
-    # consensus head: hypotheses refined, and refinement rounds of each
-    "consensus_top": 8,
-    "consensus_refine_iters": 4,
-}
-W8PT_HEAD_FIELDS = tuple(W8PT_HEAD_DEFAULTS)
-
-
-def add_w8pt_head_config(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
-    """Add :data:`W8PT_HEAD_DEFAULTS` to a model config (in place; returned)."""
-    for name, default in W8PT_HEAD_DEFAULTS.items():
-        setattr(c, name, default)
-    return c
-
-
 class W8ptHeadFields(nn.Module):
     """Base of the modules that end in :func:`weighted_eight_point_head`: its fields, declared once.
 
-    The fields and defaults are :data:`W8PT_HEAD_DEFAULTS` (a test checks that they agree);
-    :meth:`w8pt_head` calls the head with them. Subclasses add their own fields after these
-    (all fields have defaults).
+    The keyword fields of the head that the models expose as their own fields (E2E's w8pt head
+    and SIFT + PointCN); :data:`W8PT_HEAD_DEFAULTS` is derived from them. They have no
+    parameters, so a trained checkpoint can be run with other values
+    (``fmat_jax.predict.INFERENCE_FIELDS``). :meth:`w8pt_head` calls the head with them.
+    Subclasses add their own fields after these (all fields have defaults).
     """
 
+    # rounds of Sampson reweighting after the first weighted 8-point estimate
     reweight_iters: int = 2
+    # reweighting kernel scale in [-1, 1] units (0.01 ~ 2 px across 416 px)
     reweight_sigma: float = 0.01
+    # rank-2 projection inside the 8-point
     rank2: bool = True
+    # > 0 replaces the weighted 8-point + reweighting by a consensus head of this many weight-guided
+    # minimal sets (geometry.consensus_eight_point; no parameters, so any checkpoint can use it)
     consensus_hypotheses: int = 0
+    # consensus head: MSAC inlier scale of the Sampson distance, model-input pixels
     consensus_threshold_px: float = 2.0
+    # consensus head: hypotheses refined, and refinement rounds of each
     consensus_top: int = 8
     consensus_refine_iters: int = 4
 
@@ -590,3 +571,16 @@ class W8ptHeadFields(nn.Module):
         """:func:`weighted_eight_point_head` with this module's head fields."""
         return weighted_eight_point_head(pts1, pts2, weights, width=width, height=height,
                                          **{name: getattr(self, name) for name in W8PT_HEAD_FIELDS})
+
+
+# field -> default of W8ptHeadFields (flax's own ``parent`` / ``name`` left out)
+W8PT_HEAD_DEFAULTS = {f.name: f.default for f in dataclasses.fields(W8ptHeadFields)
+                      if f.name not in ("parent", "name")}
+W8PT_HEAD_FIELDS = tuple(W8PT_HEAD_DEFAULTS)
+
+
+def add_w8pt_head_config(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """Add :data:`W8PT_HEAD_DEFAULTS` to a model config (in place; returned)."""
+    for name, default in W8PT_HEAD_DEFAULTS.items():
+        setattr(c, name, default)
+    return c
