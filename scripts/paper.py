@@ -11,6 +11,9 @@
     python scripts/paper.py report          # docs/paper/: target checks, tables, figures from the runs
     python scripts/paper.py odometry tum report   # several, in the order given
     python scripts/paper.py stereo --dry_run   # print the commands, run nothing
+    python scripts/paper.py tum --rows e2e_w8pt_long_ft2x_cons,e2e_w8pt_long_ft2x+cons
+                                            # only those rows (and the runs they start from), evaluated
+                                            # beside the classical rows into runs/paper/tum/eval_rows
 
 Every step is the documented ``train.py`` / ``eval.py`` command (printed before it runs), so
 any row can be re-run by hand. Runs live in ``runs/paper/<table>/<row>``; an interrupted table
@@ -35,6 +38,9 @@ e2e_w8pt_ft3x        e2e_w8pt_ft2x fine-tuned at three times the input size
 e2e_w8pt_long        e2e_w8pt trained further at its own size (a second cosine cycle)
 e2e_w8pt_long_ft2x   e2e_w8pt_long fine-tuned at twice its input size
 e2e_w8pt_long_ft2x_cons  e2e_w8pt_long_ft2x trained further at 2x with the consensus head in the loop
+e2e_w8pt_native_cons e2e_w8pt_long_ft2x_cons fine-tuned at tum_indoor's native 480x640 (2.5x), head in the loop
+e2e_w8pt_native_cons_long  e2e_w8pt_native_cons trained further at 2.5x (a second cycle, lower peak)
+e2e_w8pt_native_cons_low   e2e_w8pt_native_cons's start and size at a third of its peak lr, twice the steps
 e2e_w8pt@2x          e2e_w8pt evaluated at twice its input size, without retraining (eval-only row)
 <row>+cons           a trained w8pt or sift_pointcn row evaluated with the consensus F head
                      (CONSENSUS below) on its own matches and weights, without retraining (eval-only)
@@ -104,6 +110,9 @@ FINETUNE = {
     "e2e_w8pt_native_cons": ("e2e_w8pt_long_ft2x_cons", 2.5, 1.5e-4),
     # ... trained further at 2.5x (a second cosine cycle, lower peak; its validation was still falling)
     "e2e_w8pt_native_cons_long": ("e2e_w8pt_native_cons", 2.5, 1e-4),
+    # the same start as e2e_w8pt_native_cons at a third of its peak, over twice the steps: the 1.5e-4
+    # peak set that row back (its validation rose from 13.9 to 33.5 px² before it fell again)
+    "e2e_w8pt_native_cons_low": ("e2e_w8pt_long_ft2x_cons", 2.5, 5e-5),
 }
 # extra config overrides of some fine-tune rows: the consensus head in the training loop, with
 # 1024 hypotheses (the choice of an earlier prototype of the sweep, docs/RESULTS.md §8.7; the
@@ -133,7 +142,7 @@ TEST_TIME = {"e2e_w8pt@2x": ("e2e_w8pt", 2, {})}
 for _row in ("e2e_w8pt", "e2e_w8pt_long", "e2e_w8pt_long_ft2x", "e2e_w8pt_ft3x", "e2e_w8pt_ft3x_long2", "sift_pointcn"):
     TEST_TIME[f"{_row}+cons"] = (_row, 1, CONSENSUS)
 # the native-size fine-tune trains with the eval-time head (CONSENSUS), not the K=1024 of its source
-for _row in ("e2e_w8pt_native_cons", "e2e_w8pt_native_cons_long"):
+for _row in ("e2e_w8pt_native_cons", "e2e_w8pt_native_cons_long", "e2e_w8pt_native_cons_low"):
     FINETUNE_EXTRA[_row] = {f"model.{k}": v for k, v in CONSENSUS.items()}
 
 # rows per table and their training steps (batch 8). 800 steps = 8 epochs of 800 pairs; the
@@ -145,8 +154,8 @@ STEPS = {
                  "e2e_w8pt_ft3x_long": 250, "e2e_w8pt_ft3x_long2": 250, "e2e": 800, "deepf": 800,
                  "sift_pointcn": 800},
     "tum": {"e2e_w8pt": 800, "e2e_w8pt_long": 1600, "e2e_w8pt_long_ft2x": 300, "e2e_w8pt_long_ft2x_cons": 300,
-            "e2e_w8pt_native_cons": 200, "e2e_w8pt_native_cons_long": 300, "e2e": 800, "deepf": 800,
-            "sift_pointcn": 800},
+            "e2e_w8pt_native_cons": 200, "e2e_w8pt_native_cons_long": 300, "e2e_w8pt_native_cons_low": 400,
+            "e2e": 800, "deepf": 800, "sift_pointcn": 800},
     # not a table of the paper: the synthetic world closest to ../shared/realdata, for the transfer
     "walkaround": {"e2e_w8pt": 1600, "sift_pointcn": 800},
     # not a table of the paper: walkaround + tum_indoor mixed, for the real pairs (fountain + temple)
@@ -215,6 +224,23 @@ def eval_rows(table: str) -> list[tuple[str, str]]:
                     entry += "?" + "&".join(f"{k}={v}" for k, v in head.items())
                 rows.append((name, entry))
     return rows
+
+
+def rows_needed(table: str, names: list[str]) -> list[str]:
+    """The trained rows behind eval rows ``names`` of a table, with every fine-tune source they
+    start from, in ``STEPS`` order (what ``--rows`` trains)."""
+    known = dict(eval_rows(table))
+    bad = [n for n in names if n not in known]
+    if bad:
+        raise ValueError(f"--rows: {bad} not rows of table {table!r}; its rows: {', '.join(known)}")
+    need = set()
+    for name in names:
+        row = source_row(name)
+        need.add(row)
+        while row in FINETUNE:
+            row = FINETUNE[row][0]
+            need.add(row)
+    return [r for r in STEPS[table] if r in need]
 
 
 def data_overrides(table: str) -> dict:
@@ -288,12 +314,19 @@ class Runner:
             args.append(f"--manifest={manifest}")
         self.sh(args)
 
-    def table(self, table: str) -> None:
-        rows = list(STEPS[table])
+    def table(self, table: str, names: list[str] | None = None) -> None:
+        """Train and evaluate a table: every row into ``eval_test``, or (``names``) only those rows
+        and the runs they start from, evaluated beside the classical rows into ``eval_rows``."""
+        rows = list(STEPS[table]) if names is None else rows_needed(table, names)
         for row in rows:
             self.train(table, row)
-        self.evaluate("configs/quickstart.py", Path("runs/paper") / table / "eval_test", eval_rows(table),
-                      data_overrides(table))
+        if names is None:
+            self.evaluate("configs/quickstart.py", Path("runs/paper") / table / "eval_test", eval_rows(table),
+                          data_overrides(table))
+        else:
+            entries = dict(eval_rows(table))
+            self.evaluate("configs/quickstart.py", Path("runs/paper") / table / "eval_rows",
+                          [(n, entries[n]) for n in names], data_overrides(table))
 
     def generalization(self) -> None:
         for src, dst in (("stereo", "odometry"), ("odometry", "stereo")):
@@ -577,16 +610,27 @@ def main(argv=None) -> int:
     p.add_argument("--dry_run", action="store_true", help="print the commands, run nothing")
     p.add_argument("--reeval", action="store_true", help="evaluate again even where results.json exists")
     p.add_argument("--python", default=sys.executable, help="interpreter for train.py / eval.py")
+    p.add_argument("--rows", type=lambda v: [r for r in v.split(",") if r],
+                   help="comma-separated rows of the named table(s): train only those (and the runs they "
+                        "start from), evaluate them beside the classical rows into runs/paper/<table>/eval_rows")
     a = p.parse_args(argv)
     r = Runner(a.dry_run, a.reeval, a.python)
     todo = []
     for what in a.what:
         todo += ["stereo", "odometry", "generalization", "tum", "walkaround", "photos", "realdata"] if what == "all" else [what]
+    if a.rows is not None:
+        if not a.rows or any(w not in STEPS for w in todo):
+            p.error(f"--rows needs row names and only tables ({', '.join(STEPS)}), got {a.what}")
+        for what in todo:
+            try:
+                rows_needed(what, a.rows)
+            except ValueError as e:
+                p.error(str(e))
     for what in todo:
         if what == "report":
             report()
         elif what in STEPS:
-            r.table(what)
+            r.table(what, a.rows)
         else:
             getattr(r, what)()
     for cmd, secs in r.log:

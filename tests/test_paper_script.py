@@ -57,6 +57,28 @@ def test_dry_run_prints_train_and_eval_commands(paper, capsys):
     assert "eval.py --config=configs/quickstart.py --only_checkpoints" in out or "evaluated already" in out
 
 
+def test_rows_trains_only_what_the_rows_need(paper, capsys, monkeypatch, tmp_path):
+    # a test-time row needs its source; a fine-tune row needs its whole chain, in STEPS order
+    assert paper.rows_needed("tum", ["e2e_w8pt_long_ft2x+cons"]) == ["e2e_w8pt", "e2e_w8pt_long", "e2e_w8pt_long_ft2x"]
+    assert paper.rows_needed("tum", ["e2e_w8pt_native_cons_low", "deepf"]) == [
+        "e2e_w8pt", "e2e_w8pt_long", "e2e_w8pt_long_ft2x", "e2e_w8pt_long_ft2x_cons", "e2e_w8pt_native_cons_low", "deepf"]
+    with pytest.raises(ValueError, match=r"\['e2e_w8pt_ft3x'\] not rows of table 'tum'"):
+        paper.rows_needed("tum", ["e2e_w8pt_ft3x"])
+    monkeypatch.setattr(paper, "ROOT", tmp_path)  # no run is trained or evaluated there
+    assert paper.main(["tum", "--rows", "e2e_w8pt+cons,deepf", "--dry_run"]) == 0
+    out = capsys.readouterr().out
+    trained = [line.split("--workdir=")[1].split()[0] for line in out.splitlines() if " train.py " in line]
+    assert trained == ["runs/paper/tum/e2e_w8pt", "runs/paper/tum/deepf"]
+    (evaluation,) = [line for line in out.splitlines() if " eval.py " in line]
+    assert "--out=runs/paper/tum/eval_rows" in evaluation and "eval.classical" not in evaluation
+    assert "'e2e_w8pt+cons=runs/paper/tum/e2e_w8pt?consensus_hypotheses=512" in evaluation
+    assert "'deepf=runs/paper/tum/deepf'" in evaluation and "'e2e_w8pt=" not in evaluation
+    for bad in (["tum", "--rows", "e2e_w8pt_ft3x"], ["tum", "report", "--rows", "e2e"], ["tum", "--rows", ","]):
+        with pytest.raises(SystemExit):
+            paper.main([*bad, "--dry_run"])
+        assert "--rows" in capsys.readouterr().err
+
+
 def _results(values: dict[str, dict[str, float]]) -> dict:
     methods = {n: {"kind": "classical" if n.startswith("sift") else "learned", "aggregate": a}
                for n, a in values.items()}
@@ -136,6 +158,11 @@ def test_eval_rows_and_fine_tune_overrides(paper):
     native = paper.train_overrides("tum", "e2e_w8pt_native_cons")
     assert native["data.image_size"] == (480, 640) and native["train.init_from"] == "runs/paper/tum/e2e_w8pt_long_ft2x_cons"
     assert {k: native[f"model.{k}"] for k in paper.CONSENSUS} == paper.CONSENSUS
+    # its low-peak variant: the same start, size and head, a third of the peak learning rate
+    low = paper.train_overrides("tum", "e2e_w8pt_native_cons_low")
+    assert low["train.init_from"] == native["train.init_from"] and low["data.image_size"] == (480, 640)
+    assert low["optim.learning_rate"] == pytest.approx(native["optim.learning_rate"] / 3) and low["train.num_steps"] == 400
+    assert {k: low[f"model.{k}"] for k in paper.CONSENSUS} == paper.CONSENSUS
     ft = paper.train_overrides("odometry", "e2e_w8pt_ft2x")
     assert ft["train.init_from"] == "runs/paper/odometry/e2e_w8pt"
     assert ft["data.image_size"] == tuple(2 * v for v in paper.input_size("odometry"))
@@ -162,6 +189,7 @@ def test_start_step_of_fine_tune_chains(paper):
     assert paper.start_step("odometry", "e2e_w8pt_ft2x") == 2800
     assert paper.start_step("odometry", "e2e_w8pt_ft3x_long2") == 2800 + 300 + 150 + 250
     assert paper.start_step("tum", "e2e_w8pt_native_cons") == 800 + 1600 + 300 + 300
+    assert paper.start_step("tum", "e2e_w8pt_native_cons_low") == paper.start_step("tum", "e2e_w8pt_native_cons")
 
 
 def test_input_size_factors(paper):
