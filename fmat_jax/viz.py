@@ -397,6 +397,16 @@ def recall_curve(nsgd: Any, thresholds: Any) -> np.ndarray:
     return np.mean(v[None, :] < t[:, None], axis=1)
 
 
+_LINESTYLES = ("-", "--", ":", "-.")
+
+
+def curve_style(i: int) -> tuple[str, str]:
+    """``(color, linestyle)`` of the ``i``-th curve of a plot: matplotlib's 10 default colours, then
+    the same colours dashed, dotted and dash-dotted, so that up to 40 curves are told apart (an
+    evaluation table has more rows than the colour cycle has colours)."""
+    return f"C{i % 10}", _LINESTYLES[(i // 10) % len(_LINESTYLES)]
+
+
 def plot_recall_curves(
     nsgd_by_method: Mapping[str, Any],
     path: str | os.PathLike[str] | None = None,
@@ -429,16 +439,17 @@ def plot_recall_curves(
         ax.axvline(m, color="0.6", linestyle=":", linewidth=1.0)
         ax.text(m, 1.01, f"{m:g}", ha="center", va="bottom", fontsize=8, color="0.4",
                 transform=ax.get_xaxis_transform())
-    for name, values in nsgd_by_method.items():
+    for i, (name, values) in enumerate(nsgd_by_method.items()):
         v = _as_float_array(values)
+        color, linestyle = curve_style(i)
         if v.size == 0:
-            ax.plot([], [], label=f"{name} (no pairs)")
+            ax.plot([], [], color=color, linestyle=linestyle, label=f"{name} (no pairs)")
             continue
         recall = recall_curve(v, thresholds)
         at = ", ".join(f"{r:.2f}" for r in recall_curve(v, marks))
         n_fail = int(np.sum(~np.isfinite(v)))
         label = f"{name} [{at}]" + (f" ({n_fail} failed)" if n_fail else "")
-        ax.plot(thresholds, recall, linewidth=1.6, label=label)
+        ax.plot(thresholds, recall, linewidth=1.6, color=color, linestyle=linestyle, label=label)
     ax.set_xlim(0.0, float(max_threshold))
     ax.set_ylim(0.0, 1.02)
     ax.set_xlabel("NSGD threshold")

@@ -375,10 +375,15 @@ def compare_rows(methods: dict, mine: str, ref: str) -> list[str]:
             for k, _, how in TARGET_COLS]
 
 
+def e2e_rows(methods: dict) -> list[str]:
+    """The end-to-end rows (``e2e*`` or ``<table>/e2e*``, not the l_e ablation) of a results table."""
+    return [n for n, e in methods.items() if e.get("kind") == "learned"
+            and n.split("/")[-1].startswith("e2e") and n.split("/")[-1] != "e2e_no_le"]
+
+
 def best_e2e(methods: dict) -> str | None:
-    """The end-to-end row (``e2e*`` or ``<table>/e2e*``, not the l_e ablation) of lowest median M_ED."""
-    e2e = [n for n, e in methods.items() if e.get("kind") == "learned"
-           and n.split("/")[-1].startswith("e2e") and n.split("/")[-1] != "e2e_no_le"]
+    """The end-to-end row of lowest median M_ED (None: no end-to-end row)."""
+    e2e = e2e_rows(methods)
     return min(e2e, key=lambda n: methods[n]["aggregate"].get("M_ED_median", float("inf"))) if e2e else None
 
 
@@ -391,6 +396,9 @@ def target_lines(results: dict) -> list[str]:
         if best is None or "sift_ransac" not in methods:
             continue
         pairs = [(best, "sift_ransac", "best E2E vs SIFT+RANSAC")]
+        # any other end-to-end row that meets every target against SIFT+RANSAC on its own
+        pairs += [(n, "sift_ransac", "E2E row winning every column vs SIFT+RANSAC") for n in e2e_rows(methods)
+                  if n != best and all(c.endswith("✓") for c in compare_rows(methods, n, "sift_ransac"))]
         pairs += [(best, "sift_magsac", "best E2E vs SIFT+MAGSAC++")] if "sift_magsac" in methods else []
         deepfs = [n for n in ("deepf", "deepf_le") if n in methods]
         if deepfs:

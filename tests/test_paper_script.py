@@ -102,6 +102,14 @@ def test_target_lines_mark_wins_and_losses(paper):
     cells = row.split("|")[3:-1]
     marks = ["✓" in c for c in cells]
     assert marks == [False, False, False, True, False, False]
+    # a row that is not the best by median but wins every column is listed too; one that loses one is not
+    mixed = {**better, "M_ED_median": 0.9}
+    res = _results({"sift_ransac": base, "e2e_w8pt": {**better, "recall@0.05": 0.5}, "e2e_w8pt_x": mixed,
+                    "e2e_w8pt_y": {**mixed, "EA_coverage_points": 0.4}, "e2e_no_le": better})
+    lines = paper.target_lines(res)
+    every = [line for line in lines if line.startswith("| E2E row winning every column vs SIFT+RANSAC")]
+    assert len(every) == 1 and "`e2e_w8pt_x` vs `sift_ransac`" in every[0] and "✗" not in every[0]
+    assert "best E2E by M_ED median: `e2e_w8pt`" in "\n".join(lines)
     # NaN never counts as a win
     assert not paper._wins(float("nan"), 1.0, "lower")
 

@@ -208,6 +208,12 @@ def test_recall_curve_counts_failures_as_misses():
         recall_curve([], [0.05])
 
 
+def test_curve_styles_differ_beyond_the_colour_cycle():
+    styles = [viz.curve_style(i) for i in range(40)]
+    assert len(set(styles)) == 40  # the 11th curve no longer repeats the 1st
+    assert styles[0] == ("C0", "-") and styles[10] == ("C0", "--") and styles[39] == ("C9", "-.")
+
+
 def test_plot_recall_curves(tmp_path):
     rng = np.random.default_rng(0)
     data = {"ok": rng.uniform(0, 0.08, 50), "with failures": [0.01, None, np.nan, 0.3], "none": []}
