@@ -455,3 +455,34 @@ def test_sift_on_tum_indoor_is_hard_but_possible():
     e = np.array([r[1] for r in res])
     assert np.median(n) > 50, res
     assert 0.25 <= np.mean(e < 0.05) <= 0.95, res
+
+
+def test_a_scene_with_a_crack_is_drawn_again(monkeypatch):
+    """tum_indoor seed 10 (the train split of data.seed = 1), pair 520: the first scene draw has a
+    crack between two quads that one pixel of camera 1 sees through. render_pair draws that
+    scene again from a derived stream (deterministically) instead of failing the whole set."""
+    seed, index = R_.split_seed(1, "train"), 520
+    p = S.get_preset("tum_indoor")
+    geo = S.pair_geometry(p, seed, index, 1.0)
+    pool = T.texture_pool("train")
+    with pytest.raises(S.SceneNotClosedError, match="draw 0: 1 pixels of image 1 see no surface"):
+        S._render_scene(p, seed, index, geo, pool, 0, 50, 10)
+    a = S.render_pair("tum_indoor", seed, index, "train", max_points=50, num_queries=10, return_depth=True)
+    b = S.render_pair("tum_indoor", seed, index, "train", max_points=50, num_queries=10)
+    assert np.isfinite(a["depth_map1"]).all() and len(a["points1"]) == 50
+    assert np.array_equal(a["image1"], b["image1"]) and np.array_equal(a["points2"], b["points2"])
+    # the pose (and so F) is the pair's own; only the scene was drawn again
+    np.testing.assert_array_equal(a["F"], geo["F"])
+    # with no redraw allowed the error names the pair
+    monkeypatch.setattr(S, "SCENE_ATTEMPTS", 1)
+    with pytest.raises(S.SceneNotClosedError, match=r"tum_indoor seed 10 index 520 is not closed in any of its 1 scene draws"):
+        S.render_pair("tum_indoor", seed, index, "train", max_points=50, num_queries=10)
+
+
+def test_first_scene_draw_is_unchanged():
+    """Sets rendered before redraws existed stay byte-identical (the paper's tables were trained
+    and evaluated on them): pinned values of tum_indoor's first test pair at data.seed = 0."""
+    r = S.render_pair("tum_indoor", R_.split_seed(0, "test"), 0, "test", max_points=50, num_queries=10)
+    assert int(r["image1"].astype(np.int64).sum()) == 10869096
+    assert int(r["image2"].astype(np.int64).sum()) == 14004847
+    np.testing.assert_allclose(r["points1"][0], [129.18680724, 439.48074161], rtol=0, atol=1e-7)

@@ -54,6 +54,8 @@ __all__ = [
     "PRESETS",
     "VISIBILITY_RTOL",
     "BEHIND_CAMERA",
+    "SCENE_ATTEMPTS",
+    "SceneNotClosedError",
     "get_preset",
     "render_pair",
     "pair_geometry",
@@ -1042,6 +1044,16 @@ def _project(K: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return x, z
 
 
+class SceneNotClosedError(RuntimeError):
+    """A ray of camera 1 found no surface: a crack between two quads of a drawn scene (floating
+    point at a seam), or a scene with a gap. :func:`render_pair` then draws the scene again."""
+
+
+# scene draws of one pair before render_pair gives up (a crack is rare: the seed-0 sets of the paper's
+# tables have none; tum_indoor seed 1 has one, at index 520 of its train split)
+SCENE_ATTEMPTS = 4
+
+
 def _transfer(
     q1: Mapping[str, np.ndarray],
     q2: Mapping[str, np.ndarray],
@@ -1058,7 +1070,7 @@ def _transfer(
     occluded). ``on_screen``: the quads that can be hit through each image."""
     z1 = _raycast(q1, K1, pts1, on_screen[0])
     if not np.all(np.isfinite(z1)):
-        raise RuntimeError("synthetic scene is not closed: a ray of camera 1 hit no surface")
+        raise SceneNotClosedError("a ray of camera 1 hit no surface")
     X1 = z1[:, None] * (np.concatenate([pts1, np.ones((len(pts1), 1))], axis=1) @ np.linalg.inv(K1).T)
     X2 = X1 @ R.T + t
     pts2, z2 = _project(K2, X2)
@@ -1071,6 +1083,69 @@ def _transfer(
         vis[inb] = zhit >= z2[inb] * (1.0 - VISIBILITY_RTOL)
     pts2 = np.where(front[:, None], pts2, BEHIND_CAMERA)
     return z1, pts2, z2, vis
+
+
+def _render_scene(p: Preset, seed: int, index: int, geo: Mapping[str, Any], pool: Any, attempt: int,
+                  max_points: int, num_queries: int) -> dict[str, Any]:
+    """One scene draw of pair ``index`` rendered from both cameras, with its GT correspondences
+    and queries (the body of :func:`render_pair`). Draw 0 uses the pair's own scene stream; a
+    later draw (``attempt`` > 0) a stream derived from it. Raises :class:`SceneNotClosedError` when
+    a ray of camera 1 finds no surface."""
+    size = geo["size"]
+    K1, K2, R, t = geo["K1"], geo["K2"], geo["R"], geo["t"]
+    rngs = _pair_rngs(p, seed, index)
+    # draw 0 is the pair's scene stream (every set rendered before redraws existed is unchanged)
+    srng = rngs["scene"] if attempt == 0 else np.random.default_rng(
+        np.random.SeedSequence([zlib.crc32(p.name.encode("utf-8")), int(seed), 2, int(index), int(attempt)]))
+    if p.scene == "street":
+        scene, world_to_cam1 = _street_scene(p, srng, len(pool))
+    elif p.scene == "object":
+        # the scene is built around the point the orbit fixates: repeat the pose's first draws
+        orbit = _orbit_draw(p, rngs["pose"])  # pair_geometry drew from its own copy of this stream
+        scene, world_to_cam1 = _object_scene(p, srng, len(pool), orbit)
+    else:
+        scene, world_to_cam1 = _room_scene(p, srng, len(pool))
+    light = _unit_vector(srng)
+    light[1] = -abs(light[1]) - 0.3  # from above (y is down)
+    light /= np.linalg.norm(light)
+    ambient = float(srng.uniform(0.35, 0.6))
+    qw = scene.arrays()
+    q1 = _transform(qw, world_to_cam1, np.zeros(3))
+    q2 = _transform(q1, R, t)
+    light1 = world_to_cam1 @ light
+
+    if len(qw["O"]) > np.iinfo(np.int16).max:
+        raise ValueError(f"synthetic scene has {len(qw['O'])} quads; the renderer supports at most 32767")
+    img1, zbuf1, vis1 = _render_view(q1, K1, size, pool, light1, ambient)
+    if not np.all(np.isfinite(zbuf1)):
+        raise SceneNotClosedError(f"draw {attempt}: {int((~np.isfinite(zbuf1)).sum())} pixels of image 1 see no surface")
+    img2, zbuf2, vis2 = _render_view(q2, K2, size, pool, R @ light1, ambient)
+    scale = size[0] / p.width
+    image1 = _photometric(img1, p, rngs["photo"], scale)
+    image2 = _photometric(img2, p, rngs["photo"], scale)
+
+    prng = rngs["points"]
+    Wd, Ht = size
+    span = np.array([Wd - 1, Ht - 1], np.float64)
+    pts1, dep1, pts2 = [], [], []
+    count = 0
+    for _ in range(8):  # rounds of candidates until max_points are visible
+        cand = prng.random((max_points + max_points // 2 + 64, 2)) * span
+        z1, c2, _, vis = _transfer(q1, q2, K1, K2, R, t, cand, size, (vis1, vis2))
+        pts1.append(cand[vis])
+        pts2.append(c2[vis])
+        dep1.append(z1[vis])
+        count += int(vis.sum())
+        if count >= max_points:
+            break
+    points1 = np.concatenate(pts1)[:max_points]
+    points2 = np.concatenate(pts2)[:max_points]
+    depth1 = np.concatenate(dep1)[:max_points]
+    query1 = prng.random((num_queries, 2)) * span
+    _, query2, _, query_visible = _transfer(q1, q2, K1, K2, R, t, query1, size, (vis1, vis2))
+
+    return {"image1": image1, "image2": image2, "points1": points1, "points2": points2, "depth1": depth1,
+            "query1": query1, "query2": query2, "query_visible": query_visible, "zbuf1": zbuf1, "zbuf2": zbuf2}
 
 
 def render_pair(
@@ -1118,58 +1193,21 @@ def render_pair(
     geo = pair_geometry(p, seed, index, image_scale)
     size = geo["size"]
     K1, K2, R, t = geo["K1"], geo["K2"], geo["R"], geo["t"]
-    rngs = _pair_rngs(p, seed, index)
-    srng = rngs["scene"]
-    if p.scene == "street":
-        scene, world_to_cam1 = _street_scene(p, srng, len(pool))
-    elif p.scene == "object":
-        # the scene is built around the point the orbit fixates: repeat the pose's first draws
-        orbit = _orbit_draw(p, rngs["pose"])  # pair_geometry drew from its own copy of this stream
-        scene, world_to_cam1 = _object_scene(p, srng, len(pool), orbit)
-    else:
-        scene, world_to_cam1 = _room_scene(p, srng, len(pool))
-    light = _unit_vector(srng)
-    light[1] = -abs(light[1]) - 0.3  # from above (y is down)
-    light /= np.linalg.norm(light)
-    ambient = float(srng.uniform(0.35, 0.6))
-    qw = scene.arrays()
-    q1 = _transform(qw, world_to_cam1, np.zeros(3))
-    q2 = _transform(q1, R, t)
-    light1 = world_to_cam1 @ light
-
-    if len(qw["O"]) > np.iinfo(np.int16).max:
-        raise ValueError(f"synthetic scene has {len(qw['O'])} quads; the renderer supports at most 32767")
-    img1, zbuf1, vis1 = _render_view(q1, K1, size, pool, light1, ambient)
-    if not np.all(np.isfinite(zbuf1)):
-        raise RuntimeError(
-            f"synthetic scene of {p.name} seed {seed} index {index} is not closed: "
-            f"{int((~np.isfinite(zbuf1)).sum())} pixels of image 1 see no surface"
-        )
-    img2, zbuf2, vis2 = _render_view(q2, K2, size, pool, R @ light1, ambient)
-    scale = size[0] / p.width
-    image1 = _photometric(img1, p, rngs["photo"], scale)
-    image2 = _photometric(img2, p, rngs["photo"], scale)
-
-    prng = rngs["points"]
-    Wd, Ht = size
-    span = np.array([Wd - 1, Ht - 1], np.float64)
-    pts1, dep1, pts2 = [], [], []
-    count = 0
-    for _ in range(8):  # rounds of candidates until max_points are visible
-        cand = prng.random((max_points + max_points // 2 + 64, 2)) * span
-        z1, c2, _, vis = _transfer(q1, q2, K1, K2, R, t, cand, size, (vis1, vis2))
-        pts1.append(cand[vis])
-        pts2.append(c2[vis])
-        dep1.append(z1[vis])
-        count += int(vis.sum())
-        if count >= max_points:
+    draws = []
+    for attempt in range(SCENE_ATTEMPTS):
+        try:
+            r = _render_scene(p, seed, index, geo, pool, attempt, max_points, num_queries)
             break
-    points1 = np.concatenate(pts1)[:max_points]
-    points2 = np.concatenate(pts2)[:max_points]
-    depth1 = np.concatenate(dep1)[:max_points]
-    query1 = prng.random((num_queries, 2)) * span
-    _, query2, _, query_visible = _transfer(q1, q2, K1, K2, R, t, query1, size, (vis1, vis2))
-
+        except SceneNotClosedError as e:
+            draws.append(str(e))
+    else:
+        raise SceneNotClosedError(
+            f"synthetic scene of {p.name} seed {seed} index {index} is not closed in any of its "
+            f"{SCENE_ATTEMPTS} scene draws ({'; '.join(draws)})"
+        )
+    image1, image2, zbuf1, zbuf2 = r["image1"], r["image2"], r["zbuf1"], r["zbuf2"]
+    points1, points2, depth1 = r["points1"], r["points2"], r["depth1"]
+    query1, query2, query_visible = r["query1"], r["query2"], r["query_visible"]
     out = {
         "image1": image1,
         "image2": image2,
