@@ -1184,6 +1184,10 @@ def render_pair(
       ``query_visible`` (Q,) bool (``query2`` is ``BEHIND_CAMERA`` where the point is behind
       camera 2); and ``size`` (W, H), ``drive``, ``preset``, ``seed``, ``index``,
       ``texture_split``, ``image_scale``.
+
+    Raises:
+      SceneNotClosedError: when each of ``SCENE_ATTEMPTS`` scene draws has a crack that camera 1
+        sees through (a draw with one is drawn again, deterministically, with the same pose).
     """
     p = get_preset(preset)
     _check_ids(seed, index)
