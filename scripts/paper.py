@@ -14,6 +14,8 @@
     python scripts/paper.py tum --rows e2e_w8pt_long_ft2x_cons,e2e_w8pt_long_ft2x+cons
                                             # only those rows (and the runs they start from), evaluated
                                             # beside the classical rows into runs/paper/tum/eval_rows
+    python scripts/paper.py tum --rows e2e_w8pt_long_ft2x_cons --test_seed 1
+                                            # the same rows on a second synthetic test set (data.seed=1)
 
 Every step is the documented ``train.py`` / ``eval.py`` command (printed before it runs), so
 any row can be re-run by hand. Runs live in ``runs/paper/<table>/<row>``; an interrupted table
@@ -314,19 +316,25 @@ class Runner:
             args.append(f"--manifest={manifest}")
         self.sh(args)
 
-    def table(self, table: str, names: list[str] | None = None) -> None:
+    def table(self, table: str, names: list[str] | None = None, test_seed: int | None = None) -> None:
         """Train and evaluate a table: every row into ``eval_test``, or (``names``) only those rows
-        and the runs they start from, evaluated beside the classical rows into ``eval_rows``."""
+        and the runs they start from, evaluated beside the classical rows into ``eval_rows``.
+        ``test_seed``: evaluate on the synthetic set of that ``data.seed`` instead (a second test
+        set; training stays on the table's seed 0), into ``eval_test_seed<N>`` / ``eval_rows_seed<N>``."""
         rows = list(STEPS[table]) if names is None else rows_needed(table, names)
         for row in rows:
             self.train(table, row)
+        data = data_overrides(table)
+        suffix = ""
+        if test_seed is not None:
+            data, suffix = {**data, "data.seed": test_seed}, f"_seed{test_seed}"
         if names is None:
-            self.evaluate("configs/quickstart.py", Path("runs/paper") / table / "eval_test", eval_rows(table),
-                          data_overrides(table))
+            self.evaluate("configs/quickstart.py", Path("runs/paper") / table / f"eval_test{suffix}", eval_rows(table),
+                          data)
         else:
             entries = dict(eval_rows(table))
-            self.evaluate("configs/quickstart.py", Path("runs/paper") / table / "eval_rows",
-                          [(n, entries[n]) for n in names], data_overrides(table))
+            self.evaluate("configs/quickstart.py", Path("runs/paper") / table / f"eval_rows{suffix}",
+                          [(n, entries[n]) for n in names], data)
 
     def generalization(self) -> None:
         for src, dst in (("stereo", "odometry"), ("odometry", "stereo")):
@@ -621,11 +629,17 @@ def main(argv=None) -> int:
     p.add_argument("--rows", type=lambda v: [r for r in v.split(",") if r],
                    help="comma-separated rows of the named table(s): train only those (and the runs they "
                         "start from), evaluate them beside the classical rows into runs/paper/<table>/eval_rows")
+    p.add_argument("--test_seed", type=int, default=None,
+                   help="evaluate the named table(s) on the synthetic set of this data.seed (a second test "
+                        "set; training is unchanged) into runs/paper/<table>/eval_test_seed<N> (eval_rows_seed<N>)")
     a = p.parse_args(argv)
     r = Runner(a.dry_run, a.reeval, a.python)
     todo = []
     for what in a.what:
         todo += ["stereo", "odometry", "generalization", "tum", "walkaround", "photos", "realdata"] if what == "all" else [what]
+    if a.test_seed is not None and (a.test_seed <= 0 or any(w not in STEPS for w in todo)):
+        p.error(f"--test_seed needs a seed > 0 (0 is the tables' own set) and only tables ({', '.join(STEPS)}), "
+                f"got {a.test_seed} for {a.what}")
     if a.rows is not None:
         if not a.rows or any(w not in STEPS for w in todo):
             p.error(f"--rows needs row names and only tables ({', '.join(STEPS)}), got {a.what}")
@@ -638,7 +652,7 @@ def main(argv=None) -> int:
         if what == "report":
             report()
         elif what in STEPS:
-            r.table(what, a.rows)
+            r.table(what, a.rows, a.test_seed)
         else:
             getattr(r, what)()
     for cmd, secs in r.log:

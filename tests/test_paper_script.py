@@ -77,6 +77,18 @@ def test_rows_trains_only_what_the_rows_need(paper, capsys, monkeypatch, tmp_pat
         with pytest.raises(SystemExit):
             paper.main([*bad, "--dry_run"])
         assert "--rows" in capsys.readouterr().err
+    # a second test set: the same training commands, the evaluation on data.seed=1 into its own folder
+    assert paper.main(["tum", "--rows", "e2e_w8pt+cons,deepf", "--test_seed", "1", "--dry_run"]) == 0
+    out = capsys.readouterr().out
+    trained = [line.split("--workdir=")[1].split()[0] for line in out.splitlines() if " train.py " in line]
+    assert trained == ["runs/paper/tum/e2e_w8pt", "runs/paper/tum/deepf"] and "data.seed" not in " ".join(
+        line for line in out.splitlines() if " train.py " in line)
+    (evaluation,) = [line for line in out.splitlines() if " eval.py " in line]
+    assert "--out=runs/paper/tum/eval_rows_seed1" in evaluation and "--config.data.seed=1" in evaluation
+    for bad in (["tum", "--test_seed", "0"], ["tum", "report", "--test_seed", "1"], ["realdata", "--test_seed", "2"]):
+        with pytest.raises(SystemExit):
+            paper.main([*bad, "--dry_run"])
+        assert "--test_seed" in capsys.readouterr().err
 
 
 def _results(values: dict[str, dict[str, float]]) -> dict:
