@@ -124,11 +124,17 @@ FINETUNE_EXTRA = {"e2e_w8pt_long_ft2x_cons": {"model.consensus_hypotheses": 1024
 FINETUNE_FIXED = {"loss.f_loss_start": 0.0, "optim.warmup_steps": 20}
 
 
+def lineage(row: str) -> list[str]:
+    """A row and the chain of fine-tune sources it starts from: ``[row, source, source's source, ...]``."""
+    chain = [row]
+    while chain[-1] in FINETUNE:
+        chain.append(FINETUNE[chain[-1]][0])
+    return chain
+
+
 def config_of(row: str) -> str:
     """The config file of a row (a fine-tune row uses its source's, recursively)."""
-    while row in FINETUNE:
-        row = FINETUNE[row][0]
-    return CONFIGS[row]
+    return CONFIGS[lineage(row)[-1]]
 
 # the consensus F head (geometry.consensus_eight_point) on a w8pt run's own matches and weights;
 # settings chosen on the tum_indoor *val* split with e2e_w8pt_long_ft2x: the lowest median M_ED of
@@ -235,13 +241,7 @@ def rows_needed(table: str, names: list[str]) -> list[str]:
     bad = [n for n in names if n not in known]
     if bad:
         raise ValueError(f"--rows: {bad} not rows of table {table!r}; its rows: {', '.join(known)}")
-    need = set()
-    for name in names:
-        row = source_row(name)
-        need.add(row)
-        while row in FINETUNE:
-            row = FINETUNE[row][0]
-            need.add(row)
+    need = {row for name in names for row in lineage(source_row(name))}
     return [r for r in STEPS[table] if r in need]
 
 
@@ -324,17 +324,12 @@ class Runner:
         rows = list(STEPS[table]) if names is None else rows_needed(table, names)
         for row in rows:
             self.train(table, row)
-        data = data_overrides(table)
-        suffix = ""
-        if test_seed is not None:
-            data, suffix = {**data, "data.seed": test_seed}, f"_seed{test_seed}"
-        if names is None:
-            self.evaluate("configs/quickstart.py", Path("runs/paper") / table / f"eval_test{suffix}", eval_rows(table),
-                          data)
-        else:
-            entries = dict(eval_rows(table))
-            self.evaluate("configs/quickstart.py", Path("runs/paper") / table / f"eval_rows{suffix}",
-                          [(n, entries[n]) for n in names], data)
+        checkpoints = eval_rows(table)
+        if names is not None:
+            checkpoints = [(n, dict(checkpoints)[n]) for n in names]
+        out = ("eval_test" if names is None else "eval_rows") + ("" if test_seed is None else f"_seed{test_seed}")
+        data = data_overrides(table) | ({} if test_seed is None else {"data.seed": test_seed})
+        self.evaluate("configs/quickstart.py", Path("runs/paper") / table / out, checkpoints, data)
 
     def generalization(self) -> None:
         for src, dst in (("stereo", "odometry"), ("odometry", "stereo")):
@@ -485,11 +480,7 @@ def per_set_table(results: dict, resolution: str = "native") -> list[str]:
 
 def start_step(table: str, row: str) -> int:
     """Steps trained before a row's first step: the sum over its chain of fine-tune sources."""
-    total = 0
-    while row in FINETUNE:
-        row = FINETUNE[row][0]
-        total += STEPS[table][row]
-    return total
+    return sum(STEPS[table][src] for src in lineage(row)[1:])
 
 
 def _val_curves(table: str, path: Path, root: Path = ROOT) -> bool:

@@ -306,8 +306,9 @@ def _unit_vector(rng: np.random.Generator) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 
 
-def _seed_sequence(name: str, seed: int, stream: int, key: int) -> np.random.SeedSequence:
-    return np.random.SeedSequence([zlib.crc32(name.encode("utf-8")), int(seed), int(stream), int(key)])
+def _seed_sequence(name: str, seed: int, stream: int, key: int, *more: int) -> np.random.SeedSequence:
+    return np.random.SeedSequence([zlib.crc32(name.encode("utf-8")), int(seed), int(stream), int(key),
+                                   *(int(m) for m in more)])
 
 
 def _check_ids(seed: int, index: int) -> None:
@@ -1095,8 +1096,7 @@ def _render_scene(p: Preset, seed: int, index: int, geo: Mapping[str, Any], pool
     K1, K2, R, t = geo["K1"], geo["K2"], geo["R"], geo["t"]
     rngs = _pair_rngs(p, seed, index)
     # draw 0 is the pair's scene stream (every set rendered before redraws existed is unchanged)
-    srng = rngs["scene"] if attempt == 0 else np.random.default_rng(
-        np.random.SeedSequence([zlib.crc32(p.name.encode("utf-8")), int(seed), 2, int(index), int(attempt)]))
+    srng = rngs["scene"] if attempt == 0 else np.random.default_rng(_seed_sequence(p.name, seed, 2, index, attempt))
     if p.scene == "street":
         scene, world_to_cam1 = _street_scene(p, srng, len(pool))
     elif p.scene == "object":
@@ -1209,23 +1209,20 @@ def render_pair(
             f"synthetic scene of {p.name} seed {seed} index {index} is not closed in any of its "
             f"{SCENE_ATTEMPTS} scene draws ({'; '.join(draws)})"
         )
-    image1, image2, zbuf1, zbuf2 = r["image1"], r["image2"], r["zbuf1"], r["zbuf2"]
-    points1, points2, depth1 = r["points1"], r["points2"], r["depth1"]
-    query1, query2, query_visible = r["query1"], r["query2"], r["query_visible"]
     out = {
-        "image1": image1,
-        "image2": image2,
+        "image1": r["image1"],
+        "image2": r["image2"],
         "K1": K1,
         "K2": K2,
         "R": R,
         "t": t,
         "F": geo["F"],
-        "points1": points1,
-        "points2": points2,
-        "depth1": depth1,
-        "query1": query1,
-        "query2": query2,
-        "query_visible": query_visible,
+        "points1": r["points1"],
+        "points2": r["points2"],
+        "depth1": r["depth1"],
+        "query1": r["query1"],
+        "query2": r["query2"],
+        "query_visible": r["query_visible"],
         "size": size,
         "drive": geo["drive"],
         "preset": p.name,
@@ -1235,8 +1232,8 @@ def render_pair(
         "image_scale": float(image_scale),
     }
     if return_depth:
-        out["depth_map1"] = zbuf1
-        out["depth_map2"] = zbuf2
+        out["depth_map1"] = r["zbuf1"]
+        out["depth_map2"] = r["zbuf2"]
     return out
 
 
