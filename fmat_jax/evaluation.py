@@ -11,7 +11,8 @@ Rows ("methods") of the tables:
   ``config.eval.checkpoints`` entries ``"name=path"``, through :func:`fmat_jax.predict.load_predictor`
   (the run's own saved config builds its model; ``"name=path@HxW"`` runs it at another input size,
   ``"name=path?consensus_hypotheses=512&consensus_threshold_px=2"`` with other values of the
-  parameter-free head fields, :data:`fmat_jax.predict.INFERENCE_FIELDS`);
+  parameter-free head fields, :data:`fmat_jax.predict.INFERENCE_FIELDS`, which include the test-time
+  sub-pixel refinement of :data:`fmat_jax.predict.SUBPIX_DEFAULTS`, e.g. ``?subpix_radius=7``);
 * ``<run>+MAGSAC`` (``config.eval.net_magsac``): the run's putative correspondences with weight
   above ``config.eval.net_min_weight`` fed to MAGSAC++ (:func:`fmat_jax.baselines.estimate_from_matches`)
   — whether the network's *matches* are good, independently of its F head (not for entries with

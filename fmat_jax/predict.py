@@ -24,11 +24,18 @@ import numpy as np
 from fmat_jax.checkpoint import restore_for_inference
 from fmat_jax.models import build_model, layers
 
-__all__ = ["Predictor", "load_predictor", "preprocess_image", "INFERENCE_FIELDS", "parse_overrides"]
+__all__ = ["Predictor", "load_predictor", "preprocess_image", "INFERENCE_FIELDS", "SUBPIX_DEFAULTS",
+           "parse_overrides"]
 
-# model fields that change only the parameter-free F head, so a trained checkpoint can be run
-# with other values (``load_predictor(overrides=...)``, eval entries ``name=path?field=value``)
-INFERENCE_FIELDS = layers.W8PT_HEAD_FIELDS
+# test-time sub-pixel refinement of the matches on the images as given (fmat_jax.subpixel), off by
+# default: ``subpix_radius > 0`` refines every match in a (2r+1)² ZNCC patch within
+# ±``subpix_search`` px, gates the weights by ZNCC > ``subpix_min_score``, and runs the F head again
+# on the refined matches in the images' pixels (E2E with the w8pt head and SIFT + PointCN only)
+SUBPIX_DEFAULTS = {"subpix_radius": 0, "subpix_search": 3, "subpix_min_score": 0.7}
+# fields that change only parameter-free inference steps, so a trained checkpoint can be run with
+# other values (``load_predictor(overrides=...)``, eval entries ``name=path?field=value``): the
+# w8pt / consensus F head's model fields and the sub-pixel refinement above
+INFERENCE_FIELDS = layers.W8PT_HEAD_FIELDS + tuple(SUBPIX_DEFAULTS)
 
 
 def _as_image(img: Any, name: str) -> np.ndarray:
@@ -48,12 +55,11 @@ def _as_image(img: Any, name: str) -> np.ndarray:
     return a
 
 
-def preprocess_image(img: Any, image_size: Sequence[int], name: str = "image") -> tuple[np.ndarray, np.ndarray]:
-    """Gray float32 ``(H, W)`` at the model input and the ``(3, 3)`` pixel map ``S`` (original → input)."""
+def _gray(img: Any, name: str) -> np.ndarray:
+    """Gray float32 ``(H, W)`` in [0, 1] at the image's own size."""
     import cv2
 
     from fmat_jax.data.features import to_float_gray
-    from fmat_jax.data.pipeline import resize_matrix_np
 
     a = _as_image(img, name)
     if a.ndim == 3 and a.shape[2] == 1:
@@ -62,9 +68,18 @@ def preprocess_image(img: Any, image_size: Sequence[int], name: str = "image") -
         if np.issubdtype(a.dtype, np.floating):
             a = a.astype(np.float32)
         a = cv2.cvtColor(a, cv2.COLOR_BGR2GRAY if a.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+    return to_float_gray(a)
+
+
+def preprocess_image(img: Any, image_size: Sequence[int], name: str = "image") -> tuple[np.ndarray, np.ndarray]:
+    """Gray float32 ``(H, W)`` at the model input and the ``(3, 3)`` pixel map ``S`` (original → input)."""
+    import cv2
+
+    from fmat_jax.data.pipeline import resize_matrix_np
+
     H, W = (int(v) for v in image_size)
-    f = to_float_gray(a)
-    size = (a.shape[1], a.shape[0])
+    f = _gray(img, name)
+    size = (f.shape[1], f.shape[0])
     if f.shape != (H, W):
         f = cv2.resize(f, (W, H), interpolation=cv2.INTER_AREA)
     return np.ascontiguousarray(f, np.float32), resize_matrix_np(size, (W, H))
@@ -91,6 +106,9 @@ class Predictor:
         self.image_size = tuple(int(v) for v in config.data.image_size)
         self.num_sift = int(config.data.num_sift)
         self._forward = jax.jit(lambda p, inputs: self.model.apply({"params": p}, inputs))
+        self.subpix = {k: self.overrides.get(k, v) for k, v in SUBPIX_DEFAULTS.items()}
+        _check_subpix(self.subpix, config.model)
+        self._refined_head = jax.jit(self._refined_head_fn, static_argnames=("width", "height", "threshold"))
 
     # -- the network on model-input tensors ---------------------------------------------------
 
@@ -147,25 +165,62 @@ class Predictor:
         if len(imgs1) == 0:
             raise ValueError("predict_batch: no image pairs given")
         inputs, S1, S2 = self._inputs(imgs1, imgs2)
-        F = self.forward(inputs)["F"]
-        return np.stack([self._to_original(F[i], S1[i], S2[i]) for i in range(len(S1))])
+        out = self.forward(inputs)
+        if self.subpix["subpix_radius"] > 0:
+            return np.stack([self._refined(out, i, S1[i], S2[i], imgs1[i], imgs2[i])["F"] for i in range(len(S1))])
+        return np.stack([self._to_original(out["F"][i], S1[i], S2[i]) for i in range(len(S1))])
 
     def predict_with_matches(self, img1: Any, img2: Any) -> dict[str, np.ndarray]:
         """F plus the network's putative correspondences and weights, in original pixels.
 
         Returns ``F`` ``(3, 3)`` and, for correspondence models, ``pts1``, ``pts2`` ``(N, 2)``,
-        ``weights`` ``(N,)`` (e.g. to feed a robust estimator).
+        ``weights`` ``(N,)`` (e.g. to feed a robust estimator): the weights of the F head's last
+        estimate, or with sub-pixel refinement the refined ``pts2`` and the network's weights
+        times the refinement's gate (the input of the second F head).
         """
         from fmat_jax.data.pipeline import transform_points_np
 
         inputs, S1, S2 = self._inputs([img1], [img2])
         out = self.forward(inputs)
+        if self.subpix["subpix_radius"] > 0:
+            return self._refined(out, 0, S1[0], S2[0], img1, img2)
         res = {"F": self._to_original(out["F"][0], S1[0], S2[0])}
         if "pts1" in out:
             res["pts1"] = transform_points_np(np.linalg.inv(S1[0]), np.asarray(out["pts1"][0], np.float64))
             res["pts2"] = transform_points_np(np.linalg.inv(S2[0]), np.asarray(out["pts2"][0], np.float64))
             res["weights"] = np.asarray(out.get("weights_final", out["weights"])[0], np.float64)
         return res
+
+    # -- sub-pixel refinement on the images as given (SUBPIX_DEFAULTS) ------------------------
+    def _refined_head_fn(self, image1, image2, pts1, pts2, weights, *, width: int, height: int, threshold: float):
+        from fmat_jax import subpixel
+
+        pts2r, score, valid = subpixel.refine_matches(
+            image1, image2, pts1, pts2, radius=int(self.subpix["subpix_radius"]), search=int(self.subpix["subpix_search"]))
+        w = weights * subpixel.match_gate(score, valid, float(self.subpix["subpix_min_score"]))
+        head = {name: self.config.model[name] for name in layers.W8PT_HEAD_FIELDS}
+        head["consensus_threshold_px"] = threshold
+        F, _ = layers.weighted_eight_point_head(pts1[None], pts2r[None], w[None], width=width, height=height, **head)
+        return F[0], pts2r, w
+
+    def _refined(self, out: dict, i: int, S1: np.ndarray, S2: np.ndarray, img1: Any, img2: Any) -> dict[str, np.ndarray]:
+        """Pair ``i`` of a forward pass: matches mapped to the images' pixels, refined there
+        (:func:`fmat_jax.subpixel.refine_matches`), and the F head run again on them with the
+        network's (PointCN) weights times the gate; its MSAC threshold scaled by the resize."""
+        from fmat_jax.data.pipeline import transform_points_np
+
+        g1, g2 = _gray(img1, f"img1[{i}]"), _gray(img2, f"img2[{i}]")
+        p1 = transform_points_np(np.linalg.inv(S1), np.asarray(out["pts1"][i], np.float64))
+        p2 = transform_points_np(np.linalg.inv(S2), np.asarray(out["pts2"][i], np.float64))
+        scale = float(np.sqrt(abs(np.linalg.det(np.linalg.inv(S2)[:2, :2]))))  # image-2 px per input px
+        thr = float(self.config.model.consensus_threshold_px) * scale
+        F, p2r, w = jax.device_get(self._refined_head(
+            g1, g2, np.asarray(p1, np.float32), np.asarray(p2, np.float32), np.asarray(out["weights"][i], np.float32),
+            width=int(g1.shape[1]), height=int(g1.shape[0]), threshold=thr))
+        F = np.asarray(F, np.float64)
+        m = np.max(np.abs(F))
+        return {"F": F / m if m > 0 and np.isfinite(m) else F, "pts1": p1, "pts2": np.asarray(p2r, np.float64),
+                "weights": np.asarray(w, np.float64)}
 
 
 def parse_image_size(value: Any, name: str = "image_size") -> tuple[int, int]:
@@ -225,9 +280,10 @@ def load_predictor(path: str | Path, which: str = "auto", image_size: Any = None
         size. Only for models whose parameters do not depend on the size (E2E with the ``w8pt``
         head, SIFT+PointCN). It can help or hurt (docs/RESULTS.md measures 2×): fine-tuning at the
         new size (``train.init_from``) is the reliable way.
-      overrides: model fields of :data:`INFERENCE_FIELDS` to run with instead of the trained
-        values (e.g. ``{"consensus_hypotheses": 512}``: the consensus F head of
-        ``geometry.consensus_eight_point`` on the network's own matches and weights).
+      overrides: fields of :data:`INFERENCE_FIELDS` to run with instead of the trained values
+        (e.g. ``{"consensus_hypotheses": 512}``: the consensus F head of
+        ``geometry.consensus_eight_point`` on the network's own matches and weights), and the
+        test-time sub-pixel refinement of :data:`SUBPIX_DEFAULTS` (e.g. ``{"subpix_radius": 5}``).
     Raises:
       FileNotFoundError: the path does not exist or holds no checkpoint.
       ValueError: not a checkpoint, its parameters do not fit the model of its config, a bad
@@ -247,6 +303,8 @@ def load_predictor(path: str | Path, which: str = "auto", image_size: Any = None
         fields = default_model_config(config.model.name)
         for key, value in overrides.items():
             _check_inference_field(key, f"{path}: override")
+            if key in SUBPIX_DEFAULTS:
+                continue  # a predictor setting (Predictor.subpix), not a model field
             if key not in fields:
                 raise ValueError(f"{path}: the {config.model.name} model has no field {key!r} to override")
             config.model[key] = value
@@ -261,6 +319,21 @@ def load_predictor(path: str | Path, which: str = "auto", image_size: Any = None
             f"parameters fix the input size it was trained at, {trained} (only E2E with head='w8pt' and "
             f"sift_pointcn are size-free)") from e
     return predictor
+
+
+def _check_subpix(subpix: dict[str, Any], model_cfg: Any) -> None:
+    """Raise ``ValueError`` for bad :data:`SUBPIX_DEFAULTS` values, or refinement on a model without matches."""
+    r, search, smin = subpix["subpix_radius"], subpix["subpix_search"], subpix["subpix_min_score"]
+    if isinstance(r, bool) or not isinstance(r, int) or r < 0:
+        raise ValueError(f"subpix_radius: expected an integer >= 0 (0: off), got {r!r}")
+    if isinstance(search, bool) or not isinstance(search, int) or search < 1:
+        raise ValueError(f"subpix_search: expected an integer >= 1 (pixels), got {search!r}")
+    if isinstance(smin, bool) or not isinstance(smin, (int, float)) or not -1.0 <= float(smin) < 1.0:
+        raise ValueError(f"subpix_min_score: expected a ZNCC threshold in [-1, 1), got {smin!r}")
+    if r > 0 and (model_cfg.name not in ("e2e", "sift_pointcn") or model_cfg.get("head", "w8pt") != "w8pt"):
+        raise ValueError(f"subpix_radius: sub-pixel refinement needs a model with matches and the w8pt head "
+                         f"(e2e with head='w8pt', sift_pointcn), got {model_cfg.name!r} "
+                         f"with head={model_cfg.get('head', None)!r}")
 
 
 def _check_params(predictor: Predictor, path: Any) -> None:

@@ -149,6 +149,13 @@ TEST_TIME = {"e2e_w8pt@2x": ("e2e_w8pt", 2, {})}
 # (sift_pointcn too: the SIFT + learned-outlier-rejection baseline gets the same head, for a fair row)
 for _row in ("e2e_w8pt", "e2e_w8pt_long", "e2e_w8pt_long_ft2x", "e2e_w8pt_ft3x", "e2e_w8pt_ft3x_long2", "sift_pointcn"):
     TEST_TIME[f"{_row}+cons"] = (_row, 1, CONSENSUS)
+# test-time sub-pixel refinement of a run's matches on the native images (fmat_jax.subpixel: a 15x15
+# ZNCC patch within +-3 px, two-stage parabola fit; weights gated by ZNCC > 0.7), then the consensus
+# head again on the refined matches. Settings: the lowest median M_ED of a 9-point prototype grid on
+# the tum_indoor *val* split with e2e_w8pt_long_ft2x_cons (docs/RESULTS.md §8.10)
+SUBPIX = {"subpix_radius": 7, "subpix_search": 3, "subpix_min_score": 0.7}
+for _row in ("e2e_w8pt_long_ft2x_cons", "e2e_w8pt_native_cons_low"):
+    TEST_TIME[f"{_row}+sub"] = (_row, 1, {**CONSENSUS, **SUBPIX})
 # the native-size fine-tune trains with the eval-time head (CONSENSUS), not the K=1024 of its source
 for _row in ("e2e_w8pt_native_cons", "e2e_w8pt_native_cons_long", "e2e_w8pt_native_cons_low"):
     FINETUNE_EXTRA[_row] = {f"model.{k}": v for k, v in CONSENSUS.items()}
@@ -378,15 +385,18 @@ def compare_rows(methods: dict, mine: str, ref: str) -> list[str]:
             for k, _, how in TARGET_COLS]
 
 
-def e2e_rows(methods: dict) -> list[str]:
-    """The end-to-end rows (``e2e*`` or ``<table>/e2e*``, not the l_e ablation) of a results table."""
+def e2e_rows(methods: dict, subpix: bool = False) -> list[str]:
+    """The end-to-end rows (``e2e*`` or ``<table>/e2e*``, not the l_e ablation) of a results table;
+    ``subpix``: instead the ``+sub`` rows (the network followed by the classical sub-pixel refinement
+    on the images, ``SUBPIX``), which are kept apart from the network's own rows."""
     return [n for n, e in methods.items() if e.get("kind") == "learned"
-            and n.split("/")[-1].startswith("e2e") and n.split("/")[-1] != "e2e_no_le"]
+            and n.split("/")[-1].startswith("e2e") and n.split("/")[-1] != "e2e_no_le"
+            and n.endswith("+sub") == subpix]
 
 
-def best_e2e(methods: dict) -> str | None:
-    """The end-to-end row of lowest median M_ED (None: no end-to-end row)."""
-    e2e = e2e_rows(methods)
+def best_e2e(methods: dict, subpix: bool = False) -> str | None:
+    """The end-to-end row (``subpix``: ``+sub`` row) of lowest median M_ED (None: there is none)."""
+    e2e = e2e_rows(methods, subpix)
     return min(e2e, key=lambda n: methods[n]["aggregate"].get("M_ED_median", float("inf"))) if e2e else None
 
 
@@ -403,6 +413,8 @@ def target_lines(results: dict) -> list[str]:
         pairs += [(n, "sift_ransac", "E2E row winning every column vs SIFT+RANSAC") for n in e2e_rows(methods)
                   if n != best and all(c.endswith("✓") for c in compare_rows(methods, n, "sift_ransac"))]
         pairs += [(best, "sift_magsac", "best E2E vs SIFT+MAGSAC++")] if "sift_magsac" in methods else []
+        best_sub = best_e2e(methods, subpix=True)
+        pairs += [(best_sub, "sift_ransac", "best E2E + sub-pixel refinement vs SIFT+RANSAC")] if best_sub else []
         deepfs = [n for n in ("deepf", "deepf_le") if n in methods]
         if deepfs:
             best_df = min(deepfs, key=lambda n: methods[n]["aggregate"].get("M_ED_median", float("inf")))

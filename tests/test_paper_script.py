@@ -277,3 +277,27 @@ def test_best_e2e_ignores_baselines_and_the_le_ablation(paper):
     assert paper.best_e2e(methods) == "e2e_w8pt+cons"
     assert paper.best_e2e({"tum/e2e_w8pt": m("learned", 3.0), "walkaround/e2e_w8pt": m("learned", 1.0)}) == "walkaround/e2e_w8pt"
     assert paper.best_e2e({"sift_ransac": m("classical", 0.1)}) is None
+    # the +sub rows (network + classical sub-pixel refinement) are kept apart from the network's own
+    methods["e2e_w8pt+sub"] = m("learned", 0.5)
+    assert paper.best_e2e(methods) == "e2e_w8pt+cons" and paper.best_e2e(methods, subpix=True) == "e2e_w8pt+sub"
+    assert paper.best_e2e({"e2e_w8pt": m("learned", 1.0)}, subpix=True) is None
+
+
+def test_target_lines_check_the_subpix_row_on_its_own_line(paper):
+    base = {"M_ED": 2.0, "M_ED_median": 1.0, "M_EA": 1.0, "EA_coverage_points": 0.5, "EA_coverage_pairs": 1.0,
+            "recall@0.01": 0.5, "recall@0.05": 0.9, "failures": 0.0, "ms_per_pair": 10.0}
+    res = _results({"sift_ransac": base, "e2e_w8pt": dict(base, M_ED_median=3.0),
+                    "e2e_w8pt+sub": dict(base, M_ED_median=0.5)})
+    text = "\n".join(paper.target_lines(res))
+    assert "best E2E vs SIFT+RANSAC" in text and "`e2e_w8pt` vs `sift_ransac`" in text
+    assert "best E2E + sub-pixel refinement vs SIFT+RANSAC" in text and "`e2e_w8pt+sub` vs `sift_ransac`" in text
+
+
+def test_subpix_rows_carry_the_consensus_head_and_the_refinement(paper):
+    from fmat_jax.predict import parse_overrides
+
+    rows = dict(paper.eval_rows("tum"))
+    for src in ("e2e_w8pt_long_ft2x_cons", "e2e_w8pt_native_cons_low"):
+        path, _, query = rows[f"{src}+sub"].partition("?")
+        assert path == f"runs/paper/tum/{src}" and parse_overrides(query) == {**paper.CONSENSUS, **paper.SUBPIX}
+        assert paper.rows_needed("tum", [f"{src}+sub"])[-1] == src

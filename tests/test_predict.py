@@ -284,6 +284,7 @@ def test_parse_overrides():
 
     assert parse_overrides("consensus_hypotheses=512&consensus_threshold_px=2.5&rank2=false") == {
         "consensus_hypotheses": 512, "consensus_threshold_px": 2.5, "rank2": False}
+    assert parse_overrides("subpix_radius=5&subpix_min_score=0.7") == {"subpix_radius": 5, "subpix_min_score": 0.7}
     assert parse_overrides("") == {}
     with pytest.raises(ValueError, match="entry X: expected 'field=value'"):
         parse_overrides("consensus_hypotheses", "entry X")
@@ -291,3 +292,63 @@ def test_parse_overrides():
         parse_overrides("encoder_channels=3")
     with pytest.raises(ValueError, match="is not a number or true/false"):
         parse_overrides("reweight_sigma=small")
+
+
+@pytest.mark.parametrize("head", [{}, {"consensus_hypotheses": 16, "consensus_top": 2, "consensus_refine_iters": 1}])
+def test_subpix_refines_the_matches_in_the_original_pixels(trained_run, test_pair, head):
+    """``subpix_radius > 0``: the matches, mapped to the images' pixels, are refined there and the F head
+    runs again on them with the PointCN weights times the gate (its MSAC threshold times the resize)."""
+    from fmat_jax import subpixel
+    from fmat_jax.data.pipeline import transform_points_np
+    from fmat_jax.models import layers
+
+    workdir, c = trained_run
+    sub = load_predictor(workdir, overrides={**head, "subpix_radius": 3, "subpix_search": 2, "subpix_min_score": 0.5})
+    assert sub.subpix == {"subpix_radius": 3, "subpix_search": 2, "subpix_min_score": 0.5}
+    img1, img2 = test_pair["image1"], test_pair["image2"]
+    got = sub.predict_with_matches(img1, img2)
+    np.testing.assert_allclose(sub.predict(img1, img2), got["F"])
+
+    inputs, S1, S2 = _inputs(sub, img1, img2)
+    out = sub.forward(inputs)
+    p1 = transform_points_np(np.linalg.inv(S1), np.float64(out["pts1"][0]))
+    p2 = transform_points_np(np.linalg.inv(S2), np.float64(out["pts2"][0]))
+    g1, g2 = (np.float32(im) / 255.0 for im in (img1, img2))
+    p2r, score, valid = subpixel.refine_matches(g1, g2, p1, p2, radius=3, search=2)
+    w = out["weights"][0] * np.asarray(subpixel.match_gate(score, valid, 0.5))
+    fields = {k: sub.config.model[k] for k in layers.W8PT_HEAD_FIELDS}
+    fields["consensus_threshold_px"] *= float(np.sqrt(abs(np.linalg.det(np.linalg.inv(S2)[:2, :2]))))
+    F_ref, _ = layers.weighted_eight_point_head(np.float32(p1)[None], p2r[None], w[None], width=img1.shape[1],
+                                                height=img1.shape[0], **fields)
+    F_ref = np.float64(F_ref[0]) / np.abs(np.float64(F_ref[0])).max()
+    np.testing.assert_allclose(got["F"], F_ref, atol=1e-5)
+    np.testing.assert_allclose(got["pts2"], np.float64(p2r), atol=1e-4)
+    np.testing.assert_allclose(got["weights"], w, atol=1e-6)
+    valid = np.asarray(valid)
+    assert 0 < valid.sum() < len(valid)  # (a 2-step model: most matches are off, some refine)
+    assert np.count_nonzero(got["weights"]) <= np.count_nonzero(out["weights"][0] * valid)
+    np.testing.assert_allclose(got["pts2"][~valid], p2[~valid], atol=1e-4)  # not refined: unchanged
+    assert np.abs(got["pts2"][valid] - p2[valid]).max() > 0.05  # refined: moved
+    plain = load_predictor(workdir, overrides=head)
+    assert plain.subpix["subpix_radius"] == 0
+    assert not np.allclose(plain.predict(img1, img2), got["F"], atol=1e-4)
+
+
+@pytest.mark.parametrize("overrides, match", [({"subpix_radius": -1}, "subpix_radius: expected an integer >= 0"),
+                                              ({"subpix_radius": 2.5}, "subpix_radius: expected an integer"),
+                                              ({"subpix_radius": 3, "subpix_search": 0}, "subpix_search"),
+                                              ({"subpix_radius": 3, "subpix_min_score": 1.0}, "subpix_min_score")])
+def test_bad_subpix_values_raise(trained_run, overrides, match):
+    with pytest.raises(ValueError, match=match):
+        load_predictor(trained_run[0], overrides=overrides)
+
+
+def test_subpix_needs_a_model_with_matches(tmp_path, tiny_cache):
+    from fmat_jax.models import init_params, tiny_model_config
+
+    c = make_tiny_config(tiny_cache)
+    c.model = tiny_model_config("e2e", head="fc")
+    params = init_params(build_model(c.model), jax.random.PRNGKey(0), tuple(c.data.image_size))
+    _save_checkpoint(tmp_path, params, c.to_dict())
+    with pytest.raises(ValueError, match="sub-pixel refinement needs a model with matches and the w8pt head"):
+        load_predictor(tmp_path, overrides={"subpix_radius": 3})

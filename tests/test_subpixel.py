@@ -1,0 +1,171 @@
+"""Sub-pixel match refinement (fmat_jax.subpixel): against a float64 numpy reference, known shifts
+recovered, jit == eager, vmap == loop, degenerate input finite, bad input raising."""
+
+from __future__ import annotations
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fmat_jax import subpixel
+
+
+def _texture(h=64, w=80, seed=0, blur=1.2):
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.random((h, w)).astype(np.float64), (0, 0), blur)
+    return (img - img.min()) / (img.max() - img.min())
+
+
+def _shifted(img, dx, dy):
+    """``out(x, y) = img(x - dx, y - dy)``: content moved by (+dx, +dy), bicubic."""
+    M = np.float64([[1, 0, dx], [0, 1, dy]])
+    return cv2.warpAffine(img, M, (img.shape[1], img.shape[0]), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+
+
+def _sample_ref(img, x, y):
+    h, w = img.shape
+    x, y = np.clip(x, 0, w - 1), np.clip(y, 0, h - 1)
+    x0, y0 = np.clip(np.floor(x), 0, w - 2).astype(int), np.clip(np.floor(y), 0, h - 2).astype(int)
+    fx, fy = x - x0, y - y0
+    return ((1 - fx) * (1 - fy) * img[y0, x0] + fx * (1 - fy) * img[y0, x0 + 1]
+            + (1 - fx) * fy * img[y0 + 1, x0] + fx * fy * img[y0 + 1, x0 + 1])
+
+
+def _refine_ref(img1, img2, p1, p2, r, search, fine_step, eps=1e-3):
+    """Plain float64 loops of the same definition."""
+    o = np.arange(-r, r + 1)
+    gx, gy = np.meshgrid(o, o)
+
+    def zn(v):
+        v = v - v.mean()
+        return v / (v.std() + eps)
+
+    def para(lft, c0, rgt):
+        curv = lft - 2 * c0 + rgt
+        return float(np.clip(0.5 * (lft - rgt) / curv, -0.5, 0.5)) if curv < -1e-6 else 0.0
+
+    def peak(t, b, half, step):
+        side = 2 * half + 1
+        s = np.zeros((side, side))
+        for iy in range(side):
+            for ix in range(side):
+                dx, dy = (ix - half) * step, (iy - half) * step
+                s[iy, ix] = np.mean(zn(_sample_ref(img2, b[0] + dx + gx, b[1] + dy + gy).ravel()) * t)
+        iy, ix = np.unravel_index(np.argmax(s), s.shape)
+        edge = ix in (0, side - 1) or iy in (0, side - 1)
+        jy, jx = min(max(iy, 1), side - 2), min(max(ix, 1), side - 2)
+        new = b + step * np.array([jx - half + para(s[jy, jx - 1], s[jy, jx], s[jy, jx + 1]),
+                                   jy - half + para(s[jy - 1, jx], s[jy, jx], s[jy + 1, jx])])
+        return new, s[iy, ix], edge
+
+    out, scores, valid = [], [], []
+    h1, w1 = img1.shape
+    h2, w2 = img2.shape
+    for a, b in zip(np.float64(p1), np.float64(p2)):
+        t = zn(_sample_ref(img1, a[0] + gx, a[1] + gy).ravel())
+        new, score, edge = peak(t, b, search, 1.0)
+        if fine_step > 0:
+            new, score2, _ = peak(t, new, 2, fine_step)
+            score = max(score, score2)
+        m = r + search
+        ok = (not edge and r <= a[0] <= w1 - 1 - r and r <= a[1] <= h1 - 1 - r
+              and m <= b[0] <= w2 - 1 - m and m <= b[1] <= h2 - 1 - m)
+        out.append(new if ok else b), scores.append(score), valid.append(ok)
+    return np.array(out), np.array(scores), np.array(valid)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    img1 = _texture()
+    rng = np.random.default_rng(1)
+    p1 = np.stack([rng.uniform(12, 68, 30), rng.uniform(12, 52, 30)], -1)
+    return img1, p1
+
+
+@pytest.mark.parametrize("fine_step", [0.0, 0.25])
+def test_matches_the_float64_reference(scene, fine_step):
+    img1, p1 = scene
+    img2 = _shifted(img1, 1.3, -0.6)
+    rng = np.random.default_rng(2)
+    p2 = p1 + rng.uniform(-1.5, 1.5, p1.shape)
+    got = jax.device_get(subpixel.refine_matches(img1, img2, p1, p2, radius=4, search=3, fine_step=fine_step))
+    ref = _refine_ref(img1, img2, p1, p2, 4, 3, fine_step)
+    np.testing.assert_array_equal(got[2], ref[2])
+    np.testing.assert_allclose(got[1], ref[1], atol=2e-4)
+    np.testing.assert_allclose(got[0], ref[0], atol=2e-3)
+
+
+@pytest.mark.parametrize("dx, dy", [(0.0, 0.0), (0.3, -0.2), (-1.4, 0.45), (2.25, 1.1)])
+def test_recovers_a_known_subpixel_shift(scene, dx, dy):
+    """Image 2 = image 1 moved by (dx, dy); from a guess 2 px off (rounded to whole pixels) the
+    refined match lands within a few hundredths of a pixel of the truth; one stage (a parabola
+    on the whole-pixel grid) is several times worse, which is why the second grid exists."""
+    img1, p1 = scene
+    img2 = _shifted(img1, dx, dy)
+    truth = p1 + [dx, dy]
+    guess = np.round(truth + np.float64([1.6, -1.2]))
+    new, score, valid = jax.device_get(subpixel.refine_matches(img1, img2, p1, guess, radius=5, search=3))
+    assert valid.all() and (score > 0.85).all()
+    err = np.linalg.norm(new - truth, axis=1)
+    assert np.median(err) < 0.05 and err.max() < 0.1, err
+    one_stage = jax.device_get(subpixel.refine_matches(img1, img2, p1, guess, radius=5, search=3, fine_step=0))[0]
+    assert np.median(np.linalg.norm(one_stage - truth, axis=1)) > 2 * np.median(err)
+
+
+def test_jit_equals_eager_and_vmap_equals_loop(scene):
+    img1, p1 = scene
+    img2 = _shifted(img1, 0.7, 0.4)
+    p2 = p1 + 0.5
+    fn = lambda a, b, c, d: subpixel.refine_matches(a, b, c, d, radius=3, search=2)
+    eager = fn(img1, img2, p1, p2)
+    jitted = jax.jit(fn)(img1, img2, p1, p2)
+    for e, j in zip(eager, jitted):
+        np.testing.assert_allclose(np.asarray(e, np.float64), np.asarray(j, np.float64), atol=1e-5)
+    imgs2 = np.stack([img2, _shifted(img1, -0.5, 1.0)])
+    pts2 = np.stack([p2, p1 - 0.25])
+    batched = jax.vmap(fn, in_axes=(None, 0, None, 0))(img1, imgs2, p1, pts2)
+    for k in range(2):
+        loop = fn(img1, imgs2[k], p1, pts2[k])
+        for b_, l_ in zip(batched, loop):
+            np.testing.assert_allclose(np.asarray(b_[k], np.float64), np.asarray(l_, np.float64), atol=1e-5)
+
+
+def test_flat_images_and_borders_are_finite_and_invalid():
+    flat = np.full((40, 40), 0.5)
+    pts = np.float64([[20.0, 20.0], [1.0, 1.0], [39.0, 20.0]])
+    new, score, valid = jax.device_get(subpixel.refine_matches(flat, flat, pts, pts, radius=3, search=2))
+    assert np.all(np.isfinite(new)) and np.all(np.isfinite(score))
+    np.testing.assert_allclose(score, 0.0, atol=1e-6)  # a flat patch has no correlation
+    img = _texture(40, 40)
+    new, score, valid = jax.device_get(subpixel.refine_matches(img, img, pts, pts, radius=3, search=2))
+    assert valid.tolist() == [True, False, False]  # patches leaving an image are not refined
+    np.testing.assert_allclose(new[1:], pts[1:])  # ... and stay where they were
+    np.testing.assert_allclose(new[0], pts[0], atol=0.03)
+
+
+def test_gradient_wrt_the_guess_is_finite(scene):
+    img1, p1 = scene
+    img2 = _shifted(img1, 0.4, 0.2)
+    g = jax.grad(lambda p: jnp.sum(subpixel.refine_matches(img1, img2, p1, p, radius=3, search=2)[0]))(
+        jnp.asarray(p1 + 0.3, jnp.float32))
+    assert np.all(np.isfinite(np.asarray(g)))
+
+
+def test_match_gate():
+    gate = subpixel.match_gate(jnp.array([0.9, 0.9, 0.5, 0.71]), jnp.array([True, False, True, True]), 0.7)
+    np.testing.assert_array_equal(np.asarray(gate), [1.0, 0.0, 0.0, 1.0])
+
+
+@pytest.mark.parametrize("args, kwargs, match", [
+    ((np.zeros((8, 8, 3)), np.zeros((8, 8)), np.zeros((2, 2)), np.zeros((2, 2))), {}, "gray images"),
+    ((np.zeros((8, 8)), np.zeros((8, 8)), np.zeros((2, 2)), np.zeros((3, 2))), {}, "same shape"),
+    ((np.zeros((8, 8)), np.zeros((8, 8)), np.zeros((2, 3)), np.zeros((2, 3))), {}, "same shape"),
+    ((np.zeros((8, 8)), np.zeros((8, 8)), np.zeros((2, 2)), np.zeros((2, 2))), {"radius": 0}, "radius and search"),
+    ((np.zeros((8, 8)), np.zeros((8, 8)), np.zeros((2, 2)), np.zeros((2, 2))), {"search": 0}, "radius and search"),
+    ((np.zeros((8, 8)), np.zeros((8, 8)), np.zeros((2, 2)), np.zeros((2, 2))), {"fine_step": 1.0}, "fine_step"),
+])
+def test_bad_input_raises(args, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        subpixel.refine_matches(*args, **kwargs)
