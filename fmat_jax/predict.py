@@ -30,8 +30,11 @@ __all__ = ["Predictor", "load_predictor", "preprocess_image", "INFERENCE_FIELDS"
 # test-time sub-pixel refinement of the matches on the images as given (fmat_jax.subpixel), off by
 # default: ``subpix_radius > 0`` refines every match in a (2r+1)² ZNCC patch within
 # ±``subpix_search`` px, gates the weights by ZNCC > ``subpix_min_score``, and runs the F head again
-# on the refined matches in the images' pixels (E2E with the w8pt head and SIFT + PointCN only)
-SUBPIX_DEFAULTS = {"subpix_radius": 0, "subpix_search": 3, "subpix_min_score": 0.7}
+# on the refined matches in the images' pixels (E2E with the w8pt head and SIFT + PointCN only).
+# Where fewer than ``subpix_min_matches`` weighted matches pass the gate (e.g. a blurred pair whose
+# patches all correlate poorly) the network's own estimate is kept: an F from fewer than 8
+# matches is arbitrary, and 16 (two minimal sets) leaves the consensus head a choice
+SUBPIX_DEFAULTS = {"subpix_radius": 0, "subpix_search": 3, "subpix_min_score": 0.7, "subpix_min_matches": 16}
 # fields that change only parameter-free inference steps, so a trained checkpoint can be run with
 # other values (``load_predictor(overrides=...)``, eval entries ``name=path?field=value``): the
 # w8pt / consensus F head's model fields and the sub-pixel refinement above
@@ -206,7 +209,8 @@ class Predictor:
     def _refined(self, out: dict, i: int, S1: np.ndarray, S2: np.ndarray, img1: Any, img2: Any) -> dict[str, np.ndarray]:
         """Pair ``i`` of a forward pass: matches mapped to the images' pixels, refined there
         (:func:`fmat_jax.subpixel.refine_matches`), and the F head run again on them with the
-        network's (PointCN) weights times the gate; its MSAC threshold scaled by the resize."""
+        network's (PointCN) weights times the gate; its MSAC threshold scaled by the resize. With
+        fewer than ``subpix_min_matches`` gated matches: the unrefined result (as without refinement)."""
         from fmat_jax.data.pipeline import transform_points_np
 
         g1, g2 = _gray(img1, f"img1[{i}]"), _gray(img2, f"img2[{i}]")
@@ -217,6 +221,9 @@ class Predictor:
         F, p2r, w = jax.device_get(self._refined_head(
             g1, g2, np.asarray(p1, np.float32), np.asarray(p2, np.float32), np.asarray(out["weights"][i], np.float32),
             width=int(g1.shape[1]), height=int(g1.shape[0]), threshold=thr))
+        if np.count_nonzero(w) < int(self.subpix["subpix_min_matches"]):  # too few pass: the network's own
+            return {"F": self._to_original(out["F"][i], S1, S2), "pts1": p1, "pts2": p2,
+                    "weights": np.asarray(out.get("weights_final", out["weights"])[i], np.float64)}
         F = np.asarray(F, np.float64)
         m = np.max(np.abs(F))
         return {"F": F / m if m > 0 and np.isfinite(m) else F, "pts1": p1, "pts2": np.asarray(p2r, np.float64),
@@ -324,6 +331,9 @@ def load_predictor(path: str | Path, which: str = "auto", image_size: Any = None
 def _check_subpix(subpix: dict[str, Any], model_cfg: Any) -> None:
     """Raise ``ValueError`` for bad :data:`SUBPIX_DEFAULTS` values, or refinement on a model without matches."""
     r, search, smin = subpix["subpix_radius"], subpix["subpix_search"], subpix["subpix_min_score"]
+    nmin = subpix["subpix_min_matches"]
+    if isinstance(nmin, bool) or not isinstance(nmin, int) or nmin < 8:
+        raise ValueError(f"subpix_min_matches: expected an integer >= 8 (an 8-point needs 8 matches), got {nmin!r}")
     if isinstance(r, bool) or not isinstance(r, int) or r < 0:
         raise ValueError(f"subpix_radius: expected an integer >= 0 (0: off), got {r!r}")
     if isinstance(search, bool) or not isinstance(search, int) or search < 1:

@@ -297,44 +297,62 @@ def test_parse_overrides():
 @pytest.mark.parametrize("head", [{}, {"consensus_hypotheses": 16, "consensus_top": 2, "consensus_refine_iters": 1}])
 def test_subpix_refines_the_matches_in_the_original_pixels(trained_run, test_pair, head):
     """``subpix_radius > 0``: the matches, mapped to the images' pixels, are refined there and the F head
-    runs again on them with the PointCN weights times the gate (its MSAC threshold times the resize)."""
+    runs again on them with the PointCN weights times the gate (its MSAC threshold times the resize).
+    The network outputs are made up here (a 2-step model's matches are too poor to refine): the
+    pair's GT correspondences with image 2's side 1-2 px off, which the refinement must bring back."""
     from fmat_jax import subpixel
     from fmat_jax.data.pipeline import transform_points_np
     from fmat_jax.models import layers
 
-    workdir, c = trained_run
-    sub = load_predictor(workdir, overrides={**head, "subpix_radius": 3, "subpix_search": 2, "subpix_min_score": 0.5})
-    assert sub.subpix == {"subpix_radius": 3, "subpix_search": 2, "subpix_min_score": 0.5}
+    workdir, _ = trained_run
+    sub = load_predictor(workdir, overrides={**head, "subpix_radius": 4, "subpix_search": 3, "subpix_min_score": 0.5,
+                                             "subpix_min_matches": 8})
+    assert sub.subpix == {"subpix_radius": 4, "subpix_search": 3, "subpix_min_score": 0.5, "subpix_min_matches": 8}
     img1, img2 = test_pair["image1"], test_pair["image2"]
-    got = sub.predict_with_matches(img1, img2)
-    np.testing.assert_allclose(sub.predict(img1, img2), got["F"])
-
-    inputs, S1, S2 = _inputs(sub, img1, img2)
-    out = sub.forward(inputs)
-    p1 = transform_points_np(np.linalg.inv(S1), np.float64(out["pts1"][0]))
-    p2 = transform_points_np(np.linalg.inv(S2), np.float64(out["pts2"][0]))
-    g1, g2 = (np.float32(im) / 255.0 for im in (img1, img2))
-    p2r, score, valid = subpixel.refine_matches(g1, g2, p1, p2, radius=3, search=2)
-    w = out["weights"][0] * np.asarray(subpixel.match_gate(score, valid, 0.5))
-    fields = {k: sub.config.model[k] for k in layers.W8PT_HEAD_FIELDS}
-    fields["consensus_threshold_px"] *= float(np.sqrt(abs(np.linalg.det(np.linalg.inv(S2)[:2, :2]))))
-    F_ref, _ = layers.weighted_eight_point_head(np.float32(p1)[None], p2r[None], w[None], width=img1.shape[1],
-                                                height=img1.shape[0], **fields)
-    F_ref = np.float64(F_ref[0]) / np.abs(np.float64(F_ref[0])).max()
-    np.testing.assert_allclose(got["F"], F_ref, atol=1e-5)
+    _, S1 = preprocess_image(img1, sub.image_size)
+    _, S2 = preprocess_image(img2, sub.image_size)
+    q1, truth = np.float64(test_pair["points1"]), np.float64(test_pair["points2"])
+    guess = truth + np.random.default_rng(0).uniform(-1.5, 1.5, truth.shape)
+    n = len(q1)
+    out = {"pts1": transform_points_np(S1, q1)[None], "pts2": transform_points_np(S2, guess)[None],
+           "weights": np.ones((1, n), np.float32), "weights_final": np.ones((1, n), np.float32), "F": np.eye(3)[None]}
+    got = sub._refined(out, 0, S1, S2, img1, img2)
+    np.testing.assert_allclose(got["pts1"], q1, atol=1e-3)
+    valid = got["weights"] > 0
+    assert 8 <= valid.sum() and valid.mean() > 0.5, valid.sum()  # most pass the gate: no fallback
+    err, err0 = (np.linalg.norm(p - truth, axis=1)[valid] for p in (got["pts2"], guess))
+    assert np.median(err) < 0.25 < np.median(err0), (np.median(err), np.median(err0))
+    # the same as the pieces by hand: refine_matches, match_gate, the model's head fields in image pixels
+    p1_in = np.float32(transform_points_np(np.linalg.inv(S1), out["pts1"][0]))
+    p2_in = np.float32(transform_points_np(np.linalg.inv(S2), out["pts2"][0]))
+    g1, g2 = np.float32(img1) / 255, np.float32(img2) / 255
+    p2r, score, ok = jax.jit(lambda *a: subpixel.refine_matches(*a, radius=4, search=3))(g1, g2, p1_in, p2_in)
+    w = np.asarray(subpixel.match_gate(score, ok, 0.5))
     np.testing.assert_allclose(got["pts2"], np.float64(p2r), atol=1e-4)
     np.testing.assert_allclose(got["weights"], w, atol=1e-6)
-    valid = np.asarray(valid)
-    assert 0 < valid.sum() < len(valid)  # (a 2-step model: most matches are off, some refine)
-    assert np.count_nonzero(got["weights"]) <= np.count_nonzero(out["weights"][0] * valid)
-    np.testing.assert_allclose(got["pts2"][~valid], p2[~valid], atol=1e-4)  # not refined: unchanged
-    assert np.abs(got["pts2"][valid] - p2[valid]).max() > 0.05  # refined: moved
-    plain = load_predictor(workdir, overrides=head)
-    assert plain.subpix["subpix_radius"] == 0
-    assert not np.allclose(plain.predict(img1, img2), got["F"], atol=1e-4)
+    fields = {k: sub.config.model[k] for k in layers.W8PT_HEAD_FIELDS}
+    fields["consensus_threshold_px"] *= float(np.sqrt(abs(np.linalg.det(np.linalg.inv(S2)[:2, :2]))))
+    F_ref = np.float64(layers.weighted_eight_point_head(p1_in[None], p2r[None], w[None], width=img1.shape[1],
+                                                        height=img1.shape[0], **fields)[0][0])
+    F_ref /= np.abs(F_ref).max()
+    assert min(np.abs(got["F"] - F_ref).max(), np.abs(got["F"] + F_ref).max()) < 1e-3
+    # the network path: predict and predict_with_matches agree
+    np.testing.assert_allclose(sub.predict(img1, img2), sub.predict_with_matches(img1, img2)["F"])
+
+
+def test_subpix_keeps_the_network_estimate_when_too_few_matches_pass(trained_run, test_pair):
+    workdir, _ = trained_run
+    img1, img2 = test_pair["image1"], test_pair["image2"]
+    plain = load_predictor(workdir)
+    strict = load_predictor(workdir, overrides={"subpix_radius": 3, "subpix_search": 2, "subpix_min_matches": 10**6})
+    np.testing.assert_allclose(strict.predict(img1, img2), plain.predict(img1, img2), atol=1e-6)
+    got, ref = strict.predict_with_matches(img1, img2), plain.predict_with_matches(img1, img2)
+    for key in ("pts1", "pts2", "weights"):
+        np.testing.assert_allclose(got[key], ref[key], atol=1e-5)
 
 
 @pytest.mark.parametrize("overrides, match", [({"subpix_radius": -1}, "subpix_radius: expected an integer >= 0"),
+                                              ({"subpix_radius": 3, "subpix_min_matches": 4}, "subpix_min_matches"),
                                               ({"subpix_radius": 2.5}, "subpix_radius: expected an integer"),
                                               ({"subpix_radius": 3, "subpix_search": 0}, "subpix_search"),
                                               ({"subpix_radius": 3, "subpix_min_score": 1.0}, "subpix_min_score")])
