@@ -20,6 +20,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from fmat_jax.models import layers
+
 __all__ = ["sample_image", "refine_matches", "match_gate"]
 
 
@@ -33,15 +35,9 @@ def sample_image(image: jax.Array, xy: jax.Array) -> jax.Array:
       ``(...)`` values.
     """
     h, w = image.shape
-    x = jnp.clip(xy[..., 0], 0.0, w - 1.0)
-    y = jnp.clip(xy[..., 1], 0.0, h - 1.0)
-    x0 = jnp.clip(jnp.floor(x), 0.0, max(w - 2, 0))
-    y0 = jnp.clip(jnp.floor(y), 0.0, max(h - 2, 0))
-    fx, fy = x - x0, y - y0
-    x0i, y0i = x0.astype(jnp.int32), y0.astype(jnp.int32)
-    x1i, y1i = jnp.minimum(x0i + 1, w - 1), jnp.minimum(y0i + 1, h - 1)
-    return ((1 - fx) * (1 - fy) * image[y0i, x0i] + fx * (1 - fy) * image[y0i, x1i]
-            + (1 - fx) * fy * image[y1i, x0i] + fx * fy * image[y1i, x1i])
+    idx, wts = layers._bilinear_corners(xy, h, w)  # the models' border-clamped bilinear corners
+    flat = image.reshape(-1)
+    return sum(wt * flat[i] for i, wt in zip(idx, wts))
 
 
 def _offsets(r: int) -> jax.Array:

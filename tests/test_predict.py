@@ -242,13 +242,18 @@ def test_bad_image_size_raises(trained_run, size, match):
         load_predictor(trained_run[0], image_size=size)
 
 
-def test_fc_head_cannot_change_its_input_size(tmp_path, tiny_cache):
+def _fc_head_checkpoint(directory, cache):
+    """An untrained tiny E2E with the fc head, saved as a checkpoint in ``directory``."""
     from fmat_jax.models import init_params, tiny_model_config
 
-    c = make_tiny_config(tiny_cache)
+    c = make_tiny_config(cache)
     c.model = tiny_model_config("e2e", head="fc")
     params = init_params(build_model(c.model), jax.random.PRNGKey(0), tuple(c.data.image_size))
-    _save_checkpoint(tmp_path, params, c.to_dict())
+    _save_checkpoint(directory, params, c.to_dict())
+
+
+def test_fc_head_cannot_change_its_input_size(tmp_path, tiny_cache):
+    _fc_head_checkpoint(tmp_path, tiny_cache)
     load_predictor(tmp_path)  # its own size: fine
     with pytest.raises(ValueError, match="cannot run at image_size.*trained at"):
         load_predictor(tmp_path, image_size=(64, 192))
@@ -362,11 +367,6 @@ def test_bad_subpix_values_raise(trained_run, overrides, match):
 
 
 def test_subpix_needs_a_model_with_matches(tmp_path, tiny_cache):
-    from fmat_jax.models import init_params, tiny_model_config
-
-    c = make_tiny_config(tiny_cache)
-    c.model = tiny_model_config("e2e", head="fc")
-    params = init_params(build_model(c.model), jax.random.PRNGKey(0), tuple(c.data.image_size))
-    _save_checkpoint(tmp_path, params, c.to_dict())
+    _fc_head_checkpoint(tmp_path, tiny_cache)
     with pytest.raises(ValueError, match="sub-pixel refinement needs a model with matches and the w8pt head"):
         load_predictor(tmp_path, overrides={"subpix_radius": 3})
