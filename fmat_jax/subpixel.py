@@ -7,7 +7,7 @@ the resize factor when it is scored at native size. :func:`refine_matches` moves
 image 1 around ``pts1[i]`` within ``±search`` pixels in image 2, with a parabola fit for the
 sub-pixel offset of the peak: classical area-based matching (Lewis, "Fast normalized
 cross-correlation", 1995; the 3-point parabola fit per axis, as in Szeliski, *Computer Vision:
-Algorithms and Applications*, 2nd ed., §9.1.1). :func:`match_gate` turns its score into a mask.
+Algorithms and Applications*, 2nd ed., §9.1, translational alignment). :func:`match_gate` turns its score into a mask.
 
 Pure ``jnp`` functions of one pair, jit-compiled and vmapped at the call site. Used by
 :class:`fmat_jax.predict.Predictor` when a run is loaded with ``subpix_radius > 0``
