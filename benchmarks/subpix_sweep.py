@@ -32,9 +32,6 @@ from fmat_jax import baselines
 from fmat_jax import evaluation as E
 from fmat_jax.predict import load_predictor
 
-# scripts/paper.py's CONSENSUS (the eval-time head the refined matches go through)
-CONSENSUS = {"consensus_hypotheses": 512, "consensus_threshold_px": 2.0, "consensus_top": 8,
-             "consensus_refine_iters": 8}
 DEFAULT_SETTINGS = "5:3:0.5,5:3:0.6,5:3:0.7,5:3:0.8,5:3:0.9,7:3:0.7,4:3:0.7,5:2:0.7,5:4:0.7"
 # (the default minimum of gated matches, predict.SUBPIX_DEFAULTS, unless a fourth field sets it)
 
@@ -68,6 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     settings = parse_settings(args.settings)
 
     from configs import quickstart
+    from paper import CONSENSUS  # scripts/paper.py: the eval-time head the refined matches go through
 
     cfg = quickstart.get_config()
     cfg.data.preset = args.preset
@@ -88,7 +86,8 @@ def main(argv: list[str] | None = None) -> int:
         from fmat_jax.data.features import sift_matches
         from fmat_jax.predict import _gray
 
-        bc = baselines.ClassicalConfig(ransac_threshold=1.0, max_iters=10000)
+        e = E._eval_settings(cfg)  # the classical rows' settings, as eval.py builds them
+        bc = baselines.ClassicalConfig(ransac_threshold=float(e["ransac_threshold"]), max_iters=int(e["max_iters"]))
         s0 = settings[0]
         for n in ("sift_ransac", "sift_ransac+sub", "sift_magsac", "sift_magsac+sub"):
             rows[n] = []
@@ -142,5 +141,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.path.insert(0, ".")  # configs/
+    sys.path[:0] = [".", "scripts"]  # configs/, scripts/paper.py
     sys.exit(main())
