@@ -17,6 +17,12 @@ Usage (the choice of ``scripts/paper.py``'s ``SUBPIX``, docs/RESULTS.md §8.10):
         --split val --num_pairs 100
     python benchmarks/subpix_sweep.py --run runs/paper/tum/e2e_w8pt_long_ft2x_cons --preset tum_indoor \
         --split test --settings 7:3:0.7 --control       # the SIFT control beside the chosen setting
+    python benchmarks/subpix_sweep.py --run runs/paper/tum/e2e_w8pt_long_ft2x_cons --preset tum_indoor \
+        --split val --image_size 192x256 --settings 7:3:0.7:16:0,7:3:0.7:16:-1   # coarse to fine or not
+
+A fifth field sets ``subpix_levels`` (coarse pyramid levels; -1: from the resize, the default), a
+sixth ``subpix_threshold_px`` (the F head's MSAC threshold on the refined matches in image pixels;
+0: the model's times the resize, the default).
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ import json
 import sys
 import time
 
+import jax
 import numpy as np
 
 from fmat_jax import baselines
@@ -37,18 +44,29 @@ DEFAULT_SETTINGS = "5:3:0.5,5:3:0.6,5:3:0.7,5:3:0.8,5:3:0.9,7:3:0.7,4:3:0.7,5:2:
 
 
 def parse_settings(text: str) -> list[dict]:
-    """``"r:search:min_score[:min_matches],..."`` → list of ``subpix_*`` override dicts."""
+    """``"r:search:min_score[:min_matches[:levels[:threshold_px]]],..."`` → list of ``subpix_*`` override dicts."""
     out = []
     for item in filter(None, text.split(",")):
         try:
-            r, s, m, *n = item.split(":")
+            r, s, m, *rest = item.split(":")
             d = {"subpix_radius": int(r), "subpix_search": int(s), "subpix_min_score": float(m)}
-            if len(n) > 1:
+            if len(rest) > 3:
                 raise ValueError
-            out.append(d | ({"subpix_min_matches": int(n[0])} if n else {}))
+            for (key, kind), v in zip((("subpix_min_matches", int), ("subpix_levels", int),
+                                       ("subpix_threshold_px", float)), rest):
+                d[key] = kind(v)
+            out.append(d)
         except ValueError:
-            raise SystemExit(f"--settings: expected items 'radius:search:min_score[:min_matches]', got {item!r}") from None
+            raise SystemExit(f"--settings: expected items 'radius:search:min_score[:min_matches[:levels"
+                             f"[:threshold_px]]]', got {item!r}") from None
     return out
+
+
+def setting_name(s: dict) -> str:
+    return (f"r={s['subpix_radius']} search={s['subpix_search']} min={s['subpix_min_score']:g}"
+            + (f" n>={s['subpix_min_matches']}" if "subpix_min_matches" in s else "")
+            + (f" levels={s['subpix_levels']}" if "subpix_levels" in s else "")
+            + (f" tau={s['subpix_threshold_px']:g}px" if "subpix_threshold_px" in s else ""))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -60,6 +78,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--num_pairs", type=int, default=100)
     ap.add_argument("--settings", default=DEFAULT_SETTINGS, help="radius:search:min_score items, comma-separated")
     ap.add_argument("--control", action="store_true", help="also SIFT + RANSAC / MAGSAC++ on refined SIFT matches")
+    ap.add_argument("--image_size", default=None,
+                    help="run the (size-free) network at this input size 'HxW' instead of its trained one")
     ap.add_argument("--out", default=None, help="write the rows as JSON here")
     args = ap.parse_args(argv)
     settings = parse_settings(args.settings)
@@ -72,20 +92,18 @@ def main(argv: list[str] | None = None) -> int:
     cfg.data.seed = args.seed
     cfg.data.num_train, cfg.data.num_val, cfg.data.num_test = 800, 100, 200  # scripts/paper.py's splits
     cfg.eval.split = args.split
-    plain = load_predictor(args.run, overrides=CONSENSUS)
-    refined = [load_predictor(args.run, overrides={**CONSENSUS, **s}) for s in settings]
+    plain = load_predictor(args.run, image_size=args.image_size, overrides=CONSENSUS)
+    refined = [load_predictor(args.run, image_size=args.image_size, overrides={**CONSENSUS, **s}) for s in settings]
     records = E.load_eval_records(cfg, num_pairs=args.num_pairs)
     num_points = int(cfg.data.num_points)
-    names = ["as evaluated (CONSENSUS)"] + [f"r={s['subpix_radius']} search={s['subpix_search']} "
-                                            f"min={s['subpix_min_score']:g}"
-                                            + (f" n>={s['subpix_min_matches']}" if "subpix_min_matches" in s else "")
-                                            for s in settings]
+    names = ["as evaluated (CONSENSUS)"] + [setting_name(s) for s in settings]
     rows: dict[str, list] = {n: [] for n in names}
     if args.control:
         from fmat_jax import subpixel
         from fmat_jax.data.features import sift_matches
         from fmat_jax.predict import _gray
 
+        refine_jit = jax.jit(subpixel.refine_matches, static_argnames=("radius", "search"))
         e = E._eval_settings(cfg)  # the classical rows' settings, as eval.py builds them
         bc = baselines.ClassicalConfig(ransac_threshold=float(e["ransac_threshold"]), max_iters=int(e["max_iters"]))
         s0 = settings[0]
@@ -106,9 +124,13 @@ def main(argv: list[str] | None = None) -> int:
         if args.control:
             p1, p2, _ = sift_matches(pair.image1, pair.image2, ratio=bc.ratio, max_features=bc.max_features,
                                      mutual=bc.mutual)
-            if len(p1):
-                q2, score, valid = subpixel.refine_matches(_gray(pair.image1, "image1"), _gray(pair.image2, "image2"),
-                                                           p1, p2, radius=s0["subpix_radius"], search=s0["subpix_search"])
+            if len(p1):  # padded to a power of two, so the jitted refinement compiles for few sizes
+                n = len(p1)
+                k = max(64, 1 << (n - 1).bit_length())
+                pad = lambda p: np.float32(np.concatenate([p, np.repeat(p[:1], k - n, axis=0)]))
+                q2, score, valid = (np.asarray(v)[:n] for v in refine_jit(
+                    _gray(pair.image1, "image1"), _gray(pair.image2, "image2"), pad(p1), pad(p2),
+                    radius=s0["subpix_radius"], search=s0["subpix_search"]))
                 keep = np.asarray(subpixel.match_gate(score, valid, s0["subpix_min_score"])) > 0
                 q1, q2 = p1[keep], np.asarray(q2, np.float64)[keep]
             else:

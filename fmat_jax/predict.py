@@ -13,11 +13,13 @@ back to the pixels of the images given (``F = S2ᵀ F' S1``) and max-abs normali
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
@@ -28,13 +30,19 @@ __all__ = ["Predictor", "load_predictor", "preprocess_image", "INFERENCE_FIELDS"
            "parse_overrides"]
 
 # test-time sub-pixel refinement of the matches on the images as given (fmat_jax.subpixel), off by
-# default: ``subpix_radius > 0`` refines every match in a (2r+1)² ZNCC patch within
+# default: ``subpix_radius > 0`` refines every weighted match in a (2r+1)² ZNCC patch within
 # ±``subpix_search`` px, gates the weights by ZNCC > ``subpix_min_score``, and runs the F head again
 # on the refined matches in the images' pixels (E2E with the w8pt head and SIFT + PointCN only).
 # Where fewer than ``subpix_min_matches`` weighted matches pass the gate (e.g. a blurred pair whose
 # patches all correlate poorly) the network's own estimate is kept: an F from fewer than 8
 # matches is arbitrary, and 16 (two minimal sets) leaves the consensus head a choice
-SUBPIX_DEFAULTS = {"subpix_radius": 0, "subpix_search": 3, "subpix_min_score": 0.7, "subpix_min_matches": 16}
+# Images much larger than the network's input are refined coarse to fine: ``subpix_levels`` 2×
+# pyramid levels first (-1: ``subpixel.pyramid_levels`` of the resize, the coarsest level no coarser
+# than the input; 0 for 640×480 at 384×512, 1 for 1536×1024 at 384×512). The F head on the refined
+# matches scores them at ``subpix_threshold_px`` image pixels (0: the model's
+# ``consensus_threshold_px`` times the resize, as for the unrefined matches)
+SUBPIX_DEFAULTS = {"subpix_radius": 0, "subpix_search": 3, "subpix_min_score": 0.7, "subpix_min_matches": 16,
+                   "subpix_levels": -1, "subpix_threshold_px": 0.0}
 # fields that change only parameter-free inference steps, so a trained checkpoint can be run with
 # other values (``load_predictor(overrides=...)``, eval entries ``name=path?field=value``): the
 # w8pt / consensus F head's model fields and the sub-pixel refinement above
@@ -111,7 +119,7 @@ class Predictor:
         self._forward = jax.jit(lambda p, inputs: self.model.apply({"params": p}, inputs))
         self.subpix = {k: self.overrides.get(k, v) for k, v in SUBPIX_DEFAULTS.items()}
         _check_subpix(self.subpix, config.model)
-        self._refined_head = jax.jit(self._refined_head_fn, static_argnames=("width", "height", "threshold"))
+        self._refined_head = jax.jit(self._refined_head_fn, static_argnames=("width", "height", "threshold", "levels"))
 
     # -- the network on model-input tensors ---------------------------------------------------
 
@@ -178,8 +186,9 @@ class Predictor:
 
         Returns ``F`` ``(3, 3)`` and, for correspondence models, ``pts1``, ``pts2`` ``(N, 2)``,
         ``weights`` ``(N,)`` (e.g. to feed a robust estimator): the weights of the F head's last
-        estimate, or with sub-pixel refinement the refined ``pts2`` and the network's weights
-        times the refinement's gate (the input of the second F head).
+        estimate, or with sub-pixel refinement the refined ``pts2`` (of the matches with a non-zero
+        network weight; the others as the network gave them) and the network's weights times the
+        refinement's gate (the input of the second F head).
         """
         from fmat_jax.data.pipeline import transform_points_np
 
@@ -195,12 +204,18 @@ class Predictor:
         return res
 
     # -- sub-pixel refinement on the images as given (SUBPIX_DEFAULTS) ------------------------
-    def _refined_head_fn(self, image1, image2, pts1, pts2, weights, *, width: int, height: int, threshold: float):
+    def _refined_head_fn(self, image1, image2, pts1, pts2, weights, idx, *, width: int, height: int,
+                         threshold: float, levels: int):
+        """Refine matches ``idx`` (the weighted ones, padded to a bucket size), gate their weights,
+        and run the F head on all ``N`` (the others keep weight 0 and their position)."""
         from fmat_jax import subpixel
 
-        pts2r, score, valid = subpixel.refine_matches(
-            image1, image2, pts1, pts2, radius=int(self.subpix["subpix_radius"]), search=int(self.subpix["subpix_search"]))
-        w = weights * subpixel.match_gate(score, valid, float(self.subpix["subpix_min_score"]))
+        p2k, score, valid = subpixel.refine_matches_pyramid(
+            image1, image2, pts1[idx], pts2[idx], levels=levels, radius=int(self.subpix["subpix_radius"]),
+            search=int(self.subpix["subpix_search"]))
+        gate = subpixel.match_gate(score, valid, float(self.subpix["subpix_min_score"]))
+        pts2r = pts2.at[idx].set(jnp.where(weights[idx, None] > 0, p2k, pts2[idx]))  # padding: unmoved
+        w = jnp.zeros_like(weights).at[idx].set(weights[idx] * gate)
         head = {name: self.config.model[name] for name in layers.W8PT_HEAD_FIELDS}
         head["consensus_threshold_px"] = threshold
         F, _ = layers.weighted_eight_point_head(pts1[None], pts2r[None], w[None], width=width, height=height, **head)
@@ -209,7 +224,9 @@ class Predictor:
     def _refined(self, out: dict, i: int, S1: np.ndarray, S2: np.ndarray, img1: Any, img2: Any) -> dict[str, np.ndarray]:
         """Pair ``i`` of a forward pass: matches mapped to the images' pixels, refined there
         (:func:`fmat_jax.subpixel.refine_matches`), and the F head run again on them with the
-        network's (PointCN) weights times the gate; its MSAC threshold scaled by the resize. With
+        network's (PointCN) weights times the gate; its MSAC threshold scaled by the resize (or
+        ``subpix_threshold_px``), the matches refined coarse to fine where ``subpix_levels`` says. Only
+        matches with a non-zero weight are refined (the others keep the network's position); with
         fewer than ``subpix_min_matches`` gated matches: the unrefined result (as without refinement)."""
         from fmat_jax.data.pipeline import transform_points_np
 
@@ -217,11 +234,24 @@ class Predictor:
         p1 = transform_points_np(np.linalg.inv(S1), np.asarray(out["pts1"][i], np.float64))
         p2 = transform_points_np(np.linalg.inv(S2), np.asarray(out["pts2"][i], np.float64))
         scale = float(np.sqrt(abs(np.linalg.det(np.linalg.inv(S2)[:2, :2]))))  # image-2 px per input px
-        thr = float(self.config.model.consensus_threshold_px) * scale
-        F, p2r, w = jax.device_get(self._refined_head(
-            g1, g2, np.asarray(p1, np.float32), np.asarray(p2, np.float32), np.asarray(out["weights"][i], np.float32),
-            width=int(g1.shape[1]), height=int(g1.shape[0]), threshold=thr))
-        if np.count_nonzero(w) < int(self.subpix["subpix_min_matches"]):  # too few pass: the network's own
+        thr = float(self.subpix["subpix_threshold_px"]) or float(self.config.model.consensus_threshold_px) * scale
+        levels = int(self.subpix["subpix_levels"])
+        if levels < 0:  # from the resize of the smaller-scaled image
+            from fmat_jax.subpixel import pyramid_levels
+
+            levels = pyramid_levels(min(scale, float(np.sqrt(abs(np.linalg.det(np.linalg.inv(S1)[:2, :2]))))))
+        w_net = np.asarray(out["weights"][i], np.float32)
+        nmin = int(self.subpix["subpix_min_matches"])
+        nz = int(np.count_nonzero(w_net > 0))
+        if nz >= nmin:  # else the gate cannot leave enough: skip the refinement, go to the fallback
+            # only the weighted matches are refined (a zero weight stays zero after the gate, and the
+            # head ignores zero-weight matches), padded to a power of two so few sizes compile
+            k = min(w_net.size, max(64, 1 << (nz - 1).bit_length()))
+            idx = np.argsort(-w_net, kind="stable")[:k].astype(np.int32)
+            F, p2r, w = jax.device_get(self._refined_head(
+                g1, g2, np.asarray(p1, np.float32), np.asarray(p2, np.float32), w_net, idx,
+                width=int(g1.shape[1]), height=int(g1.shape[0]), threshold=thr, levels=levels))
+        if nz < nmin or np.count_nonzero(w) < nmin:  # too few pass: the network's own estimate
             return {"F": self._to_original(out["F"][i], S1, S2), "pts1": p1, "pts2": p2,
                     "weights": np.asarray(out.get("weights_final", out["weights"])[i], np.float64)}
         F = np.asarray(F, np.float64)
@@ -331,7 +361,14 @@ def load_predictor(path: str | Path, which: str = "auto", image_size: Any = None
 def _check_subpix(subpix: dict[str, Any], model_cfg: Any) -> None:
     """Raise ``ValueError`` for bad :data:`SUBPIX_DEFAULTS` values, or refinement on a model without matches."""
     r, search, smin = subpix["subpix_radius"], subpix["subpix_search"], subpix["subpix_min_score"]
-    nmin = subpix["subpix_min_matches"]
+    nmin, levels = subpix["subpix_min_matches"], subpix["subpix_levels"]
+    thr = subpix["subpix_threshold_px"]
+    if isinstance(thr, bool) or not isinstance(thr, (int, float)) or not (float(thr) >= 0 and math.isfinite(thr)):
+        raise ValueError(f"subpix_threshold_px: expected a threshold >= 0 in image pixels (0: the model's "
+                         f"consensus_threshold_px times the resize), got {thr!r}")
+    if isinstance(levels, bool) or not isinstance(levels, int) or levels < -1:
+        raise ValueError(f"subpix_levels: expected an integer >= 0 (coarse pyramid levels) or -1 (from the resize), "
+                         f"got {levels!r}")
     if isinstance(nmin, bool) or not isinstance(nmin, int) or nmin < 8:
         raise ValueError(f"subpix_min_matches: expected an integer >= 8 (an 8-point needs 8 matches), got {nmin!r}")
     if isinstance(r, bool) or not isinstance(r, int) or r < 0:

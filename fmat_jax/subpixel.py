@@ -8,6 +8,10 @@ image 1 around ``pts1[i]`` within ``±search`` pixels in image 2, with a parabol
 sub-pixel offset of the peak: classical area-based matching (Lewis, "Fast normalized
 cross-correlation", 1995; the 3-point parabola fit per axis, as in Szeliski, *Computer Vision:
 Algorithms and Applications*, 2nd ed., §9.1, translational alignment). :func:`match_gate` turns its score into a mask.
+Where the images are much larger than the network's input, a match can be off by more pixels
+than the search covers: :func:`refine_matches_pyramid` runs the same search coarse to fine on an
+image pyramid (Szeliski §9.1.1, hierarchical motion estimation), its coarsest level chosen by
+:func:`pyramid_levels` no coarser than the network's input.
 
 Pure ``jnp`` functions of one pair, jit-compiled and vmapped at the call site. Used by
 :class:`fmat_jax.predict.Predictor` when a run is loaded with ``subpix_radius > 0``
@@ -17,12 +21,15 @@ then runs again on the refined matches with the network's weights times the gate
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 
 from fmat_jax.models import layers
 
-__all__ = ["sample_image", "refine_matches", "match_gate"]
+__all__ = ["sample_image", "refine_matches", "refine_matches_pyramid", "downsample2", "pyramid_levels",
+           "match_gate"]
 
 
 def sample_image(image: jax.Array, xy: jax.Array) -> jax.Array:
@@ -55,7 +62,7 @@ def _parabola(left: jax.Array, centre: jax.Array, right: jax.Array) -> jax.Array
 
 def refine_matches(image1: jax.Array, image2: jax.Array, pts1: jax.Array, pts2: jax.Array, *,
                    radius: int = 5, search: int = 3, fine_step: float = 0.25,
-                   eps: float = 1e-3) -> tuple[jax.Array, jax.Array, jax.Array]:
+                   eps: float = 1e-3, edge_moves: bool = False) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Move each match to its ZNCC peak near where it is, with a sub-pixel parabola fit.
 
     For match ``i``: the template is image 1 sampled on the ``(2r+1)²`` grid of whole-pixel
@@ -74,9 +81,11 @@ def refine_matches(image1: jax.Array, image2: jax.Array, pts1: jax.Array, pts2: 
       search: half-width of the whole-pixel shift grid (static, >= 1).
       fine_step: spacing of the second grid in pixels (static, in ``[0, 0.5]``).
       eps: added to each patch's standard deviation (a flat patch scores ~0, never NaN).
+      edge_moves: also move a match whose peak lies on the grid's edge (static; still not
+        ``valid``), as the coarse levels of :func:`refine_matches_pyramid` do.
     Returns:
       ``(pts2_refined, score, valid)``: ``(N, 2)`` refined positions in image 2 (``pts2`` where a
-      match is not valid), ``(N,)`` the best ZNCC found, in ``[-1, 1]``, and ``(N,)`` bool: the
+      match is not valid, or where its patches leave the images with ``edge_moves``), ``(N,)`` the best ZNCC found, in ``[-1, 1]``, and ``(N,)`` bool: the
       whole-pixel peak is inside the shift grid (not on its edge, where the true peak may lie
       beyond it) and both patches lie inside their images.
     Raises:
@@ -116,6 +125,8 @@ def refine_matches(image1: jax.Array, image2: jax.Array, pts1: jax.Array, pts2: 
         dx = _parabola(s[jy, jx - 1], s[jy, jx], s[jy, jx + 1])
         dy = _parabola(s[jy - 1, jx], s[jy, jx], s[jy + 1, jx])
         new = b + step * jnp.stack([jx - half + dx, jy - half + dy]).astype(b.dtype)
+        if edge_moves:  # a peak on the edge: the edge shift itself (the parabola needs both neighbours)
+            new = jnp.where(edge, b + step * jnp.stack([ix - half, iy - half]).astype(b.dtype), new)
         return new, s[iy, ix], edge
 
     def one(a, b):
@@ -124,10 +135,81 @@ def refine_matches(image1: jax.Array, image2: jax.Array, pts1: jax.Array, pts2: 
         if fine_step > 0:
             new, score2, _ = peak(t, new, 2, fine_step)
             score = jnp.maximum(score, score2)
-        valid = ~edge & inside(a, image1, radius) & inside(b, image2, radius + search)
+        inside_both = inside(a, image1, radius) & inside(b, image2, radius + search)
+        valid = ~edge & inside_both
+        if edge_moves:  # a coarse pyramid level: the edge of the grid is a step towards the peak
+            return jnp.where(inside_both, new, b), score, valid
         return jnp.where(valid, new, b), score, valid
 
     return jax.vmap(one)(pts1, pts2)
+
+
+def downsample2(image: jax.Array) -> jax.Array:
+    """``(H, W)`` → ``(H // 2, W // 2)``: the mean of each 2×2 block (an odd last row / column is dropped).
+
+    Coarse pixel ``(i, j)`` is centred at fine position ``(x, y) = (2j + 0.5, 2i + 0.5)``, so
+    ``x_coarse = (x_fine - 0.5) / 2``.
+    """
+    image = jnp.asarray(image, jnp.float32)
+    if image.ndim != 2 or min(image.shape) < 2:
+        raise ValueError(f"downsample2: expected a gray image (H, W) with H, W >= 2, got {image.shape}")
+    h, w = image.shape[0] // 2, image.shape[1] // 2
+    return image[: 2 * h, : 2 * w].reshape(h, 2, w, 2).mean(axis=(1, 3))
+
+
+def pyramid_levels(scale: float) -> int:
+    """Coarse levels for images ``scale`` times the network's input: ``floor(log2(scale))``, >= 0.
+
+    The coarsest level is then no coarser than the network's input, where its matches were made
+    (1.25× → 0, 2.5× → 1, 3× → 1, 4× → 2).
+    """
+    scale = float(scale)
+    if not scale > 0 or not math.isfinite(scale):
+        raise ValueError(f"pyramid_levels: expected a scale > 0, got {scale}")
+    return max(0, int(math.floor(math.log2(scale) + 1e-9)))
+
+
+def refine_matches_pyramid(image1: jax.Array, image2: jax.Array, pts1: jax.Array, pts2: jax.Array, *,
+                           levels: int, radius: int = 5, search: int = 3, fine_step: float = 0.25,
+                           eps: float = 1e-3) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """:func:`refine_matches` coarse to fine on ``levels`` 2× box-filtered levels, then full size.
+
+    At each coarse level ``l = levels, …, 1`` (images :func:`downsample2`-ed ``l`` times, points
+    mapped by ``x_l = (x + 0.5) / 2^l - 0.5``) every match moves to its whole-pixel ZNCC peak within
+    ``±search`` with the parabola fit (one stage; a peak on the grid's edge is a step towards the
+    true one, so the match moves there too), so it may move up to about
+    ``±search (2^(levels+1) - 1)`` full-size pixels in all (the last level's peak must lie inside
+    its grid).
+    The full-size level is :func:`refine_matches` with all its arguments, and its score and
+    validity are returned. ``levels = 0`` is :func:`refine_matches`.
+
+    Args:
+      levels: number of coarse levels (static, >= 0; each image side must stay >= 2 radius + 2).
+      others: as :func:`refine_matches`.
+    Returns:
+      ``(pts2_refined, score, valid)`` as :func:`refine_matches`, of the full-size level.
+    Raises:
+      ValueError: as :func:`refine_matches`, ``levels < 0``, or images too small for ``levels``.
+    """
+    levels = int(levels)
+    if levels < 0:
+        raise ValueError(f"refine_matches_pyramid: levels must be >= 0, got {levels}")
+    image1, image2 = jnp.asarray(image1, jnp.float32), jnp.asarray(image2, jnp.float32)
+    pyr1, pyr2 = [image1], [image2]
+    for lvl in range(levels):
+        if min(*pyr1[-1].shape, *pyr2[-1].shape) < 2 * (2 * int(radius) + 2):
+            raise ValueError(f"refine_matches_pyramid: images {image1.shape}, {image2.shape} are too small for "
+                             f"{levels} levels with radius {radius} (level {lvl + 1} would be under "
+                             f"{2 * int(radius) + 2} pixels)")
+        pyr1.append(downsample2(pyr1[-1]))
+        pyr2.append(downsample2(pyr2[-1]))
+    pts1, p2 = jnp.asarray(pts1, jnp.float32), jnp.asarray(pts2, jnp.float32)
+    for lvl in range(levels, 0, -1):
+        f = float(2**lvl)
+        q2, _, _ = refine_matches(pyr1[lvl], pyr2[lvl], (pts1 + 0.5) / f - 0.5, (p2 + 0.5) / f - 0.5,
+                                  radius=radius, search=search, fine_step=0.0, eps=eps, edge_moves=True)
+        p2 = (q2 + 0.5) * f - 0.5  # unmoved where a patch leaves the level's images
+    return refine_matches(image1, image2, pts1, p2, radius=radius, search=search, fine_step=fine_step, eps=eps)
 
 
 def match_gate(score: jax.Array, valid: jax.Array, min_score: float) -> jax.Array:

@@ -154,7 +154,8 @@ for _row in ("e2e_w8pt", "e2e_w8pt_long", "e2e_w8pt_long_ft2x", "e2e_w8pt_ft3x",
 # head again on the refined matches. Settings: the lowest median M_ED of a 9-point prototype grid on
 # the tum_indoor *val* split with e2e_w8pt_long_ft2x_cons (docs/RESULTS.md §8.10); with fewer than 16
 # gated matches the run's own estimate is kept (predict.SUBPIX_DEFAULTS)
-SUBPIX = {"subpix_radius": 7, "subpix_search": 3, "subpix_min_score": 0.7, "subpix_min_matches": 16}
+SUBPIX = {"subpix_radius": 7, "subpix_search": 3, "subpix_min_score": 0.7, "subpix_min_matches": 16,
+          "subpix_levels": -1}  # pyramid levels from the resize: 0 for tum at 384x512 or 480x640
 for _row in ("e2e_w8pt_long_ft2x_cons", "e2e_w8pt_native_cons_low"):
     TEST_TIME[f"{_row}+sub"] = (_row, 1, {**CONSENSUS, **SUBPIX})
 # the native-size fine-tune trains with the eval-time head (CONSENSUS), not the K=1024 of its source

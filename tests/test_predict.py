@@ -299,41 +299,55 @@ def test_parse_overrides():
         parse_overrides("reweight_sigma=small")
 
 
-@pytest.mark.parametrize("head", [{}, {"consensus_hypotheses": 16, "consensus_top": 2, "consensus_refine_iters": 1}])
-def test_subpix_refines_the_matches_in_the_original_pixels(trained_run, test_pair, head):
+@pytest.mark.parametrize("head, sparse, levels", [
+    ({}, False, -1), ({}, True, -1), ({}, True, 1),
+    ({"consensus_hypotheses": 16, "consensus_top": 2, "consensus_refine_iters": 1}, True, -1)])
+def test_subpix_refines_the_matches_in_the_original_pixels(trained_run, test_pair, head, sparse, levels):
     """``subpix_radius > 0``: the matches, mapped to the images' pixels, are refined there and the F head
     runs again on them with the PointCN weights times the gate (its MSAC threshold times the resize).
     The network outputs are made up here (a 2-step model's matches are too poor to refine): the
-    pair's GT correspondences with image 2's side 1-2 px off, which the refinement must bring back."""
+    pair's GT correspondences with image 2's side 1-2 px off, which the refinement must bring back.
+    ``sparse``: 60% of the weights are zero, as PointCN's are; only the weighted matches are then
+    refined, and the result must equal refining all of them. ``levels``: ``subpix_levels`` (-1:
+    from the resize, :func:`fmat_jax.subpixel.pyramid_levels`)."""
     from fmat_jax import subpixel
     from fmat_jax.data.pipeline import transform_points_np
     from fmat_jax.models import layers
 
     workdir, _ = trained_run
     sub = load_predictor(workdir, overrides={**head, "subpix_radius": 4, "subpix_search": 3, "subpix_min_score": 0.5,
-                                             "subpix_min_matches": 8})
-    assert sub.subpix == {"subpix_radius": 4, "subpix_search": 3, "subpix_min_score": 0.5, "subpix_min_matches": 8}
+                                             "subpix_min_matches": 8, "subpix_levels": levels})
+    assert sub.subpix == {"subpix_radius": 4, "subpix_search": 3, "subpix_min_score": 0.5, "subpix_min_matches": 8,
+                          "subpix_levels": levels, "subpix_threshold_px": 0.0}
     img1, img2 = test_pair["image1"], test_pair["image2"]
     _, S1 = preprocess_image(img1, sub.image_size)
     _, S2 = preprocess_image(img2, sub.image_size)
     q1, truth = np.float64(test_pair["points1"]), np.float64(test_pair["points2"])
     guess = truth + np.random.default_rng(0).uniform(-1.5, 1.5, truth.shape)
     n = len(q1)
+    rng = np.random.default_rng(1)
+    w_net = np.float32(rng.uniform(0.2, 1.0, n) * (rng.uniform(size=n) > 0.6 if sparse else 1.0))
     out = {"pts1": transform_points_np(S1, q1)[None], "pts2": transform_points_np(S2, guess)[None],
-           "weights": np.ones((1, n), np.float32), "weights_final": np.ones((1, n), np.float32), "F": np.eye(3)[None]}
+           "weights": w_net[None], "weights_final": w_net[None], "F": np.eye(3)[None]}
     got = sub._refined(out, 0, S1, S2, img1, img2)
     np.testing.assert_allclose(got["pts1"], q1, atol=1e-3)
     valid = got["weights"] > 0
-    assert 8 <= valid.sum() and valid.mean() > 0.5, valid.sum()  # most pass the gate: no fallback
+    assert not np.any(valid & (w_net == 0))
+    assert 8 <= valid.sum() and valid.sum() > 0.5 * np.count_nonzero(w_net), valid.sum()  # most pass: no fallback
     err, err0 = (np.linalg.norm(p - truth, axis=1)[valid] for p in (got["pts2"], guess))
     assert np.median(err) < 0.25 < np.median(err0), (np.median(err), np.median(err0))
     # the same as the pieces by hand: refine_matches, match_gate, the model's head fields in image pixels
     p1_in = np.float32(transform_points_np(np.linalg.inv(S1), out["pts1"][0]))
     p2_in = np.float32(transform_points_np(np.linalg.inv(S2), out["pts2"][0]))
     g1, g2 = np.float32(img1) / 255, np.float32(img2) / 255
-    p2r, score, ok = jax.jit(lambda *a: subpixel.refine_matches(*a, radius=4, search=3))(g1, g2, p1_in, p2_in)
-    w = np.asarray(subpixel.match_gate(score, ok, 0.5))
-    np.testing.assert_allclose(got["pts2"], np.float64(p2r), atol=1e-4)
+    scale = min(np.sqrt(abs(np.linalg.det(np.linalg.inv(S)[:2, :2]))) for S in (S1, S2))
+    lv = levels if levels >= 0 else subpixel.pyramid_levels(scale)
+    p2r, score, ok = jax.jit(lambda *a: subpixel.refine_matches_pyramid(*a, levels=lv, radius=4, search=3))(
+        g1, g2, p1_in, p2_in)
+    w = w_net * np.asarray(subpixel.match_gate(score, ok, 0.5))
+    weighted = w_net > 0  # refined; the others keep the network's position
+    np.testing.assert_allclose(got["pts2"][weighted], np.float64(p2r)[weighted], atol=1e-4)
+    np.testing.assert_allclose(got["pts2"][~weighted], np.float64(p2_in)[~weighted], atol=1e-4)
     np.testing.assert_allclose(got["weights"], w, atol=1e-6)
     fields = {k: sub.config.model[k] for k in layers.W8PT_HEAD_FIELDS}
     fields["consensus_threshold_px"] *= float(np.sqrt(abs(np.linalg.det(np.linalg.inv(S2)[:2, :2]))))
@@ -343,6 +357,35 @@ def test_subpix_refines_the_matches_in_the_original_pixels(trained_run, test_pai
     assert min(np.abs(got["F"] - F_ref).max(), np.abs(got["F"] + F_ref).max()) < 1e-3
     # the network path: predict and predict_with_matches agree
     np.testing.assert_allclose(sub.predict(img1, img2), sub.predict_with_matches(img1, img2)["F"])
+
+
+def test_subpix_threshold_px_is_the_heads_threshold_in_image_pixels(trained_run, test_pair, monkeypatch):
+    """The F head on the refined matches scores them at ``subpix_threshold_px`` image pixels when it
+    is set, else at the model's ``consensus_threshold_px`` times the resize (spied on at trace time:
+    a near-tie between hypotheses makes F itself too fragile to compare across thresholds)."""
+    from fmat_jax import predict as P
+
+    workdir, _ = trained_run
+    img1, img2 = test_pair["image1"], test_pair["image2"]
+    seen = []
+    head = P.layers.weighted_eight_point_head
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs["consensus_threshold_px"])
+        return head(*args, **kwargs)
+
+    monkeypatch.setattr(P.layers, "weighted_eight_point_head", spy)
+    cons = {"consensus_hypotheses": 64, "consensus_top": 4, "consensus_refine_iters": 2, "subpix_radius": 4,
+            "subpix_search": 3, "subpix_min_score": -1.0, "subpix_min_matches": 8}
+    base = load_predictor(workdir, overrides=cons)
+    _, S2 = preprocess_image(img2, base.image_size)
+    scale = float(np.sqrt(abs(np.linalg.det(np.linalg.inv(S2)[:2, :2]))))
+    assert np.count_nonzero(base.predict_with_matches(img1, img2)["weights"]) >= 8  # refined, no fallback
+    # the network's own head calls (at the model input, traced first) and then the refined matches' head
+    assert seen[-1] == pytest.approx(base.config.model.consensus_threshold_px * scale)
+    seen.clear()
+    load_predictor(workdir, overrides={**cons, "subpix_threshold_px": 0.75}).predict(img1, img2)
+    assert seen[-1] == 0.75 and all(v == base.config.model.consensus_threshold_px for v in seen[:-1])
 
 
 def test_subpix_keeps_the_network_estimate_when_too_few_matches_pass(trained_run, test_pair):
@@ -360,7 +403,12 @@ def test_subpix_keeps_the_network_estimate_when_too_few_matches_pass(trained_run
                                               ({"subpix_radius": 3, "subpix_min_matches": 4}, "subpix_min_matches"),
                                               ({"subpix_radius": 2.5}, "subpix_radius: expected an integer"),
                                               ({"subpix_radius": 3, "subpix_search": 0}, "subpix_search"),
-                                              ({"subpix_radius": 3, "subpix_min_score": 1.0}, "subpix_min_score")])
+                                              ({"subpix_radius": 3, "subpix_min_score": 1.0}, "subpix_min_score"),
+                                              ({"subpix_radius": 3, "subpix_levels": -2}, "subpix_levels"),
+                                              ({"subpix_radius": 3, "subpix_levels": 1.5}, "subpix_levels"),
+                                              ({"subpix_radius": 3, "subpix_threshold_px": -1.0}, "subpix_threshold_px"),
+                                              ({"subpix_radius": 3, "subpix_threshold_px": float("nan")},
+                                               "subpix_threshold_px")])
 def test_bad_subpix_values_raise(trained_run, overrides, match):
     with pytest.raises(ValueError, match=match):
         load_predictor(trained_run[0], overrides=overrides)

@@ -33,7 +33,7 @@ def _sample_ref(img, x, y):
             + (1 - fx) * fy * img[y0 + 1, x0] + fx * fy * img[y0 + 1, x0 + 1])
 
 
-def _refine_ref(img1, img2, p1, p2, r, search, fine_step, eps=1e-3):
+def _refine_ref(img1, img2, p1, p2, r, search, fine_step, eps=1e-3, edge_moves=False):
     """Plain float64 loops of the same definition."""
     o = np.arange(-r, r + 1)
     gx, gy = np.meshgrid(o, o)
@@ -58,6 +58,8 @@ def _refine_ref(img1, img2, p1, p2, r, search, fine_step, eps=1e-3):
         jy, jx = min(max(iy, 1), side - 2), min(max(ix, 1), side - 2)
         new = b + step * np.array([jx - half + para(s[jy, jx - 1], s[jy, jx], s[jy, jx + 1]),
                                    jy - half + para(s[jy - 1, jx], s[jy, jx], s[jy + 1, jx])])
+        if edge_moves and edge:
+            new = b + step * np.array([ix - half, iy - half])
         return new, s[iy, ix], edge
 
     out, scores, valid = [], [], []
@@ -70,9 +72,9 @@ def _refine_ref(img1, img2, p1, p2, r, search, fine_step, eps=1e-3):
             new, score2, _ = peak(t, new, 2, fine_step)
             score = max(score, score2)
         m = r + search
-        ok = (not edge and r <= a[0] <= w1 - 1 - r and r <= a[1] <= h1 - 1 - r
-              and m <= b[0] <= w2 - 1 - m and m <= b[1] <= h2 - 1 - m)
-        out.append(new if ok else b), scores.append(score), valid.append(ok)
+        inside = r <= a[0] <= w1 - 1 - r and r <= a[1] <= h1 - 1 - r and m <= b[0] <= w2 - 1 - m and m <= b[1] <= h2 - 1 - m
+        ok = inside and not edge
+        out.append(new if ok or (edge_moves and inside) else b), scores.append(score), valid.append(ok)
     return np.array(out), np.array(scores), np.array(valid)
 
 
@@ -84,14 +86,17 @@ def scene():
     return img1, p1
 
 
-@pytest.mark.parametrize("fine_step", [0.0, 0.25])
-def test_matches_the_float64_reference(scene, fine_step):
+@pytest.mark.parametrize("fine_step, edge_moves", [(0.0, False), (0.25, False), (0.0, True)])
+def test_matches_the_float64_reference(scene, fine_step, edge_moves):
     img1, p1 = scene
     img2 = _shifted(img1, 1.3, -0.6)
     rng = np.random.default_rng(2)
-    p2 = p1 + rng.uniform(-1.5, 1.5, p1.shape)
-    got = jax.device_get(subpixel.refine_matches(img1, img2, p1, p2, radius=4, search=3, fine_step=fine_step))
-    ref = _refine_ref(img1, img2, p1, p2, 4, 3, fine_step)
+    p2 = p1 + rng.uniform(-1.5, 1.5, p1.shape) * (2.5 if edge_moves else 1.0)  # some peaks on the edge
+    got = jax.device_get(subpixel.refine_matches(img1, img2, p1, p2, radius=4, search=3, fine_step=fine_step,
+                                                 edge_moves=edge_moves))
+    ref = _refine_ref(img1, img2, p1, p2, 4, 3, fine_step, edge_moves=edge_moves)
+    if edge_moves:
+        assert 0 < np.sum(~ref[2]) < len(p1)  # the case is exercised
     np.testing.assert_array_equal(got[2], ref[2])
     np.testing.assert_allclose(got[1], ref[1], atol=2e-4)
     np.testing.assert_allclose(got[0], ref[0], atol=2e-3)
@@ -169,3 +174,60 @@ def test_match_gate():
 def test_bad_input_raises(args, kwargs, match):
     with pytest.raises(ValueError, match=match):
         subpixel.refine_matches(*args, **kwargs)
+
+
+# -- coarse to fine (refine_matches_pyramid) --------------------------------------------------
+def test_downsample2_is_the_2x2_block_mean_with_its_pixel_centres():
+    img = np.random.default_rng(3).random((7, 9))
+    ref = img[:6, :8].reshape(3, 2, 4, 2).mean(axis=(1, 3))
+    np.testing.assert_allclose(np.asarray(subpixel.downsample2(img)), ref, atol=1e-6)
+    # a ramp f(x, y) = x: coarse pixel j holds the fine value at x = 2j + 0.5, as the docstring says
+    ramp = np.tile(np.arange(10.0), (6, 1))
+    np.testing.assert_allclose(np.asarray(subpixel.downsample2(ramp))[0], 2 * np.arange(5) + 0.5, atol=1e-6)
+    with pytest.raises(ValueError, match="gray image"):
+        subpixel.downsample2(np.zeros((1, 8)))
+
+
+def test_pyramid_levels():
+    assert [subpixel.pyramid_levels(s) for s in (0.5, 1.0, 1.25, 1.99, 2.0, 2.5, 2.83, 3.0, 4.0, 8.5)] == \
+        [0, 0, 0, 0, 1, 1, 1, 1, 2, 3]
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="scale > 0"):
+            subpixel.pyramid_levels(bad)
+
+
+def test_pyramid_with_no_levels_is_refine_matches(scene):
+    img1, p1 = scene
+    img2 = _shifted(img1, 1.3, -0.6)
+    p2 = p1 + 0.8
+    a = subpixel.refine_matches(img1, img2, p1, p2, radius=4, search=3)
+    b = subpixel.refine_matches_pyramid(img1, img2, p1, p2, levels=0, radius=4, search=3)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+@pytest.mark.parametrize("dx, dy", [(7.3, -5.6), (-8.1, 4.4)])
+def test_pyramid_recovers_a_shift_beyond_the_search(dx, dy):
+    """Matches 9 px off: out of reach of a ±3 px search at full size (peaks on the grid's edge:
+    invalid), brought back by one coarse level (reach about ±9 px) to within a tenth of a pixel."""
+    img1 = _texture(160, 200, seed=4, blur=2.0)
+    img2 = _shifted(img1, dx, dy)
+    rng = np.random.default_rng(5)
+    p1 = np.stack([rng.uniform(40, 160, 40), rng.uniform(40, 120, 40)], -1)
+    truth = p1 + [dx, dy]
+    _, _, valid0 = jax.device_get(subpixel.refine_matches(img1, img2, p1, p1, radius=5, search=3))
+    assert valid0.mean() < 0.2
+    new, score, valid = jax.device_get(jax.jit(lambda *a: subpixel.refine_matches_pyramid(
+        *a, levels=1, radius=5, search=3))(img1, img2, p1, p1))
+    assert valid.mean() > 0.9 and (score[valid] > 0.85).all()
+    err = np.linalg.norm(new - truth, axis=1)[valid]
+    assert np.median(err) < 0.05 and err.max() < 0.1, err
+
+
+def test_pyramid_bad_input_raises():
+    img = np.zeros((40, 40))
+    pts = np.full((2, 2), 20.0)
+    with pytest.raises(ValueError, match="levels must be >= 0"):
+        subpixel.refine_matches_pyramid(img, img, pts, pts, levels=-1)
+    with pytest.raises(ValueError, match="too small for 2 levels"):
+        subpixel.refine_matches_pyramid(img, img, pts, pts, levels=2, radius=5)
