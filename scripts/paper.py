@@ -158,6 +158,10 @@ SUBPIX = {"subpix_radius": 7, "subpix_search": 3, "subpix_min_score": 0.7, "subp
           "subpix_levels": -1}  # pyramid levels from the resize: 0 for tum at 384x512 or 480x640
 for _row in ("e2e_w8pt_long_ft2x_cons", "e2e_w8pt_native_cons_low"):
     TEST_TIME[f"{_row}+sub"] = (_row, 1, {**CONSENSUS, **SUBPIX})
+# the F head on the refined matches at 1 image pixel instead of the model's 2 px times the resize:
+# the lowest median of a 5-point threshold sweep on the tum val split (session 9, RESULTS §8.11)
+TEST_TIME["e2e_w8pt_long_ft2x_cons+sub_tau1"] = ("e2e_w8pt_long_ft2x_cons", 1,
+                                                 {**CONSENSUS, **SUBPIX, "subpix_threshold_px": 1.0})
 # the native-size fine-tune trains with the eval-time head (CONSENSUS), not the K=1024 of its source
 for _row in ("e2e_w8pt_native_cons", "e2e_w8pt_native_cons_long", "e2e_w8pt_native_cons_low"):
     FINETUNE_EXTRA[_row] = {f"model.{k}": v for k, v in CONSENSUS.items()}
@@ -393,7 +397,7 @@ def e2e_rows(methods: dict, subpix: bool = False) -> list[str]:
     on the images, ``SUBPIX``), which are kept apart from the network's own rows."""
     return [n for n, e in methods.items() if e.get("kind") == "learned"
             and n.split("/")[-1].startswith("e2e") and n.split("/")[-1] != "e2e_no_le"
-            and n.endswith("+sub") == subpix]
+            and ("+sub" in n) == subpix]
 
 
 def best_e2e(methods: dict, subpix: bool = False) -> str | None:

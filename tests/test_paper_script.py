@@ -281,6 +281,8 @@ def test_best_e2e_ignores_baselines_and_the_le_ablation(paper):
     methods["e2e_w8pt+sub"] = m("learned", 0.5)
     assert paper.best_e2e(methods) == "e2e_w8pt+cons" and paper.best_e2e(methods, subpix=True) == "e2e_w8pt+sub"
     assert paper.best_e2e({"e2e_w8pt": m("learned", 1.0)}, subpix=True) is None
+    methods["e2e_w8pt+sub_tau1"] = m("learned", 0.1)  # a +sub variant is a +sub row too
+    assert paper.best_e2e(methods) == "e2e_w8pt+cons" and paper.best_e2e(methods, subpix=True) == "e2e_w8pt+sub_tau1"
 
 
 def test_target_lines_check_the_subpix_row_on_its_own_line(paper):
@@ -301,3 +303,5 @@ def test_subpix_rows_carry_the_consensus_head_and_the_refinement(paper):
         path, _, query = rows[f"{src}+sub"].partition("?")
         assert path == f"runs/paper/tum/{src}" and parse_overrides(query) == {**paper.CONSENSUS, **paper.SUBPIX}
         assert paper.rows_needed("tum", [f"{src}+sub"])[-1] == src
+    path, _, query = rows["e2e_w8pt_long_ft2x_cons+sub_tau1"].partition("?")
+    assert parse_overrides(query) == {**paper.CONSENSUS, **paper.SUBPIX, "subpix_threshold_px": 1.0}
