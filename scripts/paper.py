@@ -151,9 +151,10 @@ for _row in ("e2e_w8pt", "e2e_w8pt_long", "e2e_w8pt_long_ft2x", "e2e_w8pt_ft3x",
     TEST_TIME[f"{_row}+cons"] = (_row, 1, CONSENSUS)
 # test-time sub-pixel refinement of a run's matches on the native images (fmat_jax.subpixel: a 15x15
 # ZNCC patch within +-3 px, two-stage parabola fit; weights gated by ZNCC > 0.7), then the consensus
-# head again on the refined matches. Settings: the lowest median M_ED of a 9-point prototype grid on
-# the tum_indoor *val* split with e2e_w8pt_long_ft2x_cons (docs/RESULTS.md §8.10); with fewer than 16
-# gated matches the run's own estimate is kept (predict.SUBPIX_DEFAULTS)
+# head again on the refined matches. Settings: the lowest median M_ED of a 9-point grid on the
+# tum_indoor *val* split with e2e_w8pt_long_ft2x_cons (docs/RESULTS.md §8.10; re-run through the
+# predictor by benchmarks/subpix_sweep.py in §8.11, same choice); with fewer than 16 gated matches
+# the run's own estimate is kept (predict.SUBPIX_DEFAULTS)
 SUBPIX = {"subpix_radius": 7, "subpix_search": 3, "subpix_min_score": 0.7, "subpix_min_matches": 16,
           "subpix_levels": -1}  # pyramid levels from the resize: 0 for tum at 384x512 or 480x640
 for _row in ("e2e_w8pt_long_ft2x_cons", "e2e_w8pt_native_cons_low"):
