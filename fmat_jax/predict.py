@@ -239,7 +239,8 @@ class Predictor:
         if levels < 0:  # from the resize of the smaller-scaled image
             from fmat_jax.subpixel import pyramid_levels
 
-            levels = pyramid_levels(min(scale, float(np.sqrt(abs(np.linalg.det(np.linalg.inv(S1)[:2, :2]))))))
+            levels = pyramid_levels(min(scale, float(np.sqrt(abs(np.linalg.det(np.linalg.inv(S1)[:2, :2]))))),
+                                    min_side=min(*g1.shape, *g2.shape), radius=int(self.subpix["subpix_radius"]))
         w_net = np.asarray(out["weights"][i], np.float32)
         nmin = int(self.subpix["subpix_min_matches"])
         nz = int(np.count_nonzero(w_net > 0))

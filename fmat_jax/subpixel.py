@@ -157,16 +157,21 @@ def downsample2(image: jax.Array) -> jax.Array:
     return image[: 2 * h, : 2 * w].reshape(h, 2, w, 2).mean(axis=(1, 3))
 
 
-def pyramid_levels(scale: float) -> int:
+def pyramid_levels(scale: float, min_side: int | None = None, radius: int = 0) -> int:
     """Coarse levels for images ``scale`` times the network's input: ``floor(log2(scale))``, >= 0.
 
     The coarsest level is then no coarser than the network's input, where its matches were made
-    (1.25× → 0, 2.5× → 1, 3× → 1, 4× → 2).
+    (1.25× → 0, 2.5× → 1, 3× → 1, 4× → 2). With ``min_side`` (the smaller image's shorter side),
+    no more levels than leave a coarsest side of at least ``2 (2 radius + 2)`` pixels.
     """
     scale = float(scale)
     if not scale > 0 or not math.isfinite(scale):
         raise ValueError(f"pyramid_levels: expected a scale > 0, got {scale}")
-    return max(0, int(math.floor(math.log2(scale) + 1e-9)))
+    levels = max(0, int(math.floor(math.log2(scale) + 1e-9)))
+    if min_side is not None:
+        while levels > 0 and int(min_side) // 2**levels < 2 * (2 * int(radius) + 2):
+            levels -= 1
+    return levels
 
 
 def refine_matches_pyramid(image1: jax.Array, image2: jax.Array, pts1: jax.Array, pts2: jax.Array, *,
@@ -184,7 +189,7 @@ def refine_matches_pyramid(image1: jax.Array, image2: jax.Array, pts1: jax.Array
     validity are returned. ``levels = 0`` is :func:`refine_matches`.
 
     Args:
-      levels: number of coarse levels (static, >= 0; each image side must stay >= 2 radius + 2).
+      levels: number of coarse levels (static, >= 0; the coarsest side must be >= 2 (2 radius + 2)).
       others: as :func:`refine_matches`.
     Returns:
       ``(pts2_refined, score, valid)`` as :func:`refine_matches`, of the full-size level.
@@ -195,12 +200,12 @@ def refine_matches_pyramid(image1: jax.Array, image2: jax.Array, pts1: jax.Array
     if levels < 0:
         raise ValueError(f"refine_matches_pyramid: levels must be >= 0, got {levels}")
     image1, image2 = jnp.asarray(image1, jnp.float32), jnp.asarray(image2, jnp.float32)
+    if levels > 0 and min(*image1.shape, *image2.shape) // 2**levels < 2 * (2 * int(radius) + 2):
+        raise ValueError(f"refine_matches_pyramid: images {image1.shape}, {image2.shape} are too small for "
+                         f"{levels} levels with radius {radius} (the coarsest side would be under "
+                         f"{2 * (2 * int(radius) + 2)} pixels; pyramid_levels(..., min_side=...) gives what fits)")
     pyr1, pyr2 = [image1], [image2]
-    for lvl in range(levels):
-        if min(*pyr1[-1].shape, *pyr2[-1].shape) < 2 * (2 * int(radius) + 2):
-            raise ValueError(f"refine_matches_pyramid: images {image1.shape}, {image2.shape} are too small for "
-                             f"{levels} levels with radius {radius} (level {lvl + 1} would be under "
-                             f"{2 * int(radius) + 2} pixels)")
+    for _ in range(levels):
         pyr1.append(downsample2(pyr1[-1]))
         pyr2.append(downsample2(pyr2[-1]))
     pts1, p2 = jnp.asarray(pts1, jnp.float32), jnp.asarray(pts2, jnp.float32)

@@ -194,6 +194,15 @@ def test_pyramid_levels():
     for bad in (0.0, -1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="scale > 0"):
             subpixel.pyramid_levels(bad)
+    # no more levels than the smaller image allows: coarsest side >= 2 (2r + 2) = 32 for r = 7
+    assert [subpixel.pyramid_levels(4.0, min_side=s, radius=7) for s in (480, 128, 127, 64, 63, 20)] == \
+        [2, 2, 1, 1, 0, 0]
+    img = np.zeros((127, 200))
+    pts = np.full((2, 2), 60.0)
+    lv = subpixel.pyramid_levels(4.0, min_side=127, radius=7)
+    subpixel.refine_matches_pyramid(img, img, pts, pts, levels=lv, radius=7)  # runs at the levels it allows
+    with pytest.raises(ValueError, match="too small"):
+        subpixel.refine_matches_pyramid(img, img, pts, pts, levels=lv + 1, radius=7)
 
 
 def test_pyramid_with_no_levels_is_refine_matches(scene):
