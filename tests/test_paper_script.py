@@ -305,3 +305,6 @@ def test_subpix_rows_carry_the_consensus_head_and_the_refinement(paper):
         assert paper.rows_needed("tum", [f"{src}+sub"])[-1] == src
     path, _, query = rows["e2e_w8pt_long_ft2x_cons+sub_tau1"].partition("?")
     assert parse_overrides(query) == {**paper.CONSENSUS, **paper.SUBPIX, "subpix_threshold_px": 1.0}
+    path, _, query = rows["e2e_w8pt_long_ft2x_cons+sub_tau1_n64"].partition("?")
+    assert parse_overrides(query) == {**paper.CONSENSUS, **paper.SUBPIX, "subpix_threshold_px": 1.0,
+                                      "subpix_min_matches": 64}
