@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
                                      mutual=bc.mutual)
             if len(p1):  # padded to a power of two, so the jitted refinement compiles for few sizes
                 n = len(p1)
-                k = max(64, 1 << (n - 1).bit_length())
+                k = subpixel.padded_size(n)
                 pad = lambda p: np.float32(np.concatenate([p, np.repeat(p[:1], k - n, axis=0)]))
                 q2, score, valid = (np.asarray(v)[:n] for v in refine_jit(
                     _gray(pair.image1, "image1"), _gray(pair.image2, "image2"), pad(p1), pad(p2),

@@ -24,6 +24,7 @@ import ml_collections
 import numpy as np
 
 from fmat_jax.checkpoint import restore_for_inference
+from fmat_jax import subpixel
 from fmat_jax.models import build_model, layers
 
 __all__ = ["Predictor", "load_predictor", "preprocess_image", "INFERENCE_FIELDS", "SUBPIX_DEFAULTS",
@@ -208,8 +209,6 @@ class Predictor:
                          threshold: float, levels: int):
         """Refine matches ``idx`` (the weighted ones, padded to a bucket size), gate their weights,
         and run the F head on all ``N`` (the others keep weight 0 and their position)."""
-        from fmat_jax import subpixel
-
         p2k, score, valid = subpixel.refine_matches_pyramid(
             image1, image2, pts1[idx], pts2[idx], levels=levels, radius=int(self.subpix["subpix_radius"]),
             search=int(self.subpix["subpix_search"]))
@@ -233,22 +232,19 @@ class Predictor:
         g1, g2 = _gray(img1, f"img1[{i}]"), _gray(img2, f"img2[{i}]")
         p1 = transform_points_np(np.linalg.inv(S1), np.asarray(out["pts1"][i], np.float64))
         p2 = transform_points_np(np.linalg.inv(S2), np.asarray(out["pts2"][i], np.float64))
-        scale = float(np.sqrt(abs(np.linalg.det(np.linalg.inv(S2)[:2, :2]))))  # image-2 px per input px
+        scale = _resize_scale(S2)  # image-2 px per input px
         thr = float(self.subpix["subpix_threshold_px"]) or float(self.config.model.consensus_threshold_px) * scale
         levels = int(self.subpix["subpix_levels"])
         if levels < 0:  # from the resize of the smaller-scaled image
-            from fmat_jax.subpixel import pyramid_levels
-
-            levels = pyramid_levels(min(scale, float(np.sqrt(abs(np.linalg.det(np.linalg.inv(S1)[:2, :2]))))),
-                                    min_side=min(*g1.shape, *g2.shape), radius=int(self.subpix["subpix_radius"]))
+            levels = subpixel.pyramid_levels(min(scale, _resize_scale(S1)), min_side=min(*g1.shape, *g2.shape),
+                                             radius=int(self.subpix["subpix_radius"]))
         w_net = np.asarray(out["weights"][i], np.float32)
         nmin = int(self.subpix["subpix_min_matches"])
         nz = int(np.count_nonzero(w_net > 0))
         if nz >= nmin:  # else the gate cannot leave enough: skip the refinement, go to the fallback
             # only the weighted matches are refined (a zero weight stays zero after the gate, and the
             # head ignores zero-weight matches), padded to a power of two so few sizes compile
-            k = min(w_net.size, max(64, 1 << (nz - 1).bit_length()))
-            idx = np.argsort(-w_net, kind="stable")[:k].astype(np.int32)
+            idx = np.argsort(-w_net, kind="stable")[:subpixel.padded_size(nz, cap=w_net.size)].astype(np.int32)
             F, p2r, w = jax.device_get(self._refined_head(
                 g1, g2, np.asarray(p1, np.float32), np.asarray(p2, np.float32), w_net, idx,
                 width=int(g1.shape[1]), height=int(g1.shape[0]), threshold=thr, levels=levels))
@@ -357,6 +353,11 @@ def load_predictor(path: str | Path, which: str = "auto", image_size: Any = None
             f"parameters fix the input size it was trained at, {trained} (only E2E with head='w8pt' and "
             f"sift_pointcn are size-free)") from e
     return predictor
+
+
+def _resize_scale(S: np.ndarray) -> float:
+    """Image pixels per model-input pixel of the resize ``S`` (image → input), its area's square root."""
+    return float(np.sqrt(abs(np.linalg.det(np.linalg.inv(S)[:2, :2]))))
 
 
 def _check_subpix(subpix: dict[str, Any], model_cfg: Any) -> None:

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 from fmat_jax.models import layers
 
 __all__ = ["sample_image", "refine_matches", "refine_matches_pyramid", "downsample2", "pyramid_levels",
-           "match_gate"]
+           "match_gate", "padded_size"]
 
 
 def sample_image(image: jax.Array, xy: jax.Array) -> jax.Array:
@@ -220,3 +220,10 @@ def refine_matches_pyramid(image1: jax.Array, image2: jax.Array, pts1: jax.Array
 def match_gate(score: jax.Array, valid: jax.Array, min_score: float) -> jax.Array:
     """``(N,)`` float mask: 1 where a refined match is valid and its ZNCC exceeds ``min_score``."""
     return (jnp.asarray(valid) & (jnp.asarray(score) > min_score)).astype(jnp.float32)
+
+
+def padded_size(n: int, cap: int | None = None) -> int:
+    """The number of matches to refine when ``n`` need it: the next power of two >= ``n``, at least
+    64 and at most ``cap``, so that a jitted refinement compiles for few sizes."""
+    k = max(64, 1 << (max(int(n), 1) - 1).bit_length())
+    return k if cap is None else min(int(cap), k)

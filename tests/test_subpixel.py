@@ -240,3 +240,8 @@ def test_pyramid_bad_input_raises():
         subpixel.refine_matches_pyramid(img, img, pts, pts, levels=-1)
     with pytest.raises(ValueError, match="too small for 2 levels"):
         subpixel.refine_matches_pyramid(img, img, pts, pts, levels=2, radius=5)
+
+
+def test_padded_size():
+    assert [subpixel.padded_size(n) for n in (1, 63, 64, 65, 232, 978, 3072)] == [64, 64, 64, 128, 256, 1024, 4096]
+    assert subpixel.padded_size(978, cap=700) == 700 and subpixel.padded_size(3072, cap=3072) == 3072
