@@ -215,7 +215,7 @@ class Predictor:
         gate = subpixel.match_gate(score, valid, float(self.subpix["subpix_min_score"]))
         pts2r = pts2.at[idx].set(jnp.where(weights[idx, None] > 0, p2k, pts2[idx]))  # padding: unmoved
         w = jnp.zeros_like(weights).at[idx].set(weights[idx] * gate)
-        head = {name: self.config.model[name] for name in layers.W8PT_HEAD_FIELDS}
+        head = {name: self.config.model.get(name, layers.W8PT_HEAD_DEFAULTS[name]) for name in layers.W8PT_HEAD_FIELDS}
         head["consensus_threshold_px"] = threshold
         F, _ = layers.weighted_eight_point_head(pts1[None], pts2r[None], w[None], width=width, height=height, **head)
         return F[0], pts2r, w

@@ -573,6 +573,26 @@ def test_consensus_head_ignores_outliers_the_8_point_takes():
     assert wf.shape == (2, n) and wf[:, k:].min() > 0.8 and np.mean(wf[:, :k] > 0) < 0.25
 
 
+def test_consensus_seed_draws_other_minimal_sets():
+    """``consensus_seed`` 0 is the default draw; another seed draws other sets (one set, no refit:
+    F is that set's 8-point, so a different F shows a different draw); a bad seed is refused."""
+    rng = np.random.default_rng(3)
+    p1, p2 = _exact_matches(rng, 60, _random_F(rng))
+    p2 = p2 + rng.normal(0, 0.5, p2.shape)  # noisy, so every minimal set gives its own F
+    args = (p1[None].astype(np.float32), p2[None].astype(np.float32), np.ones((1, 60), np.float32))
+    one = dict(width=W, height=H, consensus_hypotheses=1, consensus_top=1, consensus_refine_iters=0)
+    F = {s: np.asarray(layers.weighted_eight_point_head(*args, **one, consensus_seed=s)[0][0]) for s in (0, 1, 2)}
+    np.testing.assert_array_equal(np.asarray(layers.weighted_eight_point_head(*args, **one)[0][0]), F[0])
+
+    def diff(a, b):  # up to sign
+        return min(np.abs(a - b).max(), np.abs(a + b).max())
+
+    assert diff(F[0], F[1]) > 1e-3 and diff(F[0], F[2]) > 1e-3 and diff(F[1], F[2]) > 1e-3
+    for bad in (-1, 1.5, True, "0"):
+        with pytest.raises(ValueError, match="consensus_seed: expected an integer >= 0"):
+            layers.weighted_eight_point_head(*args, **one, consensus_seed=bad)
+
+
 def test_consensus_head_in_the_models():
     """E2E and SIFT+PointCN take the consensus fields; an fc head with them is refused."""
     for name in ("e2e", "sift_pointcn"):

@@ -277,6 +277,32 @@ def test_overrides_switch_on_the_consensus_head(trained_run, test_pair):
     assert plain.config.model.get("consensus_hypotheses", 0) == 0  # the saved config is untouched
 
 
+def test_consensus_seed_override_and_checkpoints_without_it(trained_run, test_pair):
+    """``consensus_seed`` is an inference field (the head's draw); a checkpoint whose saved config
+    predates the field runs with seed 0, with and without the refinement."""
+    from fmat_jax import geometry
+    from fmat_jax.models import build_model
+
+    workdir, _ = trained_run
+    img1, img2 = test_pair["image1"], test_pair["image2"]
+    head = {"consensus_hypotheses": 16, "consensus_top": 2, "consensus_refine_iters": 1, "consensus_threshold_px": 3.0}
+    seeded = load_predictor(workdir, overrides={**head, "consensus_seed": 1})
+    assert seeded.model.consensus_seed == 1
+    out = seeded.forward(_inputs(seeded, img1, img2)[0])
+    F_ref, _ = geometry.consensus_eight_point(out["pts1"][0], out["pts2"][0], out["weights"][0],
+                                             jax.random.fold_in(jax.random.PRNGKey(1), 0), hypotheses=16,
+                                             threshold=3.0, top=2, refine_iters=1)
+    np.testing.assert_allclose(out["F"][0], np.asarray(F_ref), atol=1e-5)
+    sub = {**head, "subpix_radius": 4, "subpix_search": 3, "subpix_min_score": -1.0, "subpix_min_matches": 8}
+    for overrides in (head, sub):
+        ref = load_predictor(workdir, overrides=overrides)
+        old = load_predictor(workdir, overrides=overrides)
+        del old.config.model["consensus_seed"]  # as saved before the field existed (not traced yet)
+        old.model = build_model(old.config.model)
+        assert old.model.consensus_seed == 0
+        np.testing.assert_allclose(old.predict(img1, img2), ref.predict(img1, img2), atol=1e-6)
+
+
 @pytest.mark.parametrize("overrides, match", [({"pointcn_blocks": 3}, "cannot be changed after training"),
                                               ({"head": "fc"}, "cannot be changed after training")])
 def test_overrides_of_trained_fields_raise(trained_run, overrides, match):

@@ -25,6 +25,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import ml_collections
+import numpy as np
 
 from fmat_jax import geometry
 
@@ -493,6 +494,7 @@ def weighted_eight_point_head(
     consensus_threshold_px: float = 2.0,
     consensus_top: int = 8,
     consensus_refine_iters: int = 4,
+    consensus_seed: int = 0,
 ) -> tuple[jax.Array, jax.Array]:
     """Differentiable weighted 8-point head with iterative reweighting, or a consensus head.
 
@@ -515,14 +517,20 @@ def weighted_eight_point_head(
         :func:`fmat_jax.geometry.consensus_eight_point` on the model-input pixels: ``K``
         weight-guided minimal sets, MSAC scoring at ``consensus_threshold_px``, the
         ``consensus_top`` best refined by ``consensus_refine_iters`` rounds (``reweight_iters``
-        and ``reweight_sigma`` are then unused). The sampling key is fixed (``PRNGKey(0)``
-        folded with the pair's index in the batch), so the head is deterministic.
+        and ``reweight_sigma`` are then unused). The sampling key is fixed
+        (``PRNGKey(consensus_seed)`` folded with the pair's index in the batch), so the head is
+        deterministic; other seeds draw other minimal sets, which measures how much an estimate
+        owes to the draw (docs/RESULTS.md §8.12).
+      consensus_seed: the consensus head's sampling seed, an integer >= 0.
     Returns:
       ``(F, w_final)``: ``(B, 3, 3)`` max-abs normalized F in pixels and the ``(B, N)`` weights
       of the last estimate.
     """
     if consensus_hypotheses > 0:
-        keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(0), i))(jnp.arange(pts1.shape[0]))
+        if isinstance(consensus_seed, bool) or not isinstance(consensus_seed, int | np.integer) or consensus_seed < 0:
+            raise ValueError(f"consensus_seed: expected an integer >= 0, got {consensus_seed!r}")
+        base = jax.random.PRNGKey(int(consensus_seed))
+        keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(pts1.shape[0]))
         return jax.vmap(lambda a, b, w_, k: geometry.consensus_eight_point(
             a, b, w_, k, hypotheses=int(consensus_hypotheses), threshold=float(consensus_threshold_px),
             top=int(consensus_top), refine_iters=int(consensus_refine_iters), rank2=rank2))(pts1, pts2, weights, keys)
@@ -565,6 +573,8 @@ class W8ptHeadFields(nn.Module):
     # consensus head: hypotheses refined, and refinement rounds of each
     consensus_top: int = 8
     consensus_refine_iters: int = 4
+    # consensus head: sampling seed of its minimal sets (0 = the seed every result before it used)
+    consensus_seed: int = 0
 
     def w8pt_head(self, pts1: jax.Array, pts2: jax.Array, weights: jax.Array, *, width: int,
                   height: int) -> tuple[jax.Array, jax.Array]:

@@ -1,0 +1,157 @@
+"""Are the matches or the estimator the bottleneck? A run's correspondences against SIFT's, and
+classical estimators on the run's own F-head input, scored against the ground truth.
+
+For each pair: the network's putative correspondences (all, and those with a PointCN weight
+above 0), with the test-time refinement the ones that pass its gate (the input of the F head
+on the images), and the SIFT ratio-test matches of the classical rows. Each set is scored by its
+epipolar error under F_gt, ``sqrt(d²/2)`` with ``d²`` the squared symmetric epipolar distance
+(H&Z eq. 11.10; px, the RMS of the two point-to-line distances): how many matches lie within 1
+and 3 px, and the median error of those within 1 px. Then the run's F, and MAGSAC++ and PoseLib
+run on the run's F-head input (the matches with a non-zero final weight), beside the same
+estimators on SIFT's matches, with the eval's metrics (``fmat_jax.evaluation.pair_metrics``).
+
+Usage (docs/RESULTS.md §8.12)::
+
+    S="consensus_hypotheses=512&consensus_threshold_px=2.0&consensus_top=8&consensus_refine_iters=8"
+    S="$S&subpix_radius=7&subpix_search=3&subpix_min_score=0.7&subpix_threshold_px=1.0"
+    python benchmarks/match_quality.py --run runs/paper/tum/e2e_w8pt_long_ft2x_cons --overrides "$S" \\
+        --manifest ../shared/realdata/pairs.jsonl
+    python benchmarks/match_quality.py --run runs/paper/tum/e2e_w8pt_long_ft2x_cons --overrides "$S" \\
+        --preset tum_indoor --split val --num_pairs 100
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from fmat_jax import baselines
+from fmat_jax import evaluation as E
+from fmat_jax.data.gt_matches import symmetric_epipolar_sq
+from fmat_jax.predict import load_predictor, parse_overrides
+
+MATCH_SETS = ("network, all", "network, weight > 0", "network, F-head input", "SIFT ratio test")
+ESTIMATES = ("run's F", "MAGSAC++ on the run's F-head input", "PoseLib on the run's F-head input",
+             "SIFT + MAGSAC++", "SIFT + PoseLib")
+METRIC_COLS = (("M_ED_median", "M_ED med"), ("M_ED", "M_ED mean"), ("M_EA", "M_EA"),
+               ("EA_coverage_points", "EA cov. pts"), ("recall@0.01", "R@.01"), ("recall@0.05", "R@.05"),
+               ("failures", "fail"))
+
+
+def epipolar_error(F: np.ndarray, pts1: np.ndarray, pts2: np.ndarray) -> np.ndarray:
+    """``(N,)`` RMS of the two point-to-epipolar-line distances, px: ``sqrt(d²/2)`` (H&Z eq. 11.10)."""
+    return np.sqrt(symmetric_epipolar_sq(F, pts1, pts2) / 2.0)
+
+
+def match_stats(F_gt: np.ndarray, pts1: np.ndarray, pts2: np.ndarray) -> dict[str, float]:
+    """Count, number within 1 and 3 px of the true epipolar lines, median error of those within 1 px."""
+    if len(pts1) == 0:
+        return {"matches": 0, "within_1px": 0, "within_3px": 0, "median_error_within_1px": float("nan")}
+    e = epipolar_error(F_gt, pts1, pts2)
+    good = e < 1.0
+    return {"matches": int(len(e)), "within_1px": int(good.sum()), "within_3px": int((e < 3.0).sum()),
+            "median_error_within_1px": float(np.median(e[good])) if good.any() else float("nan")}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--run", required=True, help="trained E2E (w8pt head) or SIFT + PointCN run directory")
+    ap.add_argument("--overrides", default="", help="inference fields 'field=value&...' (eval entry syntax)")
+    ap.add_argument("--manifest", default=None, help="pairs.jsonl of real pairs (else a synthetic split)")
+    ap.add_argument("--preset", default="tum_indoor", help="synthetic preset of the split (data.preset)")
+    ap.add_argument("--split", default="val", choices=("val", "test", "train"))
+    ap.add_argument("--seed", type=int, default=0, help="data.seed of the synthetic set")
+    ap.add_argument("--num_pairs", type=int, default=None, help="first N pairs (default: all)")
+    ap.add_argument("--out", default=None, help="write the per-pair numbers and the summary as JSON here")
+    args = ap.parse_args(argv)
+
+    from configs import quickstart
+
+    cfg = quickstart.get_config()
+    cfg.data.preset = args.preset if args.manifest is None else "kitti_stereo"
+    cfg.data.seed = args.seed
+    cfg.data.num_train, cfg.data.num_val, cfg.data.num_test = 800, 100, 200  # scripts/paper.py's splits
+    cfg.eval.split = args.split
+    try:
+        pred = load_predictor(args.run, overrides=parse_overrides(args.overrides, "--overrides"))
+    except (FileNotFoundError, ValueError) as e:
+        raise SystemExit(str(e)) from None
+    if pred.name not in ("e2e", "sift_pointcn"):
+        raise SystemExit(f"{args.run}: a {pred.name} model has no correspondences to score")
+    records = E.load_eval_records(cfg, args.manifest, num_pairs=args.num_pairs)
+    num_points = int(cfg.data.num_points)
+    e = E._eval_settings(cfg)  # the classical rows' settings, as eval.py builds them
+    bc = baselines.ClassicalConfig(ransac_threshold=float(e["ransac_threshold"]), max_iters=int(e["max_iters"]))
+    refined = pred.subpix["subpix_radius"] > 0
+    where = args.manifest or f"split {args.split!r} of {args.preset} (seed {args.seed})"
+    print(f"{args.run} ({'with' if refined else 'without'} the refinement) on {len(records)} pairs of {where}",
+          flush=True)
+
+    from fmat_jax.data.features import sift_matches
+    from fmat_jax.data.pipeline import transform_points_np
+
+    stats: dict[str, list[dict]] = {k: [] for k in MATCH_SETS}
+    rows: dict[str, list[dict]] = {k: [] for k in ESTIMATES}
+    t0 = time.perf_counter()
+    for i, rec in enumerate(records):
+        pair = E.native_pair(rec, i, num_points)
+        inputs, S1, S2 = pred._inputs([pair.image1], [pair.image2])
+        out = pred.forward(inputs)
+        p1 = transform_points_np(np.linalg.inv(S1[0]), np.asarray(out["pts1"][0], np.float64))
+        p2 = transform_points_np(np.linalg.inv(S2[0]), np.asarray(out["pts2"][0], np.float64))
+        w_net = np.asarray(out["weights"][0])
+        if refined:
+            res = pred._refined(out, 0, S1[0], S2[0], pair.image1, pair.image2)
+        else:
+            res = {"F": pred._to_original(out["F"][0], S1[0], S2[0]), "pts1": p1, "pts2": p2,
+                   "weights": np.asarray(out.get("weights_final", out["weights"])[0], np.float64)}
+        head = res["weights"] > 0
+        q1, q2, _ = sift_matches(pair.image1, pair.image2, ratio=bc.ratio, max_features=bc.max_features,
+                                 mutual=bc.mutual)
+        for name, (a, b) in zip(MATCH_SETS, ((p1, p2), (p1[w_net > 0], p2[w_net > 0]),
+                                             (res["pts1"][head], res["pts2"][head]), (q1, q2))):
+            stats[name].append(match_stats(pair.F, a, b))
+        ests = {ESTIMATES[0]: (res["F"], "")}
+        for name, method, (a, b) in zip(ESTIMATES[1:], ("sift_magsac", "poselib", "sift_magsac", "poselib"),
+                                        ((res["pts1"][head], res["pts2"][head]),) * 2 + ((q1, q2),) * 2):
+            if method == "poselib" and "poselib" not in baselines.available_methods():
+                continue
+            r = baselines.estimate_from_matches(method, a, b, bc)
+            ests[name] = (r.F if r.ok else None, r.reason)
+        for name, (F, reason) in ests.items():
+            rows[name].append(E.pair_metrics(E._checked(F, reason, 0.0), pair, num_points))
+        if (i + 1) % 10 == 0:
+            print(f"  {i + 1} pairs, {time.perf_counter() - t0:.0f} s", flush=True)
+
+    print("\nMatches (median over pairs; error = RMS distance to the true epipolar lines)\n")
+    print("| matches | count | within 1 px | within 3 px | median error within 1 px (px) |\n|---|---:|---:|---:|---:|")
+    summary = {"run": args.run, "overrides": args.overrides, "pairs": where, "num_pairs": len(records),
+               "matches": {}, "estimates": {}}
+    for name, s in stats.items():
+        if not s:
+            continue
+        med = {k: float(np.nanmedian([x[k] for x in s])) for k in s[0]}
+        summary["matches"][name] = med
+        print(f"| {name} | {med['matches']:.0f} | {med['within_1px']:.0f} | {med['within_3px']:.0f} | "
+              f"{med['median_error_within_1px']:.3g} |")
+    print("\nEstimates (the eval's metrics)\n")
+    print("| estimate | " + " | ".join(c for _, c in METRIC_COLS) + " |\n|---|" + "---:|" * len(METRIC_COLS))
+    for name, r in rows.items():
+        if not r:
+            continue
+        a = E.aggregate_rows(r)
+        summary["estimates"][name] = {k: a.get(k) for k, _ in METRIC_COLS}
+        print(f"| {name} | " + " | ".join(f"{a.get(k, float('nan')):.4g}" for k, _ in METRIC_COLS) + " |")
+    if args.out:
+        Path(args.out).write_text(json.dumps({**summary, "per_pair": stats}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.path[:0] = [str(Path(__file__).resolve().parents[1])]  # configs/
+    sys.exit(main())

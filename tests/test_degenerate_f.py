@@ -1,0 +1,45 @@
+"""benchmarks/degenerate_f.py: the singular-value ratio in [-1, 1]² coordinates against a float64
+hand computation, rank-1 matrices at 0, and the per-method lines."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+
+@pytest.fixture(scope="module")
+def deg():
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "degenerate_f.py"
+    spec = importlib.util.spec_from_file_location("degenerate_f", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _T(W, H):  # x_n = (2x + 1)/W - 1
+    return np.array([[2 / W, 0, 1 / W - 1], [0, 2 / H, 1 / H - 1], [0, 0, 1.0]])
+
+
+def test_singular_ratio_matches_a_hand_computation(deg):
+    rng = np.random.default_rng(1)
+    U, _, Vt = np.linalg.svd(rng.normal(size=(3, 3)))
+    Fn = U @ np.diag([1.0, 0.4, 0.0]) @ Vt  # rank 2, σ₂/σ₁ = 0.4 in normalized coordinates
+    F = _T(320, 240).T @ Fn @ _T(640, 480)  # image 1: 640x480, image 2: 320x240
+    assert deg.singular_ratio(F, (640, 480), (320, 240)) == pytest.approx(0.4, rel=1e-4)
+    assert deg.singular_ratio(-5.0 * F, (640, 480), (320, 240)) == pytest.approx(0.4, rel=1e-4)
+    rank1 = np.outer([0.0, 0.0, 1.0], [0.0, 0.0061, -1.0])  # the near-flat pairs' kind of estimate
+    assert deg.singular_ratio(rank1, (640, 480), (640, 480)) < 1e-6
+    assert np.isnan(deg.singular_ratio(np.zeros((3, 3)), (640, 480), (640, 480)))
+
+
+def test_ratio_lines_lists_the_lowest_pairs(deg):
+    good = (_T(64, 48).T @ np.diag([1.0, 0.9, 0.0]) @ _T(64, 48)).tolist()
+    bad = np.outer([0.0, 0.0, 1.0], [0.0, 0.1, -1.0]).tolist()
+    pair = lambda i, F, med: {"index": i, "F": F, "size1": [64, 48], "size2": [64, 48], "M_ED": med}
+    methods = {"net": {"pairs": [pair(0, good, 1.0), pair(1, bad, 1e9), pair(2, None, None)]},
+               "empty": {"pairs": []}}
+    lines = deg.ratio_lines(methods, lowest=2)
+    assert len(lines) == 3 and lines[2].startswith("| net | 0.45 | 1: 0 (1e+09), 0: 0.9 (1) |")

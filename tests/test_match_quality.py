@@ -1,0 +1,48 @@
+"""benchmarks/match_quality.py: the epipolar error of a match set against a hand computation, the
+counts it reports, and a bad run failing with its message."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+
+@pytest.fixture(scope="module")
+def mq():
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "match_quality.py"
+    spec = importlib.util.spec_from_file_location("match_quality", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+RECTIFIED = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # x2ᵀ F x1 = y1 - y2
+
+
+def test_epipolar_error_is_the_point_to_line_distance(mq):
+    # rectified: the epipolar lines are horizontal, both distances are |y1 - y2|
+    p1 = np.array([[10.0, 5.0], [3.0, 2.0], [0.0, 0.0]])
+    p2 = np.array([[40.0, 5.0], [3.0, 4.5], [7.0, -0.25]])
+    np.testing.assert_allclose(mq.epipolar_error(RECTIFIED, p1, p2), [0.0, 2.5, 0.25], atol=1e-12)
+    assert np.all(mq.epipolar_error(-3.0 * RECTIFIED, p1, p2) == mq.epipolar_error(RECTIFIED, p1, p2))
+
+
+def test_match_stats_counts(mq):
+    rng = np.random.default_rng(0)
+    p1 = rng.uniform(0, 100, (50, 2))
+    dy = np.r_[np.full(20, 0.2), np.full(10, 2.0), np.full(20, 10.0)]  # 20 within 1 px, 30 within 3 px
+    p2 = p1 + np.c_[rng.uniform(-5, 5, 50), dy]
+    s = mq.match_stats(RECTIFIED, p1, p2)
+    assert s == {"matches": 50, "within_1px": 20, "within_3px": 30, "median_error_within_1px": pytest.approx(0.2)}
+    empty = mq.match_stats(RECTIFIED, np.zeros((0, 2)), np.zeros((0, 2)))
+    assert empty["matches"] == 0 and np.isnan(empty["median_error_within_1px"])
+
+
+def test_bad_run_fails_with_its_message(mq, tmp_path):
+    with pytest.raises(SystemExit, match="does not exist|no checkpoint"):
+        mq.main(["--run", str(tmp_path / "nope")])
+    with pytest.raises(SystemExit, match="--overrides"):
+        mq.main(["--run", str(tmp_path), "--overrides", "pointcn_blocks=3"])
