@@ -42,6 +42,7 @@ __all__ = [
     "resize_matrix",
     "rescale_fundamental",
     "essential_from_fundamental",
+    "singular_value_ratio",
 ]
 
 _TINY = 1e-12
@@ -492,6 +493,35 @@ def rescale_fundamental(F: jax.Array, scale1: jax.Array, scale2: jax.Array) -> j
     S1 = _float(_check_shape(scale1, (3, 3), "scale1"))
     S2 = _float(_check_shape(scale2, (3, 3), "scale2"))
     return jnp.linalg.inv(S2).T @ F @ jnp.linalg.inv(S1)
+
+
+def singular_value_ratio(F: jax.Array, size1: Sequence[float], size2: Sequence[float]) -> jax.Array:
+    """``σ₂/σ₁`` of F in coordinates where each image spans ``[-1, 1]²``: a degeneracy test.
+
+    ``F_n = T₂⁻ᵀ F T₁⁻¹`` with ``x_n = (2x + 1)/W − 1`` (likewise ``y``; the map of
+    ``fmat_jax.models.layers.normalization_matrix``), then the ratio of its two largest singular
+    values. A fundamental matrix has rank 2 (H&Z §9.2.4) and, for cameras whose focal length is
+    comparable to the image size, two comparable singular values there (1 for an essential
+    matrix, H&Z Result 9.18); an estimate near 0 is close to rank 1 and its epipolar lines hardly
+    depend on the point (the failure of a fit to matches that lie near one line). Invariant to the
+    scale and sign of F. A test on estimates, not a loss: no gradient is needed or promised.
+
+    Args:
+      F: ``(3, 3)`` in the pixels of images of ``size1 = (W1, H1)`` and ``size2 = (W2, H2)``.
+    Returns:
+      scalar in ``[0, 1]`` (0 for F = 0).
+    """
+    F = _float(_check_shape(F, (3, 3), "F"))
+    size1 = _float(_check_shape(size1, (2,), "size1"))
+    size2 = _float(_check_shape(size2, (2,), "size2"))
+
+    def to_unit(size):
+        z, one = jnp.zeros((), size.dtype), jnp.ones((), size.dtype)
+        sx, sy = 2.0 / size[0], 2.0 / size[1]
+        return jnp.array([[sx, z, 0.5 * sx - one], [z, sy, 0.5 * sy - one], [z, z, one]])
+
+    s = jnp.linalg.svd(rescale_fundamental(F, to_unit(size1), to_unit(size2)), compute_uv=False)
+    return jnp.where(s[0] > 0, s[1] / jnp.where(s[0] > 0, s[0], 1.0), 0.0)
 
 
 def essential_from_fundamental(F: jax.Array, K1: jax.Array, K2: jax.Array) -> jax.Array:

@@ -24,7 +24,7 @@ import ml_collections
 import numpy as np
 
 from fmat_jax.checkpoint import restore_for_inference
-from fmat_jax import subpixel
+from fmat_jax import geometry, subpixel
 from fmat_jax.models import build_model, layers
 
 __all__ = ["Predictor", "load_predictor", "preprocess_image", "INFERENCE_FIELDS", "SUBPIX_DEFAULTS",
@@ -41,9 +41,11 @@ __all__ = ["Predictor", "load_predictor", "preprocess_image", "INFERENCE_FIELDS"
 # pyramid levels first (-1: ``subpixel.pyramid_levels`` of the resize, the coarsest level no coarser
 # than the input; 0 for 640×480 at 384×512, 1 for 1536×1024 at 384×512). The F head on the refined
 # matches scores them at ``subpix_threshold_px`` image pixels (0: the model's
-# ``consensus_threshold_px`` times the resize, as for the unrefined matches)
+# ``consensus_threshold_px`` times the resize, as for the unrefined matches). A refined F whose
+# ``geometry.singular_value_ratio`` is under ``subpix_min_sv_ratio`` (near rank 1: fitted to matches
+# near one line) also falls back to the network's estimate (0: no such test)
 SUBPIX_DEFAULTS = {"subpix_radius": 0, "subpix_search": 3, "subpix_min_score": 0.7, "subpix_min_matches": 16,
-                   "subpix_levels": -1, "subpix_threshold_px": 0.0}
+                   "subpix_levels": -1, "subpix_threshold_px": 0.0, "subpix_min_sv_ratio": 0.0}
 # fields that change only parameter-free inference steps, so a trained checkpoint can be run with
 # other values (``load_predictor(overrides=...)``, eval entries ``name=path?field=value``): the
 # w8pt / consensus F head's model fields and the sub-pixel refinement above
@@ -226,7 +228,8 @@ class Predictor:
         network's (PointCN) weights times the gate; its MSAC threshold scaled by the resize (or
         ``subpix_threshold_px``), the matches refined coarse to fine where ``subpix_levels`` says. Only
         matches with a non-zero weight are refined (the others keep the network's position); with
-        fewer than ``subpix_min_matches`` gated matches: the unrefined result (as without refinement)."""
+        fewer than ``subpix_min_matches`` gated matches, or a refined F whose singular-value ratio
+        is under ``subpix_min_sv_ratio``: the unrefined result (as without refinement)."""
         from fmat_jax.data.pipeline import transform_points_np
 
         g1, g2 = _gray(img1, f"img1[{i}]"), _gray(img2, f"img2[{i}]")
@@ -248,7 +251,12 @@ class Predictor:
             F, p2r, w = jax.device_get(self._refined_head(
                 g1, g2, np.asarray(p1, np.float32), np.asarray(p2, np.float32), w_net, idx,
                 width=int(g1.shape[1]), height=int(g1.shape[0]), threshold=thr, levels=levels))
-        if nz < nmin or np.count_nonzero(w) < nmin:  # too few pass: the network's own estimate
+        degenerate = False
+        if nz >= nmin and float(self.subpix["subpix_min_sv_ratio"]) > 0:
+            ratio = geometry.singular_value_ratio(np.asarray(F, np.float32), (g1.shape[1], g1.shape[0]),
+                                                  (g2.shape[1], g2.shape[0]))
+            degenerate = float(ratio) < float(self.subpix["subpix_min_sv_ratio"])
+        if nz < nmin or np.count_nonzero(w) < nmin or degenerate:  # the network's own estimate
             return {"F": self._to_original(out["F"][i], S1, S2), "pts1": p1, "pts2": p2,
                     "weights": np.asarray(out.get("weights_final", out["weights"])[i], np.float64)}
         F = np.asarray(F, np.float64)
@@ -364,7 +372,10 @@ def _check_subpix(subpix: dict[str, Any], model_cfg: Any) -> None:
     """Raise ``ValueError`` for bad :data:`SUBPIX_DEFAULTS` values, or refinement on a model without matches."""
     r, search, smin = subpix["subpix_radius"], subpix["subpix_search"], subpix["subpix_min_score"]
     nmin, levels = subpix["subpix_min_matches"], subpix["subpix_levels"]
-    thr = subpix["subpix_threshold_px"]
+    thr, svr = subpix["subpix_threshold_px"], subpix["subpix_min_sv_ratio"]
+    if isinstance(svr, bool) or not isinstance(svr, (int, float)) or not 0.0 <= float(svr) < 1.0:
+        raise ValueError(f"subpix_min_sv_ratio: expected a singular-value ratio in [0, 1) (0: no degeneracy "
+                         f"test), got {svr!r}")
     if isinstance(thr, bool) or not isinstance(thr, (int, float)) or not (float(thr) >= 0 and math.isfinite(thr)):
         raise ValueError(f"subpix_threshold_px: expected a threshold >= 0 in image pixels (0: the model's "
                          f"consensus_threshold_px times the resize), got {thr!r}")

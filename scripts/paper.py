@@ -168,6 +168,12 @@ TEST_TIME["e2e_w8pt_long_ft2x_cons+sub_tau1"] = ("e2e_w8pt_long_ft2x_cons", 1,
 TEST_TIME["e2e_w8pt_long_ft2x_cons+sub_tau1_n64"] = ("e2e_w8pt_long_ft2x_cons", 1,
                                                      {**CONSENSUS, **SUBPIX, "subpix_threshold_px": 1.0,
                                                       "subpix_min_matches": 64})
+# ... and, instead, the fallback when the refined F is near rank 1 (geometry.singular_value_ratio
+# under 0.4): the lowest val M_ED mean over three consensus draws of {0.05, ..., 0.6} (session 10,
+# RESULTS §8.12; every true F of the TUM sets and the real pairs is above 0.78)
+TEST_TIME["e2e_w8pt_long_ft2x_cons+sub_tau1_sv"] = ("e2e_w8pt_long_ft2x_cons", 1,
+                                                    {**CONSENSUS, **SUBPIX, "subpix_threshold_px": 1.0,
+                                                     "subpix_min_sv_ratio": 0.4})
 # the native-size fine-tune trains with the eval-time head (CONSENSUS), not the K=1024 of its source
 for _row in ("e2e_w8pt_native_cons", "e2e_w8pt_native_cons_long", "e2e_w8pt_native_cons_low"):
     FINETUNE_EXTRA[_row] = {f"model.{k}": v for k, v in CONSENSUS.items()}

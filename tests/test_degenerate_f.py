@@ -43,3 +43,26 @@ def test_ratio_lines_lists_the_lowest_pairs(deg):
                "empty": {"pairs": []}}
     lines = deg.ratio_lines(methods, lowest=2)
     assert len(lines) == 3 and lines[2].startswith("| net | 0.45 | 1: 0 (1e+09), 0: 0.9 (1) |")
+
+
+def test_fallback_lines_take_the_network_on_degenerate_pairs(deg):
+    """``--fallback``: pairs under the threshold take NET's metrics (seed by seed for ``#`` rows)."""
+    good = (_T(64, 48).T @ np.diag([1.0, 0.9, 0.0]) @ _T(64, 48)).tolist()
+    bad = np.outer([0.0, 0.0, 1.0], [0.0, 0.1, -1.0]).tolist()
+
+    def pair(i, F, med):
+        return {"index": i, "F": F, "size1": [64, 48], "size2": [64, 48], "M_ED": med, "M_EC": 0.0, "M_EA": 1.0,
+                "n_inliers": 1, "n_points": 2, "NSGD": 0.001, "failed": False, "reason": "", "time_ms": 1.0,
+                "label": str(i), "pose_err": None, "pose_err_R": None, "pose_err_t": None}
+
+    methods = {"sub#0": {"pairs": [pair(0, good, 1.0), pair(1, bad, 1e9)]},
+               "net#0": {"pairs": [pair(0, good, 5.0), pair(1, good, 7.0)]}}
+    rows, n = deg.with_fallback(methods["sub#0"], methods["net#0"], 0.5)
+    assert n == 1 and [r["M_ED"] for r in rows] == [1.0, 7.0]
+    lines = deg.fallback_lines(methods, "sub=net", [0.5])
+    cells = [[c.strip() for c in line.strip("|").split("|")] for line in lines[2:]]
+    assert [c[:4] for c in cells] == [["sub#0", "0", "0", "5e+08"], ["sub#0", "0.5", "1", "4"]]  # M_ED median
+    with pytest.raises(ValueError, match="expected ROW=NET"):
+        deg.fallback_lines(methods, "sub", [0.5])
+    with pytest.raises(ValueError, match="not in the results"):
+        deg.fallback_lines(methods, "sub=nope", [0.5])

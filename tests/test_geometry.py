@@ -480,3 +480,41 @@ class TestEpipolarLinesAndRescale:
         E = np.asarray(g.essential_from_fundamental(F, K1, K2))
         tx = np.asarray(g.skew(t))
         assert same_up_to_scale(E, tx @ R) < 1e-10
+
+
+def _to_unit_np(W, H):  # x_n = (2x + 1)/W - 1
+    return np.array([[2.0 / W, 0.0, 1.0 / W - 1.0], [0.0, 2.0 / H, 1.0 / H - 1.0], [0.0, 0.0, 1.0]])
+
+
+def test_singular_value_ratio_against_numpy():
+    """σ₂/σ₁ of T₂⁻ᵀ F T₁⁻¹ (float64 numpy reference), for the true F of random camera pairs and a
+    constructed ratio; invariant to scale and sign; jit == eager; vmap == loop."""
+    rng = np.random.default_rng(11)
+    Fs = []
+    for _ in range(4):
+        K1, K2, R, t = random_camera_pair(rng)
+        Fs.append(np_fundamental(K1, K2, R, t))
+    U, _, Vt = np.linalg.svd(rng.normal(size=(3, 3)))
+    Fs.append(_to_unit_np(320, 240).T @ (U @ np.diag([2.0, 0.5, 0.0]) @ Vt) @ _to_unit_np(640, 480))
+    size1, size2 = np.array([640.0, 480.0]), np.array([320.0, 240.0])
+    for F in Fs:
+        s = np.linalg.svd(np.linalg.inv(_to_unit_np(320, 240)).T @ F @ np.linalg.inv(_to_unit_np(640, 480)),
+                          compute_uv=False)
+        got = g.singular_value_ratio(F, size1, size2)
+        np.testing.assert_allclose(got, s[1] / s[0], rtol=1e-10)
+        np.testing.assert_allclose(g.singular_value_ratio(-7.5 * F, size1, size2), got, rtol=1e-10)
+        np.testing.assert_allclose(jax.jit(g.singular_value_ratio)(F, size1, size2), got, rtol=1e-10)
+    np.testing.assert_allclose(g.singular_value_ratio(Fs[-1], size1, size2), 0.25, rtol=1e-10)
+    batched = jax.vmap(g.singular_value_ratio, in_axes=(0, None, None))(np.stack(Fs), size1, size2)
+    np.testing.assert_allclose(batched, [g.singular_value_ratio(F, size1, size2) for F in Fs], rtol=1e-12)
+
+
+def test_singular_value_ratio_degenerate_and_bad_input():
+    size = np.array([640.0, 480.0])
+    rank1 = np.outer([0.0, 0.0, 1.0], [0.0, 0.0061, -1.0])  # lines that hardly depend on the point
+    assert float(g.singular_value_ratio(rank1, size, size)) < 1e-12
+    assert float(g.singular_value_ratio(np.zeros((3, 3)), size, size)) == 0.0
+    with pytest.raises(ValueError, match="F"):
+        g.singular_value_ratio(np.eye(2), size, size)
+    with pytest.raises(ValueError, match="size1"):
+        g.singular_value_ratio(np.eye(3), np.array([640.0]), size)

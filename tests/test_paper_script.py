@@ -308,3 +308,8 @@ def test_subpix_rows_carry_the_consensus_head_and_the_refinement(paper):
     path, _, query = rows["e2e_w8pt_long_ft2x_cons+sub_tau1_n64"].partition("?")
     assert parse_overrides(query) == {**paper.CONSENSUS, **paper.SUBPIX, "subpix_threshold_px": 1.0,
                                       "subpix_min_matches": 64}
+    path, _, query = rows["e2e_w8pt_long_ft2x_cons+sub_tau1_sv"].partition("?")
+    assert parse_overrides(query) == {**paper.CONSENSUS, **paper.SUBPIX, "subpix_threshold_px": 1.0,
+                                      "subpix_min_sv_ratio": 0.4}
+    assert "e2e_w8pt_long_ft2x_cons+sub_tau1_sv" in paper.e2e_rows(
+        {"e2e_w8pt_long_ft2x_cons+sub_tau1_sv": {"kind": "learned"}}, subpix=True)

@@ -344,7 +344,7 @@ def test_subpix_refines_the_matches_in_the_original_pixels(trained_run, test_pai
     sub = load_predictor(workdir, overrides={**head, "subpix_radius": 4, "subpix_search": 3, "subpix_min_score": 0.5,
                                              "subpix_min_matches": 8, "subpix_levels": levels})
     assert sub.subpix == {"subpix_radius": 4, "subpix_search": 3, "subpix_min_score": 0.5, "subpix_min_matches": 8,
-                          "subpix_levels": levels, "subpix_threshold_px": 0.0}
+                          "subpix_levels": levels, "subpix_threshold_px": 0.0, "subpix_min_sv_ratio": 0.0}
     img1, img2 = test_pair["image1"], test_pair["image2"]
     _, S1 = preprocess_image(img1, sub.image_size)
     _, S2 = preprocess_image(img2, sub.image_size)
@@ -425,6 +425,53 @@ def test_subpix_keeps_the_network_estimate_when_too_few_matches_pass(trained_run
         np.testing.assert_allclose(got[key], ref[key], atol=1e-5)
 
 
+def test_subpix_min_sv_ratio_falls_back_on_near_rank_1_estimates(trained_run, test_pair, monkeypatch):
+    """A refined F whose singular-value ratio is under ``subpix_min_sv_ratio`` is replaced by the
+    network's own estimate (and the fallback's matches and weights); at or above it, the refined
+    result stands. Network outputs made up as in the test above (GT matches 1-2 px off, network
+    F = I, so the two paths differ); the ratio is spied on (F and the image sizes it gets), then
+    stubbed."""
+    from fmat_jax import predict as P
+    from fmat_jax.data.pipeline import transform_points_np
+
+    workdir, _ = trained_run
+    img1, img2 = test_pair["image1"], test_pair["image2"]
+    sub = {"subpix_radius": 4, "subpix_search": 3, "subpix_min_score": 0.5, "subpix_min_matches": 8}
+    base = load_predictor(workdir, overrides=sub)
+    _, S1 = preprocess_image(img1, base.image_size)
+    _, S2 = preprocess_image(img2, base.image_size)
+    q1, truth = np.float64(test_pair["points1"]), np.float64(test_pair["points2"])
+    guess = truth + np.random.default_rng(0).uniform(-1.5, 1.5, truth.shape)
+    w_net = np.float32(np.random.default_rng(1).uniform(0.2, 1.0, len(q1)))
+    out = {"pts1": transform_points_np(S1, q1)[None], "pts2": transform_points_np(S2, guess)[None],
+           "weights": w_net[None], "weights_final": w_net[None], "F": np.eye(3)[None]}
+    run = lambda pred: pred._refined(out, 0, S1, S2, img1, img2)
+    refined = run(base)
+    F_net = base._to_original(np.eye(3), S1, S2)
+    assert min(np.abs(refined["F"] - F_net).max(), np.abs(refined["F"] + F_net).max()) > 1e-3
+    fallback = {"F": F_net, "pts1": refined["pts1"], "pts2": guess, "weights": w_net}
+    calls = []
+    ratio = P.geometry.singular_value_ratio
+    stub = None
+
+    def spy(F, size1, size2):
+        calls.append((np.asarray(F, np.float64), tuple(size1), tuple(size2)))
+        return ratio(F, size1, size2) if stub is None else stub
+
+    monkeypatch.setattr(P.geometry, "singular_value_ratio", spy)
+    run(base)
+    assert not calls  # 0: no test
+    run(load_predictor(workdir, overrides={**sub, "subpix_min_sv_ratio": 1e-9}))
+    F, size1, size2 = calls[-1]
+    assert size1 == (img1.shape[1], img1.shape[0]) and size2 == (img2.shape[1], img2.shape[0])
+    np.testing.assert_allclose(F / np.abs(F).max(), refined["F"], atol=1e-6)
+    strict = load_predictor(workdir, overrides={**sub, "subpix_min_sv_ratio": 0.5})
+    for stub, expected in ((0.49, fallback), (0.5, refined), (0.9, refined)):
+        got = run(strict)
+        for key in ("F", "pts1", "pts2", "weights"):
+            np.testing.assert_allclose(got[key], expected[key], atol=1e-5, err_msg=f"ratio {stub}: {key}")
+
+
 @pytest.mark.parametrize("overrides, match", [({"subpix_radius": -1}, "subpix_radius: expected an integer >= 0"),
                                               ({"subpix_radius": 3, "subpix_min_matches": 4}, "subpix_min_matches"),
                                               ({"subpix_radius": 2.5}, "subpix_radius: expected an integer"),
@@ -434,7 +481,10 @@ def test_subpix_keeps_the_network_estimate_when_too_few_matches_pass(trained_run
                                               ({"subpix_radius": 3, "subpix_levels": 1.5}, "subpix_levels"),
                                               ({"subpix_radius": 3, "subpix_threshold_px": -1.0}, "subpix_threshold_px"),
                                               ({"subpix_radius": 3, "subpix_threshold_px": float("nan")},
-                                               "subpix_threshold_px")])
+                                               "subpix_threshold_px"),
+                                              ({"subpix_radius": 3, "subpix_min_sv_ratio": -0.1}, "subpix_min_sv_ratio"),
+                                              ({"subpix_radius": 3, "subpix_min_sv_ratio": 1.0}, "subpix_min_sv_ratio"),
+                                              ({"subpix_radius": 3, "subpix_min_sv_ratio": True}, "subpix_min_sv_ratio")])
 def test_bad_subpix_values_raise(trained_run, overrides, match):
     with pytest.raises(ValueError, match=match):
         load_predictor(trained_run[0], overrides=overrides)
