@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import sys
 from pathlib import Path
 
@@ -31,3 +32,11 @@ def make_tiny_config(cache):
 def tiny_config(tiny_cache):
     """``configs/tiny.py`` with its data cache in the session's temp dir."""
     return make_tiny_config(tiny_cache)
+
+
+def load_script(relpath: str, name: str):
+    """A repository script (``benchmarks/…``, ``scripts/…``) as a module, for its tests."""
+    spec = importlib.util.spec_from_file_location(name, ROOT / relpath)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod

@@ -3,20 +3,14 @@ hand computation, rank-1 matrices at 0, and the per-method lines."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
+from conftest import load_script
 
 
 @pytest.fixture(scope="module")
 def deg():
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "degenerate_f.py"
-    spec = importlib.util.spec_from_file_location("degenerate_f", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("benchmarks/degenerate_f.py", "degenerate_f")
 
 
 def _T(W, H):  # x_n = (2x + 1)/W - 1

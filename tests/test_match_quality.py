@@ -3,20 +3,14 @@ counts it reports, and a bad run failing with its message."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
+from conftest import load_script
 
 
 @pytest.fixture(scope="module")
 def mq():
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "match_quality.py"
-    spec = importlib.util.spec_from_file_location("match_quality", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("benchmarks/match_quality.py", "match_quality")
 
 
 RECTIFIED = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # x2ᵀ F x1 = y1 - y2

@@ -3,20 +3,15 @@ script's target rule, and bad input fails naming what is missing."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
+from conftest import load_script
 
 
 @pytest.fixture(scope="module")
 def spread():
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "seed_spread.py"
-    spec = importlib.util.spec_from_file_location("seed_spread", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("benchmarks/seed_spread.py", "seed_spread")
 
 
 def _agg(med, mean, ea, cov, r1, r5):

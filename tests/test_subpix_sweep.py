@@ -3,21 +3,15 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import pytest
+from conftest import load_script
 
 from fmat_jax.predict import SUBPIX_DEFAULTS
 
 
 @pytest.fixture(scope="module")
 def sweep():
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "subpix_sweep.py"
-    spec = importlib.util.spec_from_file_location("subpix_sweep", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("benchmarks/subpix_sweep.py", "subpix_sweep")
 
 
 def test_settings_fields(sweep):
