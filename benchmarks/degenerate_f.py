@@ -1,7 +1,7 @@
 """Which estimates of an eval are near rank 1? The singular-value ratio of each pair's F.
 
 A fundamental matrix has rank 2 and, in coordinates where the images span [-1, 1]², two
-comparable singular values (``σ₂/σ₁`` near 1 for similar cameras; H&Z §9.2, §11.1). An estimate
+comparable singular values (``σ₂/σ₁`` near 1 for similar cameras; H&Z §9.2.4, §9.6). An estimate
 fitted to matches that lie near one line in an image can come out close to rank 1: ``σ₂/σ₁``
 near 0, epipolar lines that barely depend on the point, and an M_ED of 10⁵–10¹² px² on that pair.
 This script reads an eval's ``results.json`` and prints, per method, the ``σ₂/σ₁`` of the F of

@@ -502,7 +502,7 @@ def singular_value_ratio(F: jax.Array, size1: Sequence[float], size2: Sequence[f
     ``fmat_jax.models.layers.normalization_matrix``), then the ratio of its two largest singular
     values. A fundamental matrix has rank 2 (H&Z §9.2.4) and, for cameras whose focal length is
     comparable to the image size, two comparable singular values there (1 for an essential
-    matrix, H&Z Result 9.18); an estimate near 0 is close to rank 1 and its epipolar lines hardly
+    matrix, H&Z §9.6); an estimate near 0 is close to rank 1 and its epipolar lines hardly
     depend on the point (the failure of a fit to matches that lie near one line). Invariant to the
     scale and sign of F. A test on estimates, not a loss: no gradient is needed or promised.
 
