@@ -85,8 +85,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"{args.run}: a {pred.name} model has no correspondences to score")
     records = E.load_eval_records(cfg, args.manifest, num_pairs=args.num_pairs)
     num_points = int(cfg.data.num_points)
-    e = E._eval_settings(cfg)  # the classical rows' settings, as eval.py builds them
-    bc = baselines.ClassicalConfig(ransac_threshold=float(e["ransac_threshold"]), max_iters=int(e["max_iters"]))
+    bc = E.classical_config(cfg)  # the classical rows' settings, as eval.py runs them
     refined = pred.subpix["subpix_radius"] > 0
     where = args.manifest or f"split {args.split!r} of {args.preset} (seed {args.seed})"
     print(f"{args.run} ({'with' if refined else 'without'} the refinement) on {len(records)} pairs of {where}",

@@ -104,8 +104,7 @@ def main(argv: list[str] | None = None) -> int:
         from fmat_jax.predict import _gray
 
         refine_jit = jax.jit(subpixel.refine_matches, static_argnames=("radius", "search"))
-        e = E._eval_settings(cfg)  # the classical rows' settings, as eval.py builds them
-        bc = baselines.ClassicalConfig(ransac_threshold=float(e["ransac_threshold"]), max_iters=int(e["max_iters"]))
+        bc = E.classical_config(cfg)  # the classical rows' settings, as eval.py runs them
         s0 = settings[0]
         for n in ("sift_ransac", "sift_ransac+sub", "sift_magsac", "sift_magsac+sub"):
             rows[n] = []

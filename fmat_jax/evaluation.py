@@ -113,6 +113,12 @@ _EVAL_DEFAULTS = {
 }
 
 
+def classical_config(config: ml_collections.ConfigDict) -> baselines.ClassicalConfig:
+    """The classical rows' settings of ``config.eval`` (RANSAC threshold, iterations), as the eval runs them."""
+    e = _eval_settings(config)
+    return baselines.ClassicalConfig(ransac_threshold=float(e["ransac_threshold"]), max_iters=int(e["max_iters"]))
+
+
 def _eval_settings(config: ml_collections.ConfigDict) -> dict[str, Any]:
     e = config.get("eval", None) or {}
     out = {k: (e.get(k, d) if hasattr(e, "get") else d) for k, d in _EVAL_DEFAULTS.items()}
@@ -955,7 +961,7 @@ def evaluate(
         if manifest is None:
             raise
         note(f"PriorF: not computed, the config's train/val splits could not be loaded ({exc}).")
-    cfg = baselines.ClassicalConfig(ransac_threshold=float(e["ransac_threshold"]), max_iters=int(e["max_iters"]))
+    cfg = classical_config(config)
     methods: list[_Method] = []
     sift_cache = _SiftCache(cfg)
     available = baselines.available_methods()

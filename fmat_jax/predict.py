@@ -244,19 +244,18 @@ class Predictor:
         w_net = np.asarray(out["weights"][i], np.float32)
         nmin = int(self.subpix["subpix_min_matches"])
         nz = int(np.count_nonzero(w_net > 0))
-        if nz >= nmin:  # else the gate cannot leave enough: skip the refinement, go to the fallback
+        fallback = nz < nmin  # the gate cannot leave enough: skip the refinement
+        if not fallback:
             # only the weighted matches are refined (a zero weight stays zero after the gate, and the
             # head ignores zero-weight matches), padded to a power of two so few sizes compile
             idx = np.argsort(-w_net, kind="stable")[:subpixel.padded_size(nz, cap=w_net.size)].astype(np.int32)
             F, p2r, w = jax.device_get(self._refined_head(
                 g1, g2, np.asarray(p1, np.float32), np.asarray(p2, np.float32), w_net, idx,
                 width=int(g1.shape[1]), height=int(g1.shape[0]), threshold=thr, levels=levels))
-        degenerate = False
-        if nz >= nmin and float(self.subpix["subpix_min_sv_ratio"]) > 0:
-            ratio = geometry.singular_value_ratio(np.asarray(F, np.float32), (g1.shape[1], g1.shape[0]),
-                                                  (g2.shape[1], g2.shape[0]))
-            degenerate = float(ratio) < float(self.subpix["subpix_min_sv_ratio"])
-        if nz < nmin or np.count_nonzero(w) < nmin or degenerate:  # the network's own estimate
+            svr = float(self.subpix["subpix_min_sv_ratio"])
+            fallback = np.count_nonzero(w) < nmin or (svr > 0 and float(geometry.singular_value_ratio(
+                np.asarray(F, np.float32), (g1.shape[1], g1.shape[0]), (g2.shape[1], g2.shape[0]))) < svr)
+        if fallback:  # too few pass, or the refined F is near rank 1: the network's own estimate
             return {"F": self._to_original(out["F"][i], S1, S2), "pts1": p1, "pts2": p2,
                     "weights": np.asarray(out.get("weights_final", out["weights"])[i], np.float64)}
         F = np.asarray(F, np.float64)

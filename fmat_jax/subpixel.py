@@ -169,9 +169,14 @@ def pyramid_levels(scale: float, min_side: int | None = None, radius: int = 0) -
         raise ValueError(f"pyramid_levels: expected a scale > 0, got {scale}")
     levels = max(0, int(math.floor(math.log2(scale) + 1e-9)))
     if min_side is not None:
-        while levels > 0 and int(min_side) // 2**levels < 2 * (2 * int(radius) + 2):
+        while levels > 0 and int(min_side) // 2**levels < _min_coarse_side(radius):
             levels -= 1
     return levels
+
+
+def _min_coarse_side(radius: int) -> int:
+    """Smallest side of a pyramid's coarsest level that a ``radius`` patch with its search fits in."""
+    return 2 * (2 * int(radius) + 2)
 
 
 def refine_matches_pyramid(image1: jax.Array, image2: jax.Array, pts1: jax.Array, pts2: jax.Array, *,
@@ -200,10 +205,10 @@ def refine_matches_pyramid(image1: jax.Array, image2: jax.Array, pts1: jax.Array
     if levels < 0:
         raise ValueError(f"refine_matches_pyramid: levels must be >= 0, got {levels}")
     image1, image2 = jnp.asarray(image1, jnp.float32), jnp.asarray(image2, jnp.float32)
-    if levels > 0 and min(*image1.shape, *image2.shape) // 2**levels < 2 * (2 * int(radius) + 2):
+    if levels > 0 and min(*image1.shape, *image2.shape) // 2**levels < _min_coarse_side(radius):
         raise ValueError(f"refine_matches_pyramid: images {image1.shape}, {image2.shape} are too small for "
                          f"{levels} levels with radius {radius} (the coarsest side would be under "
-                         f"{2 * (2 * int(radius) + 2)} pixels; pyramid_levels(..., min_side=...) gives what fits)")
+                         f"{_min_coarse_side(radius)} pixels; pyramid_levels(..., min_side=...) gives what fits)")
     pyr1, pyr2 = [image1], [image2]
     for _ in range(levels):
         pyr1.append(downsample2(pyr1[-1]))
