@@ -28,7 +28,7 @@ from fmat_jax import geometry, subpixel
 from fmat_jax.models import build_model, layers
 
 __all__ = ["Predictor", "load_predictor", "preprocess_image", "INFERENCE_FIELDS", "SUBPIX_DEFAULTS",
-           "parse_overrides"]
+           "KEYPOINT_DEFAULTS", "keypoint_grid", "parse_overrides"]
 
 # test-time sub-pixel refinement of the matches on the images as given (fmat_jax.subpixel), off by
 # default: ``subpix_radius > 0`` refines every weighted match in a (2r+1)² ZNCC patch within
@@ -46,10 +46,16 @@ __all__ = ["Predictor", "load_predictor", "preprocess_image", "INFERENCE_FIELDS"
 # near one line) also falls back to the network's estimate (0: no such test)
 SUBPIX_DEFAULTS = {"subpix_radius": 0, "subpix_search": 3, "subpix_min_score": 0.7, "subpix_min_matches": 16,
                    "subpix_levels": -1, "subpix_threshold_px": 0.0, "subpix_min_sv_ratio": 0.0}
+# where the E2E network looks for matches: ``keypoint_stride`` 0 = its own keypoints (the centres of
+# the stride-8 cells, ``H W / 64`` of them); s > 0 = a grid of every s-th pixel at
+# ``(s j + (s - 1)/2, s i + (s - 1)/2)`` of the model input, given as ``query1`` (the descriptors of
+# image 1 are sampled there; s = 8 is the own grid again, s = 4 four times as many matches). Only for
+# e2e with the w8pt head (the fc head's flatten fixes the count to the grid's).
+KEYPOINT_DEFAULTS = {"keypoint_stride": 0}
 # fields that change only parameter-free inference steps, so a trained checkpoint can be run with
 # other values (``load_predictor(overrides=...)``, eval entries ``name=path?field=value``): the
-# w8pt / consensus F head's model fields and the sub-pixel refinement above
-INFERENCE_FIELDS = layers.W8PT_HEAD_FIELDS + tuple(SUBPIX_DEFAULTS)
+# w8pt / consensus F head's model fields, the keypoint grid and the sub-pixel refinement above
+INFERENCE_FIELDS = layers.W8PT_HEAD_FIELDS + tuple(KEYPOINT_DEFAULTS) + tuple(SUBPIX_DEFAULTS)
 
 
 def _as_image(img: Any, name: str) -> np.ndarray:
@@ -122,6 +128,8 @@ class Predictor:
         self._forward = jax.jit(lambda p, inputs: self.model.apply({"params": p}, inputs))
         self.subpix = {k: self.overrides.get(k, v) for k, v in SUBPIX_DEFAULTS.items()}
         _check_subpix(self.subpix, config.model)
+        self.keypoint_stride = self.overrides.get("keypoint_stride", KEYPOINT_DEFAULTS["keypoint_stride"])
+        self._query1 = _check_keypoint_stride(self.keypoint_stride, config.model, self.image_size)
         self._refined_head = jax.jit(self._refined_head_fn, static_argnames=("width", "height", "threshold", "levels"))
 
     # -- the network on model-input tensors ---------------------------------------------------
@@ -143,6 +151,8 @@ class Predictor:
             f2, s2 = preprocess_image(b, self.image_size, f"img2[{i}]")
             x1.append(f1), x2.append(f2), S1.append(s1), S2.append(s2)
         inputs = {"image1": np.stack(x1), "image2": np.stack(x2)}
+        if self._query1 is not None:
+            inputs["query1"] = np.broadcast_to(self._query1, (len(x1), *self._query1.shape))
         if self.name == "sift_pointcn":
             inputs.update(self._sift_inputs(imgs1, imgs2, S1, S2))
         return inputs, S1, S2
@@ -323,8 +333,9 @@ def load_predictor(path: str | Path, which: str = "auto", image_size: Any = None
         new size (``train.init_from``) is the reliable way.
       overrides: fields of :data:`INFERENCE_FIELDS` to run with instead of the trained values
         (e.g. ``{"consensus_hypotheses": 512}``: the consensus F head of
-        ``geometry.consensus_eight_point`` on the network's own matches and weights), and the
-        test-time sub-pixel refinement of :data:`SUBPIX_DEFAULTS` (e.g. ``{"subpix_radius": 5}``).
+        ``geometry.consensus_eight_point`` on the network's own matches and weights), the keypoint
+        grid of :data:`KEYPOINT_DEFAULTS` (e.g. ``{"keypoint_stride": 4}``: four times the matches), and
+        the test-time sub-pixel refinement of :data:`SUBPIX_DEFAULTS` (e.g. ``{"subpix_radius": 5}``).
     Raises:
       FileNotFoundError: the path does not exist or holds no checkpoint.
       ValueError: not a checkpoint, its parameters do not fit the model of its config, a bad
@@ -344,8 +355,8 @@ def load_predictor(path: str | Path, which: str = "auto", image_size: Any = None
         fields = default_model_config(config.model.name)
         for key, value in overrides.items():
             _check_inference_field(key, f"{path}: override")
-            if key in SUBPIX_DEFAULTS:
-                continue  # a predictor setting (Predictor.subpix), not a model field
+            if key in SUBPIX_DEFAULTS or key in KEYPOINT_DEFAULTS:
+                continue  # a predictor setting (Predictor.subpix, .keypoint_stride), not a model field
             if key not in fields:
                 raise ValueError(f"{path}: the {config.model.name} model has no field {key!r} to override")
             config.model[key] = value
@@ -393,6 +404,36 @@ def _check_subpix(subpix: dict[str, Any], model_cfg: Any) -> None:
         raise ValueError(f"subpix_radius: sub-pixel refinement needs a model with matches and the w8pt head "
                          f"(e2e with head='w8pt', sift_pointcn), got {model_cfg.name!r} "
                          f"with head={model_cfg.get('head', None)!r}")
+
+
+def keypoint_grid(height: int, width: int, stride: int) -> np.ndarray:
+    """The pixels ``(s j + (s - 1)/2, s i + (s - 1)/2)`` of an ``height × width`` input, ``s = stride``.
+
+    Returns:
+      ``(⌈H/s⌉ ⌈W/s⌉, 2)`` float32 ``(x, y)``, row-major; for ``s = 8`` the E2E model's own
+      keypoints (its stride-8 cell centres, ``layers.feature_positions``).
+    """
+    ys, xs = np.meshgrid(np.arange(-(-height // stride)), np.arange(-(-width // stride)), indexing="ij")
+    off = (stride - 1) / 2.0
+    return np.stack([xs.ravel() * stride + off, ys.ravel() * stride + off], axis=1).astype(np.float32)
+
+
+def _check_keypoint_stride(stride: Any, model_cfg: Any, image_size: Sequence[int]) -> np.ndarray | None:
+    """Validate ``keypoint_stride``; the ``query1`` grid it asks for, or None for the model's own."""
+    if isinstance(stride, bool) or not isinstance(stride, int) or stride < 0:
+        raise ValueError(f"keypoint_stride: expected an integer >= 0 (0: the model's own stride-8 keypoints), "
+                         f"got {stride!r}")
+    if stride == 0:
+        return None
+    if model_cfg.name != "e2e" or model_cfg.get("head", "w8pt") != "w8pt":
+        raise ValueError(f"keypoint_stride: a keypoint grid needs the e2e model with the w8pt head (the fc head "
+                         f"fixes the number of matches), got {model_cfg.name!r} with head="
+                         f"{model_cfg.get('head', None)!r}")
+    h, w = (int(v) for v in image_size)
+    if stride > min(h, w):
+        raise ValueError(f"keypoint_stride: {stride} leaves fewer than one keypoint per row or column of the "
+                         f"{h}x{w} input; expected at most {min(h, w)}")
+    return keypoint_grid(h, w, stride)
 
 
 def _check_params(predictor: Predictor, path: Any) -> None:

@@ -494,3 +494,56 @@ def test_subpix_needs_a_model_with_matches(tmp_path, tiny_cache):
     _fc_head_checkpoint(tmp_path, tiny_cache)
     with pytest.raises(ValueError, match="sub-pixel refinement needs a model with matches and the w8pt head"):
         load_predictor(tmp_path, overrides={"subpix_radius": 3})
+
+
+def test_keypoint_grid_at_stride_8_is_the_models_own_keypoints(trained_run, predictor, test_pair):
+    from fmat_jax.models import layers
+    from fmat_jax.predict import keypoint_grid
+
+    h, w = predictor.image_size
+    np.testing.assert_array_equal(keypoint_grid(h, w, 8), np.asarray(layers.feature_positions(h // 8, w // 8, 8)))
+    np.testing.assert_array_equal(keypoint_grid(10, 7, 4)[:3], [[1.5, 1.5], [5.5, 1.5], [1.5, 5.5]])
+    assert keypoint_grid(10, 7, 4).shape == (3 * 2, 2)
+    eight = load_predictor(trained_run[0], overrides={"keypoint_stride": 8})
+    np.testing.assert_allclose(eight.predict(test_pair["image1"], test_pair["image2"]),
+                               predictor.predict(test_pair["image1"], test_pair["image2"]), atol=1e-6)
+
+
+def test_keypoint_stride_runs_the_network_on_a_denser_grid(trained_run, reference_apply, test_pair):
+    """``keypoint_stride=4``: the network's outputs are the in-memory model's with that grid as
+    ``query1`` (four times the matches), mapped back to the original pixels; refinement runs on them."""
+    from fmat_jax.data.pipeline import transform_points_np
+    from fmat_jax.predict import keypoint_grid
+
+    workdir, c = trained_run
+    img1, img2 = test_pair["image1"], test_pair["image2"]
+    dense = load_predictor(workdir, overrides={"keypoint_stride": 4})
+    h, w = dense.image_size
+    grid = keypoint_grid(h, w, 4)
+    assert grid.shape == (h * w // 16, 2)
+    params = restore_for_inference(workdir)[0]
+    inputs, S1, S2 = _inputs(dense, img1, img2)
+    ref = reference_apply({"params": params}, {**inputs, "query1": grid[None]})
+    res = dense.predict_with_matches(img1, img2)
+    np.testing.assert_allclose(res["pts1"], transform_points_np(np.linalg.inv(S1), grid.astype(np.float64)), atol=1e-4)
+    np.testing.assert_allclose(res["pts2"], transform_points_np(np.linalg.inv(S2), np.asarray(ref["pts2"][0], np.float64)),
+                               atol=1e-3)
+    np.testing.assert_allclose(res["weights"], np.asarray(ref["weights_final"][0]), atol=1e-5)
+    np.testing.assert_allclose(res["F"], Predictor._to_original(np.asarray(ref["F"][0]), S1, S2), atol=1e-5)
+    refined = load_predictor(workdir, overrides={"keypoint_stride": 4, "subpix_radius": 4, "subpix_min_score": -1.0,
+                                                 "subpix_min_matches": 8}).predict_with_matches(img1, img2)
+    assert refined["pts1"].shape == (h * w // 16, 2) and np.all(np.isfinite(refined["F"]))
+
+
+@pytest.mark.parametrize("stride, match", [(-1, "expected an integer >= 0"), (2.5, "expected an integer >= 0"),
+                                           (True, "expected an integer >= 0"), (10**4, "fewer than one keypoint")])
+def test_bad_keypoint_stride_raises(trained_run, stride, match):
+    with pytest.raises(ValueError, match=f"keypoint_stride: {match}" if "integer" in match else match):
+        load_predictor(trained_run[0], overrides={"keypoint_stride": stride})
+
+
+def test_keypoint_stride_needs_the_w8pt_head(tmp_path, tiny_cache):
+    _fc_head_checkpoint(tmp_path, tiny_cache)
+    with pytest.raises(ValueError, match="keypoint_stride: a keypoint grid needs the e2e model with the w8pt head"):
+        load_predictor(tmp_path, overrides={"keypoint_stride": 4})
+    load_predictor(tmp_path, overrides={"keypoint_stride": 0})  # the own grid: fine
