@@ -46,6 +46,8 @@ e2e_w8pt_native_cons_low   e2e_w8pt_native_cons's start and size at a third of i
 e2e_w8pt@2x          e2e_w8pt evaluated at twice its input size, without retraining (eval-only row)
 <row>+cons           a trained w8pt or sift_pointcn row evaluated with the consensus F head
                      (CONSENSUS below) on its own matches and weights, without retraining (eval-only)
+<row>_kp4            a trained E2E-w8pt row run on a stride-4 keypoint grid (KEYPOINTS below; eval-only)
+<row>+sub...         the network followed by the test-time sub-pixel refinement (SUBPIX below; eval-only)
 ===================  =========================================================================
 """
 
@@ -174,6 +176,15 @@ TEST_TIME["e2e_w8pt_long_ft2x_cons+sub_tau1_n64"] = ("e2e_w8pt_long_ft2x_cons", 
 TEST_TIME["e2e_w8pt_long_ft2x_cons+sub_tau1_sv"] = ("e2e_w8pt_long_ft2x_cons", 1,
                                                     {**CONSENSUS, **SUBPIX, "subpix_threshold_px": 1.0,
                                                      "subpix_min_sv_ratio": 0.4})
+# the same network on a keypoint grid of every 4th input pixel instead of its stride-8 cell centres
+# (predict.KEYPOINT_DEFAULTS: four times the matches into PointCN and the F head, same parameters),
+# alone with its trained head, and with the row above's refinement; stride 4 against the own grid on
+# the tum val split (session 11, RESULTS §8.13: EA coverage 27% vs 20% alone)
+KEYPOINTS = {"keypoint_stride": 4}
+TEST_TIME["e2e_w8pt_long_ft2x_cons_kp4"] = ("e2e_w8pt_long_ft2x_cons", 1, KEYPOINTS)
+TEST_TIME["e2e_w8pt_long_ft2x_cons_kp4+sub_tau1_sv"] = ("e2e_w8pt_long_ft2x_cons", 1,
+                                                        {**TEST_TIME["e2e_w8pt_long_ft2x_cons+sub_tau1_sv"][2],
+                                                         **KEYPOINTS})
 # the native-size fine-tune trains with the eval-time head (CONSENSUS), not the K=1024 of its source
 for _row in ("e2e_w8pt_native_cons", "e2e_w8pt_native_cons_long", "e2e_w8pt_native_cons_low"):
     FINETUNE_EXTRA[_row] = {f"model.{k}": v for k, v in CONSENSUS.items()}

@@ -313,3 +313,20 @@ def test_subpix_rows_carry_the_consensus_head_and_the_refinement(paper):
                                       "subpix_min_sv_ratio": 0.4}
     assert "e2e_w8pt_long_ft2x_cons+sub_tau1_sv" in paper.e2e_rows(
         {"e2e_w8pt_long_ft2x_cons+sub_tau1_sv": {"kind": "learned"}}, subpix=True)
+
+
+def test_keypoint_grid_rows(paper):
+    """``_kp4`` rows: the trained run on a stride-4 keypoint grid, alone (a network row, not ``+sub``)
+    and with the ``+sub_tau1_sv`` refinement."""
+    from fmat_jax.predict import parse_overrides
+
+    rows = dict(paper.eval_rows("tum"))
+    path, _, query = rows["e2e_w8pt_long_ft2x_cons_kp4"].partition("?")
+    assert path == "runs/paper/tum/e2e_w8pt_long_ft2x_cons" and parse_overrides(query) == {"keypoint_stride": 4}
+    path, _, query = rows["e2e_w8pt_long_ft2x_cons_kp4+sub_tau1_sv"].partition("?")
+    assert parse_overrides(query) == {**paper.CONSENSUS, **paper.SUBPIX, "subpix_threshold_px": 1.0,
+                                      "subpix_min_sv_ratio": 0.4, "keypoint_stride": 4}
+    assert paper.rows_needed("tum", ["e2e_w8pt_long_ft2x_cons_kp4"])[-1] == "e2e_w8pt_long_ft2x_cons"
+    methods = {n: {"kind": "learned"} for n in ("e2e_w8pt_long_ft2x_cons_kp4", "e2e_w8pt_long_ft2x_cons_kp4+sub_tau1_sv")}
+    assert paper.e2e_rows(methods) == ["e2e_w8pt_long_ft2x_cons_kp4"]
+    assert paper.e2e_rows(methods, subpix=True) == ["e2e_w8pt_long_ft2x_cons_kp4+sub_tau1_sv"]
