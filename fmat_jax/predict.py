@@ -48,7 +48,7 @@ SUBPIX_DEFAULTS = {"subpix_radius": 0, "subpix_search": 3, "subpix_min_score": 0
                    "subpix_levels": -1, "subpix_threshold_px": 0.0, "subpix_min_sv_ratio": 0.0}
 # where the E2E network looks for matches: ``keypoint_stride`` 0 = its own keypoints (the centres of
 # the stride-8 cells, ``H W / 64`` of them); s > 0 = a grid of every s-th pixel at
-# ``(s j + (s - 1)/2, s i + (s - 1)/2)`` of the model input, given as ``query1`` (the descriptors of
+# ``(s j + (s - 1)/2, s i + (s - 1)/2)`` of the model input (``keypoint_grid``), given as ``query1`` (the descriptors of
 # image 1 are sampled there; s = 8 is the own grid again, s = 4 four times as many matches). Only for
 # e2e with the w8pt head (the fc head's flatten fixes the count to the grid's).
 KEYPOINT_DEFAULTS = {"keypoint_stride": 0}
@@ -407,13 +407,14 @@ def _check_subpix(subpix: dict[str, Any], model_cfg: Any) -> None:
 
 
 def keypoint_grid(height: int, width: int, stride: int) -> np.ndarray:
-    """The pixels ``(s j + (s - 1)/2, s i + (s - 1)/2)`` of an ``height × width`` input, ``s = stride``.
+    """The centres ``(s j + (s - 1)/2, s i + (s - 1)/2)`` of the whole ``s × s`` blocks of a
+    ``height × width`` input, ``s = stride`` (a partial block at the right or bottom edge has none).
 
     Returns:
-      ``(⌈H/s⌉ ⌈W/s⌉, 2)`` float32 ``(x, y)``, row-major; for ``s = 8`` the E2E model's own
+      ``(⌊H/s⌋ ⌊W/s⌋, 2)`` float32 ``(x, y)``, row-major; for ``s = 8`` the E2E model's own
       keypoints (its stride-8 cell centres, ``layers.feature_positions``).
     """
-    ys, xs = np.meshgrid(np.arange(-(-height // stride)), np.arange(-(-width // stride)), indexing="ij")
+    ys, xs = np.meshgrid(np.arange(height // stride), np.arange(width // stride), indexing="ij")
     off = (stride - 1) / 2.0
     return np.stack([xs.ravel() * stride + off, ys.ravel() * stride + off], axis=1).astype(np.float32)
 

@@ -502,8 +502,13 @@ def test_keypoint_grid_at_stride_8_is_the_models_own_keypoints(trained_run, pred
 
     h, w = predictor.image_size
     np.testing.assert_array_equal(keypoint_grid(h, w, 8), np.asarray(layers.feature_positions(h // 8, w // 8, 8)))
-    np.testing.assert_array_equal(keypoint_grid(10, 7, 4)[:3], [[1.5, 1.5], [5.5, 1.5], [1.5, 5.5]])
-    assert keypoint_grid(10, 7, 4).shape == (3 * 2, 2)
+    np.testing.assert_array_equal(keypoint_grid(8, 12, 4), [[1.5, 1.5], [5.5, 1.5], [9.5, 1.5],
+                                                            [1.5, 5.5], [5.5, 5.5], [9.5, 5.5]])
+    grid = keypoint_grid(10, 7, 3)  # whole blocks only: every point inside the image
+    np.testing.assert_array_equal(grid, [[1, 1], [4, 1], [1, 4], [4, 4], [1, 7], [4, 7]])
+    for h, w, s in ((10, 7, 7), (13, 9, 4), (384, 512, 5)):
+        g = keypoint_grid(h, w, s)
+        assert len(g) == (h // s) * (w // s) and g[:, 0].max() <= w - 1 and g[:, 1].max() <= h - 1
     eight = load_predictor(trained_run[0], overrides={"keypoint_stride": 8})
     np.testing.assert_allclose(eight.predict(test_pair["image1"], test_pair["image2"]),
                                predictor.predict(test_pair["image1"], test_pair["image2"]), atol=1e-6)
