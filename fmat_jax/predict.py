@@ -128,8 +128,8 @@ class Predictor:
         self._forward = jax.jit(lambda p, inputs: self.model.apply({"params": p}, inputs))
         self.subpix = {k: self.overrides.get(k, v) for k, v in SUBPIX_DEFAULTS.items()}
         _check_subpix(self.subpix, config.model)
-        self.keypoint_stride = self.overrides.get("keypoint_stride", KEYPOINT_DEFAULTS["keypoint_stride"])
-        self._query1 = _check_keypoint_stride(self.keypoint_stride, config.model, self.image_size)
+        self._query1 = _check_keypoint_stride(self.overrides.get("keypoint_stride", KEYPOINT_DEFAULTS["keypoint_stride"]),
+                                              config.model, self.image_size)
         self._refined_head = jax.jit(self._refined_head_fn, static_argnames=("width", "height", "threshold", "levels"))
 
     # -- the network on model-input tensors ---------------------------------------------------
@@ -414,9 +414,7 @@ def keypoint_grid(height: int, width: int, stride: int) -> np.ndarray:
       ``(⌊H/s⌋ ⌊W/s⌋, 2)`` float32 ``(x, y)``, row-major; for ``s = 8`` the E2E model's own
       keypoints (its stride-8 cell centres, ``layers.feature_positions``).
     """
-    ys, xs = np.meshgrid(np.arange(height // stride), np.arange(width // stride), indexing="ij")
-    off = (stride - 1) / 2.0
-    return np.stack([xs.ravel() * stride + off, ys.ravel() * stride + off], axis=1).astype(np.float32)
+    return np.asarray(layers.feature_positions(height // stride, width // stride, stride), np.float32)
 
 
 def _check_keypoint_stride(stride: Any, model_cfg: Any, image_size: Sequence[int]) -> np.ndarray | None:
