@@ -121,4 +121,9 @@ def get_config(model: str = "e2e") -> ml_collections.ConfigDict:
     e.net_min_weight = 1e-3
     # learned rows: batched throughput measured on stacks of up to this many same-size pairs
     e.throughput_batch = 32
+    # ... capped per row: at most this many MiB of its largest per-pair tensor (an E2E model's match
+    # logits: 32 pairs on a stride-4 keypoint grid at 384x512 would need 4.5 GiB), and a stack its
+    # four timed calls run through in about this many seconds at its batch-1 latency (<= 0: no cap)
+    e.throughput_memory_mb = 4096
+    e.throughput_seconds = 60.0
     return c

@@ -110,6 +110,8 @@ _EVAL_DEFAULTS = {
     "net_magsac": True,
     "net_min_weight": 1e-3,
     "throughput_batch": 32,
+    "throughput_memory_mb": 4096,
+    "throughput_seconds": 60.0,
 }
 
 
@@ -872,6 +874,24 @@ def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.+-]", "_", name)
 
 
+def throughput_batch_size(predictor: Predictor, available: int, max_batch: int, batch1_ms: float,
+                          memory_mb: float, seconds: float, repeats: int = 3) -> int:
+    """Pairs per stack for one learned row's batched timing: at most ``max_batch`` (and the
+    ``available`` same-size pairs), at most ``memory_mb`` of its largest per-pair tensor
+    (:meth:`Predictor.match_bytes_per_pair`: 32 pairs on a dense keypoint grid would need GiB of
+    match logits), and a stack that its ``repeats + 1`` timed calls run through in about
+    ``seconds`` at the row's batch-1 latency (rows with per-pair work after the network, such as the
+    sub-pixel refinement, gain nothing from a large stack). ``memory_mb`` or ``seconds`` ≤ 0: no
+    such cap. Never fewer than 1."""
+    b = max(1, min(int(available), int(max_batch)))
+    per_pair = predictor.match_bytes_per_pair()
+    if memory_mb > 0 and per_pair > 0:
+        b = min(b, max(1, int(memory_mb * 2 ** 20 // per_pair)))
+    if seconds > 0 and np.isfinite(batch1_ms) and batch1_ms > 0:
+        b = min(b, max(1, int(1e3 * seconds / ((repeats + 1) * batch1_ms))))
+    return b
+
+
 def _time_batched(predictor: Predictor, imgs1: list, imgs2: list, repeats: int = 3) -> float:
     """Median ms per pair of ``predict_batch`` on one stack, after a warm-up (compilation) call."""
     predictor.predict_batch(imgs1, imgs2)
@@ -1054,9 +1074,11 @@ def evaluate(
                                       "pairs": rows[resolution][m.name]}
         s1, s2 = stacks[resolution]
         for name, _, predictor in runs:
-            res["throughput"][name] = {
-                "batch1_ms": res["methods"][name]["aggregate"]["ms_per_pair"],
-                "batched_ms_per_pair": _time_batched(predictor, s1, s2), "batch": len(s1)}
+            batch1 = float(res["methods"][name]["aggregate"]["ms_per_pair"])
+            b = throughput_batch_size(predictor, len(s1), B, batch1, float(e["throughput_memory_mb"]),
+                                      float(e["throughput_seconds"]))
+            res["throughput"][name] = {"batch1_ms": batch1, "batched_ms_per_pair": _time_batched(predictor, s1[:b], s2[:b]),
+                                       "batch": b}
         if prior is not None:
             pa = res["methods"][PRIOR]["aggregate"]
             for name, entry in res["methods"].items():

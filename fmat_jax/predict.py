@@ -138,6 +138,18 @@ class Predictor:
         """Raw model outputs (model-input pixels) for a batch dict of model inputs."""
         return jax.device_get(self._forward(self.params, inputs))
 
+    def match_bytes_per_pair(self) -> int:
+        """Bytes of the largest per-pair tensor of the forward pass: an E2E model's coarse match
+        logits ``(N, C)`` float32 (``N`` keypoints, or the ``keypoint_stride`` grid, against the
+        ``C = H W / 64`` cells of image 2); 0 for models without them. Callers that batch many
+        pairs (the evaluation's throughput timing) size their batches by it."""
+        if self.name != "e2e":
+            return 0
+        h, w = self.image_size
+        cells = (h // 8) * (w // 8)
+        n = cells if self._query1 is None else int(self._query1.shape[0])
+        return 4 * n * cells
+
     def compiled_sizes(self) -> int:
         """How many distinct input shapes the network has been compiled for (tests: no recompiles)."""
         return self._forward._cache_size()

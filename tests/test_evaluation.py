@@ -275,3 +275,41 @@ def test_checkpoint_entries_may_set_head_fields(tiny_run, tiny_cache):
     c.eval.checkpoints = (f"bad={tiny_run}?descriptor_dim=8",)
     with pytest.raises(ValueError, match="entry 'bad=.*'descriptor_dim' cannot be changed after training"):
         evaluation.load_runs(c, None)
+
+
+class _SizedPredictor:
+    def __init__(self, nbytes):
+        self.nbytes = nbytes
+
+    def match_bytes_per_pair(self):
+        return self.nbytes
+
+
+@pytest.mark.parametrize("nbytes, available, batch1_ms, memory_mb, seconds, expected", [
+    (0, 32, 10.0, 4096, 60.0, 32),                 # no cap applies: the configured batch
+    (0, 5, 10.0, 4096, 60.0, 5),                   # only the same-size pairs at hand
+    (151 * 2 ** 20, 32, 10.0, 4096, 60.0, 27),     # 4096 MiB / 151 MiB of match logits per pair
+    (151 * 2 ** 20, 32, 10.0, 100, 60.0, 1),       # one pair already exceeds the budget: still 1
+    (0, 32, 1000.0, 4096, 60.0, 15),               # 60 s / (4 calls x 1 s per pair)
+    (0, 32, 1000.0, 0, 0.0, 32),                   # <= 0: no cap
+    (0, 32, float("nan"), 4096, 60.0, 32),         # unknown latency: no time cap
+    (151 * 2 ** 20, 32, 1100.0, 4096, 60.0, 13),   # both: the smaller
+])
+def test_throughput_batch_size(nbytes, available, batch1_ms, memory_mb, seconds, expected):
+    b = evaluation.throughput_batch_size(_SizedPredictor(nbytes), available, 32, batch1_ms, memory_mb, seconds)
+    assert b == expected
+
+
+def test_throughput_batch_is_capped_by_time(tiny_run, tiny_cache, tmp_path):
+    """A row whose batch-1 latency would make the batched timing long is timed on a smaller stack,
+    and the results say which (the default stack is all 4 same-size pairs: see the first test)."""
+    c = make_tiny_config(tiny_cache)
+    c.eval.checkpoints = (f"tiny={tiny_run}",)
+    c.eval.classical = ()
+    c.eval.net_magsac = False
+    c.eval.num_pictures = 0
+    c.eval.resolutions = ("input",)
+    c.eval.throughput_seconds = 1e-6  # any real latency exceeds it: a stack of one pair
+    results = evaluation.evaluate(c, None, out_dir=tmp_path / "out", progress=False, verbose=False)
+    tp = results["resolutions"]["input"]["throughput"]["tiny"]
+    assert tp["batch"] == 1 and tp["batched_ms_per_pair"] > 0

@@ -540,6 +540,19 @@ def test_keypoint_stride_runs_the_network_on_a_denser_grid(trained_run, referenc
     assert refined["pts1"].shape == (h * w // 16, 2) and np.all(np.isfinite(refined["F"]))
 
 
+def test_match_bytes_per_pair_is_the_size_of_the_match_logits(trained_run, predictor, reference_apply, test_pair):
+    """What the evaluation sizes its throughput stacks by: the bytes of one pair's coarse match
+    logits, on the own grid and on the denser keypoint grid (four times the rows)."""
+    workdir, _ = trained_run
+    params = restore_for_inference(workdir)[0]
+    for pred in (predictor, load_predictor(workdir, overrides={"keypoint_stride": 4})):
+        inputs, _, _ = pred._inputs([test_pair["image1"]], [test_pair["image2"]])  # with query1 where set
+        logits = reference_apply({"params": params}, inputs)["match_logits"]
+        assert logits.dtype == np.float32 and logits.shape[0] == 1
+        assert pred.match_bytes_per_pair() == logits.nbytes
+    assert load_predictor(workdir, overrides={"keypoint_stride": 4}).match_bytes_per_pair() == 4 * predictor.match_bytes_per_pair()
+
+
 @pytest.mark.parametrize("stride, match", [(-1, "expected an integer >= 0"), (2.5, "expected an integer >= 0"),
                                            (True, "expected an integer >= 0"), (10**4, "fewer than one keypoint")])
 def test_bad_keypoint_stride_raises(trained_run, stride, match):
