@@ -11,6 +11,7 @@
     python scripts/paper.py report          # docs/paper/: target checks, tables, figures from the runs
     python scripts/paper.py odometry tum report   # several, in the order given
     python scripts/paper.py stereo --dry_run   # print the commands, run nothing
+    python scripts/paper.py all --train_only   # train (or resume) every table's runs, evaluate nothing
     python scripts/paper.py tum --rows e2e_w8pt_long_ft2x_cons,e2e_w8pt_long_ft2x+cons
                                             # only those rows (and the runs they start from), evaluated
                                             # beside the classical rows into runs/paper/tum/eval_rows
@@ -308,8 +309,8 @@ def evaluated_rows(results_json: Path) -> set[str]:
 
 
 class Runner:
-    def __init__(self, dry_run: bool, reeval: bool, python: str):
-        self.dry_run, self.reeval, self.python = dry_run, reeval, python
+    def __init__(self, dry_run: bool, reeval: bool, python: str, train_only: bool = False):
+        self.dry_run, self.reeval, self.python, self.train_only = dry_run, reeval, python, train_only
         self.log = []
 
     def sh(self, args: list[str]) -> None:
@@ -360,6 +361,9 @@ class Runner:
         rows = list(STEPS[table]) if names is None else rows_needed(table, names)
         for row in rows:
             self.train(table, row)
+        if self.train_only:
+            print(f"[paper] {table}: --train_only, not evaluated", flush=True)
+            return
         checkpoints = eval_rows(table)
         if names is not None:
             checkpoints = [(n, dict(checkpoints)[n]) for n in names]
@@ -664,11 +668,18 @@ def main(argv=None) -> int:
     p.add_argument("--test_seed", type=int, default=None,
                    help="evaluate the named table(s) on the synthetic set of this data.seed (a second test "
                         "set; training is unchanged) into runs/paper/<table>/eval_test_seed<N> (eval_rows_seed<N>)")
+    p.add_argument("--train_only", action="store_true",
+                   help="train (or resume) the rows of the named table(s) and evaluate nothing: the runs "
+                        "of a long table spread over several sittings, its evaluation run afterwards")
     a = p.parse_args(argv)
-    r = Runner(a.dry_run, a.reeval, a.python)
+    r = Runner(a.dry_run, a.reeval, a.python, a.train_only)
     todo = []
     for what in a.what:
         todo += ["stereo", "odometry", "generalization", "tum", "walkaround", "photos", "realdata"] if what == "all" else [what]
+    if a.train_only:
+        if any(w == "report" for w in todo):
+            p.error("--train_only trains tables; 'report' reads evaluations: run it without --train_only")
+        todo = [w for w in todo if w in STEPS]  # generalization / realdata only evaluate
     if a.test_seed is not None and (a.test_seed <= 0 or any(w not in STEPS for w in todo)):
         p.error(f"--test_seed needs a seed > 0 (0 is the tables' own set) and only tables ({', '.join(STEPS)}), "
                 f"got {a.test_seed} for {a.what}")

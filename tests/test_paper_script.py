@@ -91,6 +91,18 @@ def test_rows_trains_only_what_the_rows_need(paper, capsys, monkeypatch, tmp_pat
         assert "--test_seed" in capsys.readouterr().err
 
 
+def test_train_only_trains_every_row_and_evaluates_nothing(paper, capsys, monkeypatch, tmp_path):
+    monkeypatch.setattr(paper, "ROOT", tmp_path)  # nothing trained there: every row's command
+    assert paper.main(["stereo", "generalization", "tum", "--train_only", "--dry_run"]) == 0
+    out = capsys.readouterr().out
+    trained = [line.split("--workdir=")[1].split()[0] for line in out.splitlines() if " train.py " in line]
+    assert trained == [f"runs/paper/{t}/{r}" for t in ("stereo", "tum") for r in paper.STEPS[t]]
+    assert " eval.py " not in out and "stereo: --train_only, not evaluated" in out
+    with pytest.raises(SystemExit):
+        paper.main(["tum", "report", "--train_only", "--dry_run"])
+    assert "--train_only" in capsys.readouterr().err
+
+
 def _results(values: dict[str, dict[str, float]]) -> dict:
     methods = {n: {"kind": "classical" if n.startswith("sift") else "learned", "aggregate": a}
                for n, a in values.items()}
