@@ -126,4 +126,6 @@ def get_config(model: str = "e2e") -> ml_collections.ConfigDict:
     # four timed calls run through in about this many seconds at its batch-1 latency (<= 0: no cap)
     e.throughput_memory_mb = 4096
     e.throughput_seconds = 60.0
+    # an interrupted evaluation continues from out_dir/partial.jsonl when run again unchanged
+    e.resume = True
     return c

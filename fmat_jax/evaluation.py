@@ -37,6 +37,12 @@ Outputs in ``out_dir`` (default ``<workdir>/eval_<split>``): ``results.md`` (tab
 ``pictures/<resolution>/`` (epipolar lines of the first ``config.eval.num_pictures`` pairs, one PNG
 per method and one grid per pair) and ``recall_<resolution>.png``.
 
+An interrupted evaluation loses nothing: every finished pair's rows are appended to
+``out_dir/partial.jsonl`` as it goes, and the same evaluation run again with the same ``out_dir``
+(same pairs, rows, runs and settings: a fingerprint on the file's first line says) computes only
+the pairs that are missing; the file is removed once ``results.json`` is written. Any change to the
+evaluation starts it afresh (``config.eval.resume = False`` always does).
+
 Metric definitions: ``/work/shared/design/PROTOCOL.md`` ("Metrics"); conventions (``x2ᵀ F x1 = 0``,
 pixel centres, the resize map ``S``): ``docs/ARCHITECTURE.md``.
 """
@@ -112,7 +118,13 @@ _EVAL_DEFAULTS = {
     "throughput_batch": 32,
     "throughput_memory_mb": 4096,
     "throughput_seconds": 60.0,
+    "resume": True,
 }
+
+#: per-pair rows of an evaluation in progress, in its out_dir (see the module docstring)
+PARTIAL = "partial.jsonl"
+# settings that change no per-pair row: a resumed evaluation may differ in them
+_ROW_FREE_SETTINGS = ("num_pictures", "throughput_batch", "throughput_memory_mb", "throughput_seconds", "resume")
 
 
 def classical_config(config: ml_collections.ConfigDict) -> baselines.ClassicalConfig:
@@ -892,6 +904,69 @@ def throughput_batch_size(predictor: Predictor, available: int, max_batch: int, 
     return b
 
 
+def _plain(v: Any) -> Any:
+    """JSON types for ``partial.jsonl``, keeping NaN and ±inf (``json`` writes and reads them back)."""
+    if isinstance(v, Mapping):
+        return {str(k): _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return _plain(v.tolist())
+    if isinstance(v, (np.bool_, bool)):
+        return bool(v)
+    if isinstance(v, (np.integer, int)):
+        return int(v)
+    if isinstance(v, (np.floating, float)):
+        return float(v)
+    if isinstance(v, Path):
+        return str(v)
+    return v
+
+
+def evaluation_fingerprint(records: Sequence[PairRecord], method_names: Sequence[str],
+                           runs: Sequence[tuple[str, str, Predictor]], settings: Mapping[str, Any],
+                           num_points: int, image_size: Sequence[int]) -> str:
+    """SHA-256 of what decides an evaluation's per-pair rows: the pairs (image paths and F), the
+    rows in order, each run (path, step, input size, overrides), the ``eval`` settings that reach
+    the rows, the GT point count and the model input size. Equal fingerprints: a partial
+    evaluation can be resumed."""
+    import hashlib
+
+    spec = {
+        "pairs": [[str(r.image1), str(r.image2), np.round(np.asarray(r.F, np.float64), 12).tolist()] for r in records],
+        "methods": list(method_names),
+        "runs": [[n, str(p), pr.step, list(pr.image_size), {k: pr.overrides[k] for k in sorted(pr.overrides)}]
+                 for n, p, pr in runs],
+        "settings": {k: v for k, v in sorted(settings.items()) if k not in _ROW_FREE_SETTINGS},
+        "num_points": int(num_points), "image_size": [int(v) for v in image_size],
+    }
+    return hashlib.sha256(json.dumps(_plain(spec), sort_keys=True, default=str).encode()).hexdigest()
+
+
+def read_partial(path: Path, fingerprint: str) -> dict[int, dict[str, Any]] | None:
+    """The finished pairs of ``partial.jsonl`` (pair index → ``{"sizes", "rows"}``) when its first
+    line carries ``fingerprint``; ``None`` when the file is missing, empty or of another evaluation.
+    A line cut short by the interruption (and anything after it) is ignored."""
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except FileNotFoundError:
+        return None
+    try:
+        head = json.loads(lines[0]) if lines else None
+    except ValueError:
+        head = None
+    if not isinstance(head, dict) or head.get("fingerprint") != fingerprint:
+        return None
+    done: dict[int, dict[str, Any]] = {}
+    for line in lines[1:]:
+        try:
+            item = json.loads(line)
+            done[int(item["index"])] = {"sizes": item["sizes"], "rows": item["rows"]}
+        except (ValueError, KeyError, TypeError):
+            break
+    return done
+
+
 def _time_batched(predictor: Predictor, imgs1: list, imgs2: list, repeats: int = 3) -> float:
     """Median ms per pair of ``predict_batch`` on one stack, after a warm-up (compilation) call."""
     predictor.predict_batch(imgs1, imgs2)
@@ -1014,23 +1089,50 @@ def evaluate(
     stacks: dict[str, tuple[list, list]] = {r: ([], []) for r in resolutions}
     n_pictures = int(e["num_pictures"])
     B = max(1, int(e["throughput_batch"]))
+
+    # pairs finished by an interrupted run of this same evaluation (module docstring)
+    partial = out_dir / PARTIAL
+    fingerprint = evaluation_fingerprint(records, [m.name for m in methods], runs, e, num_points, (H, W))
+    done = read_partial(partial, fingerprint) if e["resume"] else None
+    if done:
+        note(f"Resumed: {len(done)} of {len(records)} pairs from {partial} (an interrupted run of this evaluation).")
+    keep = [json.dumps({"fingerprint": fingerprint, "num_pairs": len(records)})]
+    keep += [json.dumps({"index": i, **_plain(d)}) for i, d in sorted((done or {}).items())]
+    _atomic_write_text(partial, "".join(line + "\n" for line in keep))  # without a cut-short last line
+    log_file = partial.open("a", encoding="utf-8")
+    warm = set()
     for i, record in enumerate(tqdm(records, desc=f"eval {data_name}", unit="pair", disable=not progress,
                                     file=sys.stderr, dynamic_ncols=True)):
+        if done and i in done:
+            for resolution in resolutions:
+                sizes[resolution].append(tuple(tuple(v) for v in done[i]["sizes"][resolution]))
+                for m in methods:
+                    rows[resolution][m.name].append(done[i]["rows"][resolution][m.name])
+            if all(len(stacks[r][0]) >= B for r in resolutions):
+                continue  # the timing stacks still want this pair's images otherwise
         native = native_pair(record, i, num_points)
+        line: dict[str, Any] = {"index": i, "sizes": {}, "rows": {}}
         for resolution in resolutions:
             pair = native if resolution == "native" else input_pair(native, (H, W))
-            sizes[resolution].append((pair.size1, pair.size2))
-            if i == 0:  # warm-up: compile the networks, load OpenCV's code paths; not timed
-                for m in methods:
-                    m.run(pair)
             s1, s2 = stacks[resolution]
             if len(s1) < B and (not s1 or (s1[0].shape, s2[0].shape) == (pair.image1.shape, pair.image2.shape)):
                 s1.append(pair.image1)
                 s2.append(pair.image2)
+            if done and i in done:
+                continue
+            sizes[resolution].append((pair.size1, pair.size2))
+            if resolution not in warm:  # warm-up: compile the networks, load OpenCV's code paths; not timed
+                for m in methods:
+                    m.run(pair)
+                warm.add(resolution)
             estimates: dict[str, np.ndarray | None] = {}
+            line["sizes"][resolution] = [pair.size1, pair.size2]
+            line["rows"][resolution] = {}
             for m in methods:
                 est = m.run(pair)
-                rows[resolution][m.name].append(pair_metrics(est, pair, num_points))
+                row = pair_metrics(est, pair, num_points)
+                rows[resolution][m.name].append(row)
+                line["rows"][resolution][m.name] = row
                 estimates[m.name] = est.F
             if i < n_pictures:
                 pic = out_dir / "pictures" / resolution
@@ -1041,6 +1143,10 @@ def evaluate(
                 viz.draw_method_grid(pair.image1, pair.image2, pair.points1, pair.points2, estimates, pair.F,
                                      path=pic / f"pair{i:03d}_all.png",
                                      title=f"pair {i} ({resolution}): {pair.label}")
+        if not (done and i in done):
+            log_file.write(json.dumps(_plain(line)) + "\n")
+            log_file.flush()
+    log_file.close()
 
     compiled = {name: p.compiled_sizes() for name, _, p in runs}
     for name, n in compiled.items():
@@ -1097,6 +1203,7 @@ def evaluate(
     text = format_tables(results)
     _atomic_write_text(out_dir / "results.md", text)
     _atomic_write_text(out_dir / "results.json", json.dumps(results, indent=1, allow_nan=False))
+    partial.unlink(missing_ok=True)  # every pair is in results.json now
     results["out_dir"] = str(out_dir)
     if verbose:
         print(text)

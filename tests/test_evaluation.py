@@ -313,3 +313,86 @@ def test_throughput_batch_is_capped_by_time(tiny_run, tiny_cache, tmp_path):
     results = evaluation.evaluate(c, None, out_dir=tmp_path / "out", progress=False, verbose=False)
     tp = results["resolutions"]["input"]["throughput"]["tiny"]
     assert tp["batch"] == 1 and tp["batched_ms_per_pair"] > 0
+
+
+def _resume_config(tiny_run, tiny_cache):
+    c = make_tiny_config(tiny_cache)
+    c.eval.checkpoints = (f"tiny={tiny_run}",)
+    c.eval.classical = ("sift_ransac",)
+    c.eval.num_pictures = 0
+    return c
+
+
+def _without_times(results):
+    return {res: {name: [{k: v for k, v in row.items() if k != "time_ms"} for row in m["pairs"]]
+                  for name, m in r["methods"].items()} for res, r in results["resolutions"].items()}
+
+
+def test_interrupted_evaluation_resumes_where_it_stopped(tiny_run, tiny_cache, tmp_path, monkeypatch):
+    """Nothing lost on interruption: the pairs finished before it are read back from
+    partial.jsonl and only the others are computed; the result equals an uninterrupted run."""
+    c = _resume_config(tiny_run, tiny_cache)
+    full = evaluation.evaluate(c, None, out_dir=tmp_path / "full", progress=False, verbose=False)
+    assert not (tmp_path / "full" / evaluation.PARTIAL).exists()  # removed once results.json is written
+    run = evaluation._Learned.run
+
+    def interrupted(self, pair):
+        if pair.index == 2:
+            raise KeyboardInterrupt
+        return run(self, pair)
+
+    monkeypatch.setattr(evaluation._Learned, "run", interrupted)
+    out = tmp_path / "resumed"
+    with pytest.raises(KeyboardInterrupt):
+        evaluation.evaluate(c, None, out_dir=out, progress=False, verbose=False)
+    partial = out / evaluation.PARTIAL
+    assert len(partial.read_text().splitlines()) == 3 and not (out / "results.json").exists()  # header, pairs 0, 1
+    with partial.open("a") as f:
+        f.write('{"index": 2, "sizes": {"nat')  # a line cut short by the interruption
+    computed = []
+
+    def counting(self, pair):
+        computed.append(pair.index)
+        return run(self, pair)
+
+    monkeypatch.setattr(evaluation._Learned, "run", counting)
+    resumed = evaluation.evaluate(c, None, out_dir=out, progress=False, verbose=False)
+    assert sorted(set(computed)) == [2, 3]  # (pair 2 twice per resolution: the warm-up)
+    assert any("Resumed: 2 of 4 pairs" in n for n in resumed["notes"])
+    assert _without_times(resumed) == _without_times(full)
+    for res in resumed["resolutions"]:
+        assert resumed["resolutions"][res]["throughput"]["tiny"]["batch"] == 4  # the stack still has every pair
+    assert not partial.exists()
+
+
+def test_a_changed_evaluation_does_not_resume(tiny_run, tiny_cache, tmp_path, monkeypatch):
+    c = _resume_config(tiny_run, tiny_cache)
+    run = evaluation._Learned.run
+
+    def interrupted(self, pair):
+        if pair.index == 2:
+            raise KeyboardInterrupt
+        return run(self, pair)
+
+    monkeypatch.setattr(evaluation._Learned, "run", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        evaluation.evaluate(c, None, out_dir=tmp_path, progress=False, verbose=False)
+    monkeypatch.undo()
+    computed = []
+
+    def counting(self, pair):
+        computed.append(pair.index)
+        return run(self, pair)
+
+    monkeypatch.setattr(evaluation._Learned, "run", counting)
+    c.eval.classical = ()  # other rows: another evaluation, computed from the first pair
+    results = evaluation.evaluate(c, None, out_dir=tmp_path, progress=False, verbose=False)
+    assert sorted(set(computed)) == [0, 1, 2, 3] and not any("Resumed" in n for n in results["notes"])
+    computed.clear()
+    c.eval.resume = False  # and resume = False never reads the file
+    with pytest.raises(KeyboardInterrupt):
+        monkeypatch.setattr(evaluation._Learned, "run", interrupted)
+        evaluation.evaluate(c, None, out_dir=tmp_path, progress=False, verbose=False)
+    monkeypatch.setattr(evaluation._Learned, "run", counting)
+    evaluation.evaluate(c, None, out_dir=tmp_path, progress=False, verbose=False)
+    assert sorted(set(computed)) == [0, 1, 2, 3]
