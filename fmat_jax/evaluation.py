@@ -852,20 +852,21 @@ def format_tables(results: Mapping[str, Any]) -> str:
 # ----------------------------------------------------------------------------- outputs
 
 
-def _jsonable(v: Any) -> Any:
-    """Plain JSON types; NaN and ±inf become null (a failed pair's pose error is flagged by ``failed``)."""
+def _jsonable(v: Any, nonfinite: bool = False) -> Any:
+    """Plain JSON types; NaN and ±inf become null (a failed pair's pose error is flagged by
+    ``failed``), or stay floats with ``nonfinite`` (for ``json``'s own NaN / Infinity)."""
     if isinstance(v, Mapping):
-        return {str(k): _jsonable(x) for k, x in v.items()}
+        return {str(k): _jsonable(x, nonfinite) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
+        return [_jsonable(x, nonfinite) for x in v]
     if isinstance(v, np.ndarray):
-        return _jsonable(v.tolist())
+        return _jsonable(v.tolist(), nonfinite)
     if isinstance(v, (np.bool_, bool)):
         return bool(v)
     if isinstance(v, (np.integer, int)):
         return int(v)
     if isinstance(v, (np.floating, float)):
-        return float(v) if math.isfinite(float(v)) else None
+        return float(v) if nonfinite or math.isfinite(float(v)) else None
     if isinstance(v, Path):
         return str(v)
     return v
@@ -906,21 +907,7 @@ def throughput_batch_size(predictor: Predictor, available: int, max_batch: int, 
 
 def _plain(v: Any) -> Any:
     """JSON types for ``partial.jsonl``, keeping NaN and ±inf (``json`` writes and reads them back)."""
-    if isinstance(v, Mapping):
-        return {str(k): _plain(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_plain(x) for x in v]
-    if isinstance(v, np.ndarray):
-        return _plain(v.tolist())
-    if isinstance(v, (np.bool_, bool)):
-        return bool(v)
-    if isinstance(v, (np.integer, int)):
-        return int(v)
-    if isinstance(v, (np.floating, float)):
-        return float(v)
-    if isinstance(v, Path):
-        return str(v)
-    return v
+    return _jsonable(v, nonfinite=True)
 
 
 def evaluation_fingerprint(records: Sequence[PairRecord], method_names: Sequence[str],
