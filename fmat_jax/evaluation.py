@@ -1086,54 +1086,53 @@ def evaluate(
     keep = [json.dumps({"fingerprint": fingerprint, "num_pairs": len(records)})]
     keep += [json.dumps({"index": i, **_plain(d)}) for i, d in sorted((done or {}).items())]
     _atomic_write_text(partial, "".join(line + "\n" for line in keep))  # without a cut-short last line
-    log_file = partial.open("a", encoding="utf-8")
-    warm = set()
-    for i, record in enumerate(tqdm(records, desc=f"eval {data_name}", unit="pair", disable=not progress,
-                                    file=sys.stderr, dynamic_ncols=True)):
-        if done and i in done:
-            for resolution in resolutions:
-                sizes[resolution].append(tuple(tuple(v) for v in done[i]["sizes"][resolution]))
-                for m in methods:
-                    rows[resolution][m.name].append(done[i]["rows"][resolution][m.name])
-            if all(len(stacks[r][0]) >= B for r in resolutions):
-                continue  # the timing stacks still want this pair's images otherwise
-        native = native_pair(record, i, num_points)
-        line: dict[str, Any] = {"index": i, "sizes": {}, "rows": {}}
-        for resolution in resolutions:
-            pair = native if resolution == "native" else input_pair(native, (H, W))
-            s1, s2 = stacks[resolution]
-            if len(s1) < B and (not s1 or (s1[0].shape, s2[0].shape) == (pair.image1.shape, pair.image2.shape)):
-                s1.append(pair.image1)
-                s2.append(pair.image2)
+    with partial.open("a", encoding="utf-8") as log_file:  # closed (every line flushed) on an interruption too
+        warm = set()
+        for i, record in enumerate(tqdm(records, desc=f"eval {data_name}", unit="pair", disable=not progress,
+                                        file=sys.stderr, dynamic_ncols=True)):
             if done and i in done:
-                continue
-            sizes[resolution].append((pair.size1, pair.size2))
-            if resolution not in warm:  # warm-up: compile the networks, load OpenCV's code paths; not timed
+                for resolution in resolutions:
+                    sizes[resolution].append(tuple(tuple(v) for v in done[i]["sizes"][resolution]))
+                    for m in methods:
+                        rows[resolution][m.name].append(done[i]["rows"][resolution][m.name])
+                if all(len(stacks[r][0]) >= B for r in resolutions):
+                    continue  # the timing stacks still want this pair's images otherwise
+            native = native_pair(record, i, num_points)
+            line: dict[str, Any] = {"index": i, "sizes": {}, "rows": {}}
+            for resolution in resolutions:
+                pair = native if resolution == "native" else input_pair(native, (H, W))
+                s1, s2 = stacks[resolution]
+                if len(s1) < B and (not s1 or (s1[0].shape, s2[0].shape) == (pair.image1.shape, pair.image2.shape)):
+                    s1.append(pair.image1)
+                    s2.append(pair.image2)
+                if done and i in done:
+                    continue
+                sizes[resolution].append((pair.size1, pair.size2))
+                if resolution not in warm:  # warm-up: compile the networks, load OpenCV's code paths; not timed
+                    for m in methods:
+                        m.run(pair)
+                    warm.add(resolution)
+                estimates: dict[str, np.ndarray | None] = {}
+                line["sizes"][resolution] = [pair.size1, pair.size2]
+                line["rows"][resolution] = {}
                 for m in methods:
-                    m.run(pair)
-                warm.add(resolution)
-            estimates: dict[str, np.ndarray | None] = {}
-            line["sizes"][resolution] = [pair.size1, pair.size2]
-            line["rows"][resolution] = {}
-            for m in methods:
-                est = m.run(pair)
-                row = pair_metrics(est, pair, num_points)
-                rows[resolution][m.name].append(row)
-                line["rows"][resolution][m.name] = row
-                estimates[m.name] = est.F
-            if i < n_pictures:
-                pic = out_dir / "pictures" / resolution
-                for name, F in estimates.items():
-                    viz.draw_epipolar_pair(pair.image1, pair.image2, pair.points1, pair.points2, F, pair.F,
-                                           path=pic / f"pair{i:03d}_{_safe(name)}.png",
-                                           title=f"{name}, pair {i} ({resolution}): {pair.label}")
-                viz.draw_method_grid(pair.image1, pair.image2, pair.points1, pair.points2, estimates, pair.F,
-                                     path=pic / f"pair{i:03d}_all.png",
-                                     title=f"pair {i} ({resolution}): {pair.label}")
-        if not (done and i in done):
-            log_file.write(json.dumps(_plain(line)) + "\n")
-            log_file.flush()
-    log_file.close()
+                    est = m.run(pair)
+                    row = pair_metrics(est, pair, num_points)
+                    rows[resolution][m.name].append(row)
+                    line["rows"][resolution][m.name] = row
+                    estimates[m.name] = est.F
+                if i < n_pictures:
+                    pic = out_dir / "pictures" / resolution
+                    for name, F in estimates.items():
+                        viz.draw_epipolar_pair(pair.image1, pair.image2, pair.points1, pair.points2, F, pair.F,
+                                               path=pic / f"pair{i:03d}_{_safe(name)}.png",
+                                               title=f"{name}, pair {i} ({resolution}): {pair.label}")
+                    viz.draw_method_grid(pair.image1, pair.image2, pair.points1, pair.points2, estimates, pair.F,
+                                         path=pic / f"pair{i:03d}_all.png",
+                                         title=f"pair {i} ({resolution}): {pair.label}")
+            if not (done and i in done):
+                log_file.write(json.dumps(_plain(line)) + "\n")
+                log_file.flush()
 
     compiled = {name: p.compiled_sizes() for name, _, p in runs}
     for name, n in compiled.items():
