@@ -328,20 +328,31 @@ def _without_times(results):
                   for name, m in r["methods"].items()} for res, r in results["resolutions"].items()}
 
 
+_LEARNED_RUN = evaluation._Learned.run  # before any test patches it
+
+
+def _patch_learned_run(monkeypatch, stop_at=None):
+    """Patch the learned rows' ``run``: it raises ``KeyboardInterrupt`` at pair ``stop_at`` (an
+    interruption) and records the index of every pair it computes, in the list returned."""
+    computed = []
+
+    def patched(self, pair):
+        if pair.index == stop_at:
+            raise KeyboardInterrupt
+        computed.append(pair.index)
+        return _LEARNED_RUN(self, pair)
+
+    monkeypatch.setattr(evaluation._Learned, "run", patched)
+    return computed
+
+
 def test_interrupted_evaluation_resumes_where_it_stopped(tiny_run, tiny_cache, tmp_path, monkeypatch):
     """Nothing lost on interruption: the pairs finished before it are read back from
     partial.jsonl and only the others are computed; the result equals an uninterrupted run."""
     c = _resume_config(tiny_run, tiny_cache)
     full = evaluation.evaluate(c, None, out_dir=tmp_path / "full", progress=False, verbose=False)
     assert not (tmp_path / "full" / evaluation.PARTIAL).exists()  # removed once results.json is written
-    run = evaluation._Learned.run
-
-    def interrupted(self, pair):
-        if pair.index == 2:
-            raise KeyboardInterrupt
-        return run(self, pair)
-
-    monkeypatch.setattr(evaluation._Learned, "run", interrupted)
+    _patch_learned_run(monkeypatch, stop_at=2)
     out = tmp_path / "resumed"
     with pytest.raises(KeyboardInterrupt):
         evaluation.evaluate(c, None, out_dir=out, progress=False, verbose=False)
@@ -349,13 +360,7 @@ def test_interrupted_evaluation_resumes_where_it_stopped(tiny_run, tiny_cache, t
     assert len(partial.read_text().splitlines()) == 3 and not (out / "results.json").exists()  # header, pairs 0, 1
     with partial.open("a") as f:
         f.write('{"index": 2, "sizes": {"nat')  # a line cut short by the interruption
-    computed = []
-
-    def counting(self, pair):
-        computed.append(pair.index)
-        return run(self, pair)
-
-    monkeypatch.setattr(evaluation._Learned, "run", counting)
+    computed = _patch_learned_run(monkeypatch)
     resumed = evaluation.evaluate(c, None, out_dir=out, progress=False, verbose=False)
     assert sorted(set(computed)) == [2, 3]  # (pair 2 twice per resolution: the warm-up)
     assert any("Resumed: 2 of 4 pairs" in n for n in resumed["notes"])
@@ -367,32 +372,17 @@ def test_interrupted_evaluation_resumes_where_it_stopped(tiny_run, tiny_cache, t
 
 def test_a_changed_evaluation_does_not_resume(tiny_run, tiny_cache, tmp_path, monkeypatch):
     c = _resume_config(tiny_run, tiny_cache)
-    run = evaluation._Learned.run
-
-    def interrupted(self, pair):
-        if pair.index == 2:
-            raise KeyboardInterrupt
-        return run(self, pair)
-
-    monkeypatch.setattr(evaluation._Learned, "run", interrupted)
+    _patch_learned_run(monkeypatch, stop_at=2)
     with pytest.raises(KeyboardInterrupt):
         evaluation.evaluate(c, None, out_dir=tmp_path, progress=False, verbose=False)
-    monkeypatch.undo()
-    computed = []
-
-    def counting(self, pair):
-        computed.append(pair.index)
-        return run(self, pair)
-
-    monkeypatch.setattr(evaluation._Learned, "run", counting)
+    computed = _patch_learned_run(monkeypatch)
     c.eval.classical = ()  # other rows: another evaluation, computed from the first pair
     results = evaluation.evaluate(c, None, out_dir=tmp_path, progress=False, verbose=False)
     assert sorted(set(computed)) == [0, 1, 2, 3] and not any("Resumed" in n for n in results["notes"])
-    computed.clear()
     c.eval.resume = False  # and resume = False never reads the file
+    _patch_learned_run(monkeypatch, stop_at=2)
     with pytest.raises(KeyboardInterrupt):
-        monkeypatch.setattr(evaluation._Learned, "run", interrupted)
         evaluation.evaluate(c, None, out_dir=tmp_path, progress=False, verbose=False)
-    monkeypatch.setattr(evaluation._Learned, "run", counting)
+    computed = _patch_learned_run(monkeypatch)
     evaluation.evaluate(c, None, out_dir=tmp_path, progress=False, verbose=False)
     assert sorted(set(computed)) == [0, 1, 2, 3]
