@@ -26,6 +26,7 @@ import numpy as np
 from fmat_jax.checkpoint import restore_for_inference
 from fmat_jax import geometry, subpixel
 from fmat_jax.models import build_model, layers
+from fmat_jax.models.e2e import CELL
 
 __all__ = ["Predictor", "load_predictor", "preprocess_image", "INFERENCE_FIELDS", "SUBPIX_DEFAULTS",
            "KEYPOINT_DEFAULTS", "keypoint_grid", "parse_overrides"]
@@ -146,7 +147,7 @@ class Predictor:
         if self.name != "e2e":
             return 0
         h, w = self.image_size
-        cells = (h // 8) * (w // 8)
+        cells = (h // CELL) * (w // CELL)
         n = cells if self._query1 is None else int(self._query1.shape[0])
         return 4 * n * cells
 
