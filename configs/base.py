@@ -128,4 +128,9 @@ def get_config(model: str = "e2e") -> ml_collections.ConfigDict:
     e.throughput_seconds = 60.0
     # an interrupted evaluation continues from out_dir/partial.jsonl when run again unchanged
     e.resume = True
+    # results.md / results.json: every method paired against this row on the same pairs (bootstrap
+    # intervals of each target column's difference and the fraction of resamples it wins;
+    # fmat_jax.compare); "" or 0 resamples: none
+    e.paired_reference = "sift_ransac"
+    e.paired_resamples = 2000
     return c

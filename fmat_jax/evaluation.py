@@ -35,7 +35,10 @@ pipeline does; GT F, points and intrinsics are rescaled to that frame).
 Outputs in ``out_dir`` (default ``<workdir>/eval_<split>``): ``results.md`` (tables),
 ``results.json`` (aggregates and every pair's metrics of every method and resolution),
 ``pictures/<resolution>/`` (epipolar lines of the first ``config.eval.num_pictures`` pairs, one PNG
-per method and one grid per pair) and ``recall_<resolution>.png``.
+per method and one grid per pair) and ``recall_<resolution>.png``. Beside the tables, every method
+is paired against ``config.eval.paired_reference`` (SIFT + RANSAC by default) on the same pairs:
+a bootstrap interval of each target column's difference, the fraction of resamples it wins, and
+M_EA on the pairs both cover (:mod:`fmat_jax.compare`; ``results.json``: ``paired``).
 
 An interrupted evaluation loses nothing: every finished pair's rows are appended to
 ``out_dir/partial.jsonl`` as it goes, and the same evaluation run again with the same ``out_dir``
@@ -68,7 +71,7 @@ import jax
 import ml_collections
 import numpy as np
 
-from fmat_jax import baselines
+from fmat_jax import baselines, compare
 from fmat_jax import metrics as M
 from fmat_jax.data.features import sift_matches, to_float_gray
 from fmat_jax.data.gt_matches import ensure_gt_matches, symmetric_epipolar_sq
@@ -119,12 +122,15 @@ _EVAL_DEFAULTS = {
     "throughput_memory_mb": 4096,
     "throughput_seconds": 60.0,
     "resume": True,
+    "paired_reference": "sift_ransac",
+    "paired_resamples": 2000,
 }
 
 #: per-pair rows of an evaluation in progress, in its out_dir (see the module docstring)
 PARTIAL = "partial.jsonl"
 # settings that change no per-pair row: a resumed evaluation may differ in them
-_ROW_FREE_SETTINGS = ("num_pictures", "throughput_batch", "throughput_memory_mb", "throughput_seconds", "resume")
+_ROW_FREE_SETTINGS = ("num_pictures", "throughput_batch", "throughput_memory_mb", "throughput_seconds", "resume",
+                      "paired_reference", "paired_resamples")
 
 
 def classical_config(config: ml_collections.ConfigDict) -> baselines.ClassicalConfig:
@@ -842,6 +848,9 @@ def format_tables(results: Mapping[str, Any]) -> str:
                 lines.append(f"| {name} | {_fmt(t.get('batch1_ms'), 'ms')} | {_fmt(t.get('batched_ms_per_pair'), 'ms')} "
                              f"| {t.get('batch', '–')} |")
             lines.append("")
+        paired = res.get("paired")
+        if paired and paired.get("rows"):
+            lines += compare.format_paired(paired["rows"], paired["reference"]) + [""]
         for title, rows in _ablations(methods):
             lines += [f"Ablation ({resolution}): {title}.", ""]
             lines += _markdown_table({n: methods[n] for n in rows}, _ABLATION_COLS, with_fail_ms=True)
@@ -1181,6 +1190,10 @@ def evaluate(
                         "delta_M_ED_median": a["M_ED_median"] - pa["M_ED_median"],
                         "recall@0.01": a["recall@0.01"], "prior_recall@0.01": pa["recall@0.01"],
                         "delta_recall@0.01": a["recall@0.01"] - pa["recall@0.01"]}
+        ref = str(e["paired_reference"] or "")
+        if ref and int(e["paired_resamples"]) > 0 and ref in res["methods"]:
+            res["paired"] = {"reference": ref, "rows": compare.compare_results(
+                res, ref, num_resamples=int(e["paired_resamples"]))}
         viz.plot_recall_curves({n: [r["NSGD"] for r in rows[resolution][n]] for n in rows[resolution]},
                                path=out_dir / f"recall_{resolution}.png")
         results["resolutions"][resolution] = res

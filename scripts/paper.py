@@ -465,7 +465,20 @@ def target_lines(results: dict) -> list[str]:
         for mine, ref, title in pairs:
             out.append(f"| {title} | `{mine}` vs `{ref}` | " + " | ".join(compare_rows(methods, mine, ref)) + " |")
         out.append("")
+        out += paired_lines(res, [m for m, ref, _ in pairs if ref == "sift_ransac"], "sift_ransac")
     return out
+
+
+def paired_lines(res: dict, rows: list[str], ref: str) -> list[str]:
+    """How sure each of ``rows``' wins and losses against ``ref`` is: a paired bootstrap over the
+    pairs of the table (fmat_jax.compare), from the per-pair rows of results.json; [] without them."""
+    methods = res["methods"]
+    rows = list(dict.fromkeys(r for r in rows if r in methods))
+    if not rows or any("pairs" not in methods[n] for n in [*rows, ref]):
+        return []
+    from fmat_jax import compare
+
+    return compare.format_paired(compare.compare_results(res, ref, rows=rows), ref) + [""]
 
 
 COMPACT_COLS = (("M_EC", "M_EC"), ("M_ED", "M_ED"), ("M_ED_median", "M_ED med"), ("M_EA", "M_EA"),

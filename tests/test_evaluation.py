@@ -88,6 +88,29 @@ def test_writes_tables_json_and_pictures_with_every_row(evaluated):
     assert saved["runs"][0]["name"] == "tiny" and saved["runs"][0]["step"] == 0
 
 
+def test_every_method_is_paired_against_sift_ransac(evaluated):
+    _, out, _ = evaluated
+    saved = _strict_json(out / "results.json")
+    md = (out / "results.md").read_text()
+    for resolution in ("native", "input"):
+        res = saved["resolutions"][resolution]
+        paired = res["paired"]
+        assert paired["reference"] == "sift_ransac"
+        expected = [n for n, e in res["methods"].items()
+                    if n != "sift_ransac" and e["kind"] in ("classical", "learned", "learned+magsac")]
+        assert list(paired["rows"]) == expected and {"tiny", "tiny+MAGSAC"} <= set(expected)
+        ref = res["methods"]["sift_ransac"]["aggregate"]
+        for name, p in paired["rows"].items():
+            assert p["pairs"] == 4 and p["resamples"] == 2000
+            agg = res["methods"][name]["aggregate"]
+            for key, col in p["columns"].items():  # the table's own values, NaN stored as null
+                for mine, table in ((col["a"], agg[key]), (col["b"], ref[key])):
+                    assert (mine is None) == (table is None)
+                    if table is not None:
+                        assert mine == pytest.approx(table, rel=1e-6, abs=1e-12)
+    assert md.count("Paired against `sift_ransac` (4 pairs, 2000 bootstrap resamples") == 2
+
+
 def test_prior_row_is_the_prior_of_the_train_split(evaluated):
     c, _, results = evaluated
     prior = evaluation.build_prior(c)

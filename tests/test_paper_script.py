@@ -251,6 +251,28 @@ def test_best_deepf_and_compact_table(paper):
     assert "| 50% | 100% |" in table[2]
 
 
+def test_target_lines_say_how_sure_from_the_pairs(paper):
+    rng = np.random.default_rng(0)
+
+    def rows(scale):
+        return [{"index": i, "failed": False, "M_ED": float(scale * rng.lognormal()), "M_EA": float(rng.uniform(0, 30)),
+                 "n_inliers": 3, "n_points": 40, "NSGD": float(rng.uniform(0, 0.1))} for i in range(30)]
+
+    base = {"M_ED": 2.0, "M_ED_median": 1.0, "M_EA": 1.0, "EA_coverage_points": 0.5,
+            "recall@0.01": 0.5, "recall@0.05": 0.9}
+    res = _results({"sift_ransac": base, "e2e_w8pt": base, "e2e": base})
+    # aggregates only (an older results.json, or none of eval.py's per-pair rows): no paired table
+    assert not any("Paired against" in line for line in paper.target_lines(res))
+    for name, scale in (("sift_ransac", 1.0), ("e2e_w8pt", 0.1), ("e2e", 1.0)):
+        res["resolutions"]["native"]["methods"][name]["pairs"] = rows(scale)
+    lines = paper.target_lines(res)
+    head = next(i for i, line in enumerate(lines) if line.startswith("Paired against `sift_ransac` (30 pairs"))
+    body = [line for line in lines[head + 4:] if line.startswith("| ")]
+    # only the rows compared with SIFT+RANSAC above (the best E2E row), each once
+    assert [line.split(" | ")[0] for line in body] == ["| e2e_w8pt"]
+    assert "100%" in body[0].split(" | ")[1]  # ten times lower M_ED on every pair: every resample wins
+
+
 def test_per_set_table(paper):
     def pair(st, med, nsgd, failed=False):
         return {"label": f"{st}/a.png | {st}/b.png", "failed": failed, "M_ED": med, "M_EA": 1.0, "NSGD": nsgd}
