@@ -14,6 +14,11 @@ It also gives M_EA on the pairs **both** methods cover. M_EA is a mean over the 
 an EA-inlier, so a method that covers more pairs averages over harder ones: the common-pair
 mean separates an angle that is worse from coverage that is better.
 
+The resampling takes the pairs as independent draws. That holds for the synthetic sets (scene and
+motion are drawn per pair; only the calibration jitter is shared by a drive of 20 pairs), not for
+pairs cut from a few real sequences (``../shared/realdata``: 30 pairs of two scenes), where the
+intervals come out too narrow.
+
 Post-processing of the per-pair rows that ``eval.py`` writes (``results.json`` →
 ``resolutions.<r>.methods.<name>.pairs``); plain NumPy, float64.
 """
