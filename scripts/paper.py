@@ -465,7 +465,11 @@ def target_lines(results: dict) -> list[str]:
         for mine, ref, title in pairs:
             out.append(f"| {title} | `{mine}` vs `{ref}` | " + " | ".join(compare_rows(methods, mine, ref)) + " |")
         out.append("")
-        out += paired_lines(res, [m for m, ref, _ in pairs if ref == "sift_ransac"], "sift_ransac")
+        by_ref: dict[str, list[str]] = {}
+        for mine, ref, _ in pairs:
+            by_ref.setdefault(ref, []).append(mine)
+        for ref, mine in by_ref.items():  # how sure each comparison above is, one table per reference
+            out += paired_lines(res, mine, ref)
     return out
 
 

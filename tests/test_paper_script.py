@@ -260,17 +260,21 @@ def test_target_lines_say_how_sure_from_the_pairs(paper):
 
     base = {"M_ED": 2.0, "M_ED_median": 1.0, "M_EA": 1.0, "EA_coverage_points": 0.5,
             "recall@0.01": 0.5, "recall@0.05": 0.9}
-    res = _results({"sift_ransac": base, "e2e_w8pt": base, "e2e": base})
+    res = _results({"sift_ransac": base, "e2e_w8pt": base, "e2e": base, "e2e_no_le": base})
     # aggregates only (an older results.json, or none of eval.py's per-pair rows): no paired table
     assert not any("Paired against" in line for line in paper.target_lines(res))
-    for name, scale in (("sift_ransac", 1.0), ("e2e_w8pt", 0.1), ("e2e", 1.0)):
+    for name, scale in (("sift_ransac", 1.0), ("e2e_w8pt", 0.1), ("e2e", 1.0), ("e2e_no_le", 1.0)):
         res["resolutions"]["native"]["methods"][name]["pairs"] = rows(scale)
     lines = paper.target_lines(res)
     head = next(i for i, line in enumerate(lines) if line.startswith("Paired against `sift_ransac` (30 pairs"))
-    body = [line for line in lines[head + 4:] if line.startswith("| ")]
+    end = lines.index("", head + 2)
+    body = lines[head + 4:end]
     # only the rows compared with SIFT+RANSAC above (the best E2E row), each once
     assert [line.split(" | ")[0] for line in body] == ["| e2e_w8pt"]
     assert "100%" in body[0].split(" | ")[1]  # ten times lower M_ED on every pair: every resample wins
+    # each comparison of the target table gets its paired table, one per reference row
+    ablation = next(i for i, line in enumerate(lines) if line.startswith("Paired against `e2e_no_le` (30 pairs"))
+    assert lines[ablation + 4].startswith("| e2e |")
 
 
 def test_per_set_table(paper):
