@@ -45,6 +45,9 @@ def get_config(model: str = "e2e") -> ml_collections.ConfigDict:
     # also load SIFT ratio-test matches (the SIFT+PointCN model's input)
     d.sift_matches = False
     d.num_sift = 512
+    # training augmentation: camera 2 rolled about its optical axis by a uniform angle in
+    # +-augment_roll_deg degrees (an exact new pair: F, GT points and pose follow; 0 = off)
+    d.augment_roll_deg = 0.0
     # keep decoded, resized examples in memory (MB)
     d.memory_cache_mb = 2048
     # manifest source: paths of pairs.jsonl per split ("" = empty split)

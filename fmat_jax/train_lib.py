@@ -214,6 +214,7 @@ def batch_iterator(records, config: ml_collections.ConfigDict, *, train: bool, s
         process_count=jax.process_count(),
         cache_mb=float(d.memory_cache_mb),
         cache=cache,
+        roll_deg=float(d.get("augment_roll_deg", 0.0)) if train else 0.0,
         name=name,
     )
 

@@ -472,6 +472,105 @@ def test_shard_batch(split):
     assert isinstance(out["F"], jax.Array)
 
 
+class TestRollCamera2:
+    """The roll augmentation makes an exact new pair: F, points, queries and pose all follow."""
+
+    @staticmethod
+    def _prepared(record, smooth=True):
+        p = pipeline.prepare_pair(record, (48, 64))
+        if smooth:  # a smooth image 2, so that bilinear resampling can be checked pixel-wise
+            p["image2"] = texture(48, 64, 3).astype(np.float32) / 255.0
+        return p
+
+    @staticmethod
+    def _sym(F, a, b):
+        return gtm.symmetric_epipolar_sq(np.asarray(F, float), np.asarray(a, float), np.asarray(b, float))
+
+    @pytest.mark.parametrize("angle", [-25.0, 7.5, 90.0])
+    def test_exact_geometry(self, record, angle):
+        p = self._prepared(record)
+        r = pipeline.roll_camera2(p, angle)
+        assert len(r["points1"]) == len(r["points2"]) > 0
+        assert self._sym(r["F"], r["points1"], r["points2"]).max() < 1e-8  # the points satisfy the new F
+        assert np.abs(r["F"]).max() == pytest.approx(1.0)
+        # the new pose gives the new F (K1, K2 unchanged); R' = Rz R is still a rotation
+        Fk = np.linalg.inv(r["K2"]).T @ _skew(r["t"]) @ r["R"] @ np.linalg.inv(r["K1"])
+        Fk /= np.abs(Fk).max()
+        assert min(np.abs(Fk - r["F"]).max(), np.abs(Fk + r["F"]).max()) < 1e-9
+        np.testing.assert_allclose(r["R"] @ r["R"].T, np.eye(3), atol=1e-12)
+        np.testing.assert_array_equal(r["image1"], p["image1"])
+        # kept image-2 points are inside the image; image 1's points are a subset, in order
+        x, y = r["points2"][:, 0], r["points2"][:, 1]
+        assert (x >= -0.5).all() and (x < 63.5).all() and (y >= -0.5).all() and (y < 47.5).all()
+        rows = [np.flatnonzero((p["points1"] == q).all(1))[0] for q in r["points1"]]
+        assert rows == sorted(rows)
+        # the image moved with the points: image 2 at the old point = new image 2 at the new point
+        Hm = r["K2"] @ np.array([[np.cos(np.deg2rad(angle)), -np.sin(np.deg2rad(angle)), 0],
+                                 [np.sin(np.deg2rad(angle)), np.cos(np.deg2rad(angle)), 0], [0, 0, 1]]) @ np.linalg.inv(r["K2"])
+        np.testing.assert_allclose(r["points2"], _apply_h(Hm, p["points2"][rows]), atol=1e-9)
+        inner = (x > 2) & (x < 61) & (y > 2) & (y < 45)
+        inner &= ((p["points2"][rows] > 2) & (p["points2"][rows] < [61, 45])).all(1)
+        sample = lambda img, q: cv2.remap(img, q[:, :1].astype(np.float32), q[:, 1:].astype(np.float32),  # noqa: E731
+                                          cv2.INTER_LINEAR)[:, 0]
+        assert inner.sum() >= 3
+        if inner.any():
+            np.testing.assert_allclose(sample(r["image2"], r["points2"][inner]),
+                                       sample(p["image2"], p["points2"][rows][inner]), atol=0.03)
+
+    def test_zero_and_inverse(self, record):
+        p = self._prepared(record)
+        same = pipeline.roll_camera2(p, 0.0)
+        for k in p:
+            assert same[k] is p[k]
+        before = {k: np.copy(v) for k, v in p.items() if isinstance(v, np.ndarray)}
+        back = pipeline.roll_camera2(pipeline.roll_camera2(p, 12.0), -12.0)
+        np.testing.assert_allclose(back["F"], p["F"], atol=1e-12)
+        np.testing.assert_allclose(back["R"], p["R"], atol=1e-12)
+        for k, v in before.items():  # the input (a cached example) was not modified
+            np.testing.assert_array_equal(p[k], v, err_msg=k)
+
+    def test_without_intrinsics_rolls_about_the_centre(self, record):
+        p = self._prepared(record)
+        p.update(K1=None, K2=None, R=None, t=None, has_pose=False)
+        r = pipeline.roll_camera2(p, 30.0)
+        assert self._sym(r["F"], r["points1"], r["points2"]).max() < 1e-8
+        assert r["R"] is None and r["t"] is None
+        # the image centre is the fixed point of the roll; a point right of it goes down (clockwise)
+        p.update(points1=np.zeros((2, 2)), points2=np.array([[31.5, 23.5], [41.5, 23.5]]))
+        r = pipeline.roll_camera2(p, 90.0)
+        np.testing.assert_allclose(r["points2"], [[31.5, 23.5], [31.5, 33.5]], atol=1e-9)
+
+    def test_points_leaving_the_image(self, record):
+        p = self._prepared(record)
+        p["points1"] = np.array([[10.0, 10.0], [20.0, 20.0]])
+        p["points2"] = np.array([[31.5, 23.5], [1.0, 1.0]])  # the principal point stays; a corner leaves
+        p["query1"] = p["points1"].copy()
+        p["query2"] = p["points2"].copy()
+        p["query_visible"] = np.array([1.0, 1.0])
+        p["K2"] = np.array([[50.0, 0, 31.5], [0, 50.0, 23.5], [0, 0, 1]])
+        r = pipeline.roll_camera2(p, 45.0)
+        np.testing.assert_allclose(r["points2"], [[31.5, 23.5]], atol=1e-9)
+        np.testing.assert_array_equal(r["points1"], [[10.0, 10.0]])
+        assert r["query_visible"].tolist() == [1.0, 0.0] and len(r["query2"]) == 2
+
+    def test_batches(self, split):
+        plain = _it(split).batch_at(2)
+        rolled = _it(split, roll_deg=20.0).batch_at(2)
+        np.testing.assert_array_equal(rolled["image1"], plain["image1"])
+        np.testing.assert_array_equal(rolled["index"], plain["index"])
+        assert not np.allclose(rolled["F"], plain["F"]) and not np.allclose(rolled["image2"], plain["image2"])
+        for j in range(4):  # every example is still an exact pair
+            m = rolled["points_mask"][j] > 0
+            assert m.any() and self._sym(rolled["F"][j], rolled["points1"][j][m], rolled["points2"][j][m]).max() < 1e-6
+        # a pure function of (seed, step): a second iterator and a resumed one give the same batch
+        np.testing.assert_array_equal(_it(split, roll_deg=20.0).batch_at(2)["image2"], rolled["image2"])
+        _assert_batches_equal(_collect(_it(split, roll_deg=20.0), 4)[2:], _collect(_it(split, roll_deg=20.0, start_step=2), 2))
+        _assert_batches_equal([_it(split, roll_deg=0.0).batch_at(2)], [plain])
+        for bad in (-1.0, float("nan"), 181.0):
+            with pytest.raises(ValueError, match=r"roll_deg \(data.augment_roll_deg\): expected degrees in \[0, 180\]"):
+                _it(split, roll_deg=bad)
+
+
 # ----------------------------------------------------------------------------- sources
 
 

@@ -218,3 +218,17 @@ def test_resume_of_a_run_saved_before_a_field_existed(tmp_path, tiny_config):
     (tmp_path / "config.json").write_text(json.dumps(saved))
     c.train.num_steps = 3
     assert train_lib.train_and_evaluate(c, tmp_path)["step"] == 3
+
+
+def test_roll_augmentation_reaches_training_batches_only(tiny_config):
+    c = tiny_config
+    splits = load_splits(c.data, require=("train",))
+    assert c.data.augment_roll_deg == 0.0  # off unless asked for
+    c.data.augment_roll_deg = 15.0
+    with train_lib.batch_iterator(splits["train"][:4], c, train=True, batch_size=4) as it:
+        assert it.roll_deg == 15.0
+    with train_lib.batch_iterator(splits["train"][:4], c, train=False, batch_size=4) as it:
+        assert it.roll_deg == 0.0  # validation and evaluation see the pairs as they are
+    del c.data["augment_roll_deg"]  # a run saved before the field existed
+    with train_lib.batch_iterator(splits["train"][:4], c, train=True, batch_size=4) as it:
+        assert it.roll_deg == 0.0

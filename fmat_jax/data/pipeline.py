@@ -47,6 +47,7 @@ __all__ = [
     "transform_points_np",
     "prepare_pair",
     "finalize_example",
+    "roll_camera2",
     "load_example",
     "load_native",
     "BatchIterator",
@@ -148,6 +149,60 @@ def prepare_pair(
             out["sift1"], out["sift2"] = p1, p2
         else:
             raise ValueError(f"sift_resolution: expected 'native' or 'input', got {sift_resolution!r}")
+    return out
+
+
+def roll_camera2(prepared: Mapping[str, Any], angle_deg: float) -> dict[str, Any]:
+    """The same pair with camera 2 rolled by ``angle_deg`` about its optical axis: an exact new pair.
+
+    A rotation ``Rz`` of camera 2 about its own z axis moves its pixels by the homography
+    ``H = K2 Rz K2⁻¹`` (H&Z §8.4.2, a camera rotating about its centre), so ``x2' = H x2``,
+    ``F' = H⁻ᵀ F`` (then max-abs normalized), ``R' = Rz R``, ``t' = Rz t`` and ``K2`` is unchanged.
+    With ``K2`` unknown, ``H`` is the rotation about the image centre (the roll of a camera with
+    square pixels and a centred principal point) and only F and the points are updated. Image 2 is
+    warped with bilinear interpolation and zeros outside (it stays ``(H, W)``); GT points and SIFT
+    matches whose image-2 point leaves the image are dropped, and dense queries leaving it become
+    invisible. Image 1 is untouched.
+
+    Args:
+      prepared: a :func:`prepare_pair` result (model-input pixels).
+      angle_deg: the roll (positive: clockwise as the image is shown, x to the right, y down).
+    Returns:
+      a new dict of the same keys (the input is not modified).
+    """
+    out = dict(prepared)
+    if float(angle_deg) == 0.0:
+        return out
+    img = prepared["image2"]
+    Hh, Ww = img.shape[:2]
+    a = np.deg2rad(float(angle_deg))
+    Rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    K2 = prepared.get("K2")
+    if K2 is not None:
+        Hm = K2 @ Rz @ np.linalg.inv(K2)
+    else:
+        c = np.array([[1.0, 0.0, (Ww - 1) / 2.0], [0.0, 1.0, (Hh - 1) / 2.0], [0.0, 0.0, 1.0]])
+        Hm = c @ Rz @ np.linalg.inv(c)
+    out["image2"] = cv2.warpPerspective(img, Hm, (Ww, Hh), flags=cv2.INTER_LINEAR,
+                                        borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    F = np.linalg.inv(Hm).T @ np.asarray(prepared["F"], np.float64)
+    out["F"] = F / np.max(np.abs(F))
+    if K2 is not None and prepared.get("R") is not None and prepared.get("t") is not None:
+        out["R"] = Rz @ np.asarray(prepared["R"], np.float64)
+        out["t"] = Rz @ np.asarray(prepared["t"], np.float64).reshape(3)
+
+    def inside(p):
+        return (p[:, 0] >= -0.5) & (p[:, 0] < Ww - 0.5) & (p[:, 1] >= -0.5) & (p[:, 1] < Hh - 0.5)
+
+    for a1, a2 in (("points1", "points2"), ("sift1", "sift2")):
+        if a2 in prepared:
+            p2 = transform_points_np(Hm, prepared[a2]) if len(prepared[a2]) else prepared[a2]
+            keep = inside(p2) if len(p2) else np.zeros(0, bool)
+            out[a1], out[a2] = prepared[a1][keep], p2[keep]
+    if len(prepared["query2"]):
+        q2 = transform_points_np(Hm, prepared["query2"])
+        out["query2"] = q2
+        out["query_visible"] = prepared["query_visible"] * inside(q2)
     return out
 
 
@@ -380,6 +435,9 @@ class BatchIterator:
       cache: an :class:`ExampleCache` to use (and share) instead of a private one.
       num_workers: threads decoding the examples of one batch in parallel.
       require_same_size, sift_resolution: see :func:`prepare_pair`.
+      roll_deg: augmentation (training): camera 2 of every example rolled about its optical axis
+        by an angle drawn uniformly in ``±roll_deg`` from ``default_rng([seed, s, j, 1])``
+        (:func:`roll_camera2`: F, points and pose follow exactly); 0 leaves examples unchanged.
       name: split name used in messages.
     """
 
@@ -408,6 +466,7 @@ class BatchIterator:
         num_workers: int = 1,
         require_same_size: bool = False,
         sift_resolution: str = "native",
+        roll_deg: float = 0.0,
         name: str = "split",
     ):
         self.records = list(records)
@@ -449,6 +508,9 @@ class BatchIterator:
         self.process_count = int(process_count)
         self.require_same_size = bool(require_same_size)
         self.sift_resolution = sift_resolution
+        if not (np.isfinite(roll_deg) and 0.0 <= float(roll_deg) <= 180.0):
+            raise ValueError(f"roll_deg (data.augment_roll_deg): expected degrees in [0, 180], got {roll_deg}")
+        self.roll_deg = float(roll_deg)
         self.num_workers = max(1, int(num_workers))
         self.cache = cache if cache is not None else (ExampleCache(cache_mb) if cache_mb > 0 else None)
         self._perm_epoch: int | None = None
@@ -513,7 +575,11 @@ class BatchIterator:
 
     def _example(self, step: int, j: int, i: int, valid: bool) -> dict[str, np.ndarray]:
         rng = np.random.default_rng([self.seed, int(step), int(j)]) if self.sample_points else None
-        ex = finalize_example(self._prepared(int(i)), self.num_points, self.num_query, self.num_sift, rng, int(i))
+        prepared = self._prepared(int(i))
+        if self.roll_deg > 0:
+            angle = np.random.default_rng([self.seed, int(step), int(j), 1]).uniform(-self.roll_deg, self.roll_deg)
+            prepared = roll_camera2(prepared, angle)
+        ex = finalize_example(prepared, self.num_points, self.num_query, self.num_sift, rng, int(i))
         ex["valid"] = np.float32(1.0 if valid else 0.0)
         return ex
 
