@@ -1191,9 +1191,13 @@ def evaluate(
                         "recall@0.01": a["recall@0.01"], "prior_recall@0.01": pa["recall@0.01"],
                         "delta_recall@0.01": a["recall@0.01"] - pa["recall@0.01"]}
         ref = str(e["paired_reference"] or "")
-        if ref and int(e["paired_resamples"]) > 0 and ref in res["methods"]:
-            res["paired"] = {"reference": ref, "rows": compare.compare_results(
-                res, ref, num_resamples=int(e["paired_resamples"]))}
+        if ref and int(e["paired_resamples"]) > 0:
+            if ref in res["methods"]:
+                res["paired"] = {"reference": ref, "rows": compare.compare_results(
+                    res, ref, num_resamples=int(e["paired_resamples"]))}
+            else:
+                log.warning("eval.paired_reference %r is not a row of this evaluation (rows: %s): no paired "
+                            "comparison in the tables", ref, ", ".join(res["methods"]))
         viz.plot_recall_curves({n: [r["NSGD"] for r in rows[resolution][n]] for n in rows[resolution]},
                                path=out_dir / f"recall_{resolution}.png")
         results["resolutions"][resolution] = res

@@ -478,7 +478,7 @@ def paired_lines(res: dict, rows: list[str], ref: str) -> list[str]:
     pairs of the table (fmat_jax.compare), from the per-pair rows of results.json; [] without them."""
     methods = res["methods"]
     rows = list(dict.fromkeys(r for r in rows if r in methods))
-    if not rows or any("pairs" not in methods[n] for n in [*rows, ref]):
+    if not rows or ref not in methods or any("pairs" not in methods[n] for n in [*rows, ref]):
         return []
     from fmat_jax import compare
 
