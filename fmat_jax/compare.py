@@ -37,6 +37,7 @@ COLUMNS = (("M_ED_median", "lower"), ("M_ED", "lower"), ("M_EA", "lower"),
            ("EA_coverage_points", "higher_eq"), ("recall@0.01", "higher"), ("recall@0.05", "higher"))
 _FIELDS = ("M_ED", "M_EA", "n_inliers", "n_points", "NSGD", "failed")
 _COMPARED_KINDS = ("learned", "learned+magsac", "classical")
+_CHUNK_ELEMENTS = 4_000_000  # pair indexes drawn per chunk of resamples (bounds the memory)
 
 
 def per_pair(rows: Sequence[Mapping[str, Any]], name: str = "rows") -> dict[str, np.ndarray]:
@@ -136,9 +137,18 @@ def paired_bootstrap(rows_a: Sequence[Mapping[str, Any]], rows_b: Sequence[Mappi
         raise ValueError(f"columns: unknown {bad}; expected keys of {sorted(known)} with rule lower/higher/higher_eq")
     P, B = a["index"].size, int(num_resamples)
     rng = np.random.default_rng(seed)
-    idx = rng.integers(0, P, size=(B, P))
     full = np.arange(P)[None]
-    ta, tb, sa, sb = table_stats(a, full), table_stats(b, full), table_stats(a, idx), table_stats(b, idx)
+    ta, tb = table_stats(a, full), table_stats(b, full)
+    # resamples in chunks of at most _CHUNK_ELEMENTS drawn pair indexes, so the memory stays bounded
+    # for any number of pairs (up to 2,000 pairs, 2,000 resamples are one chunk)
+    chunk = max(1, min(B, _CHUNK_ELEMENTS // P))
+    parts_a, parts_b = [], []
+    for start in range(0, B, chunk):
+        idx = rng.integers(0, P, size=(min(chunk, B - start), P))
+        parts_a.append(table_stats(a, idx))
+        parts_b.append(table_stats(b, idx))
+    sa = {k: np.concatenate([t[k] for t in parts_a]) for k in parts_a[0]}
+    sb = {k: np.concatenate([t[k] for t in parts_b]) for k in parts_b[0]}
     q = [100 * (1 - level) / 2, 100 * (1 + level) / 2]
     out: dict[str, Any] = {"pairs": P, "resamples": B, "level": float(level), "seed": int(seed), "columns": {}}
     for key, how in columns:

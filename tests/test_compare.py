@@ -92,6 +92,14 @@ def test_deterministic_in_its_seed():
     assert p2["columns"]["M_ED"]["delta"] == p1["columns"]["M_ED"]["delta"]  # the table's own values
 
 
+def test_chunked_resampling_is_the_same_resampling(monkeypatch):
+    # a bound on the memory, not a change of result: chunks draw the same stream of pair indexes
+    a, b = _rows(0), _rows(1)
+    whole = compare.paired_bootstrap(a, b, num_resamples=300, seed=2)
+    monkeypatch.setattr(compare, "_CHUNK_ELEMENTS", 60 * 7)  # 7 resamples of 60 pairs per chunk
+    assert compare.paired_bootstrap(a, b, num_resamples=300, seed=2) == whole
+
+
 def test_common_pair_angle_separates_coverage_from_angle():
     # b covers pairs 0-1 only; a covers 0-3, with a lower angle on 0-1 but very large ones on 2-3:
     # a's table M_EA is worse, on the pairs both cover it is better
