@@ -13,8 +13,8 @@ sets are pooled and split into tertiles of
 and in each third the row is compared with the reference on the same pairs: M_EA on the pairs
 both cover (means and the fraction of pairs where the row's angle is lower) and the fraction of
 pairs where the row's M_ED is lower (a failure is never lower). Pairs are matched by index and
-their image names are checked against the manifest, so a results file paired with the wrong
-manifest is refused.
+their image names are checked against the manifest (named as eval.py names them,
+``manifest.pair_label``), so a results file paired with the wrong manifest is refused.
 
 Usage (docs/RESULTS.md §8.15)::
 
@@ -31,6 +31,8 @@ import sys
 from pathlib import Path
 
 import numpy as np
+
+from fmat_jax.data.manifest import pair_label
 
 GEOMETRY = ("rotation", "baseline", "forward")
 
@@ -78,10 +80,10 @@ def load_set(results_path: Path, manifest_path: Path, row: str, reference: str,
         missing = [k for k in ("image1", "image2", "R", "t") if k not in m]
         if missing:
             raise ValueError(f"{manifest_path}: line {i + 1} has no {', '.join(missing)} (poses are needed)")
-        label = p.get("label", "")
-        if label and label != f"{m['image1']} | {m['image2']}":
+        label, expected = p.get("label", ""), pair_label(m["image1"], m["image2"])
+        if label and label != expected:
             raise ValueError(f"{results_path}: pair {i} is {label!r}, but line {i + 1} of {manifest_path} is "
-                             f"{m['image1']!r} | {m['image2']!r}: not the manifest of these pairs")
+                             f"{expected!r}: not the manifest of these pairs")
         q = ref_pairs[i]
         out.append({**pose_features(m["R"], m["t"]),
                     "ea": p["M_EA"] if not p.get("failed") and _finite(p.get("M_EA")) else None,

@@ -75,7 +75,7 @@ from fmat_jax import baselines, compare
 from fmat_jax import metrics as M
 from fmat_jax.data.features import sift_matches, to_float_gray
 from fmat_jax.data.gt_matches import ensure_gt_matches, symmetric_epipolar_sq
-from fmat_jax.data.manifest import PairRecord, load_matches, read_manifest
+from fmat_jax.data.manifest import PairRecord, load_matches, pair_label, read_manifest
 from fmat_jax.data.pipeline import load_native, rescale_fundamental_np, resize_matrix_np, transform_points_np
 from fmat_jax.data.sources import SPLITS, load_splits
 from fmat_jax.predict import Predictor, load_predictor, parse_overrides
@@ -187,10 +187,6 @@ class EvalPair:
         return all(v is not None for v in (self.K1, self.K2, self.R, self.t))
 
 
-def _label(record: PairRecord) -> str:
-    return " | ".join("/".join(Path(p).parts[-2:]) for p in (record.image1, record.image2))
-
-
 def _maxabs(F: np.ndarray) -> np.ndarray:
     F = np.asarray(F, np.float64)
     m = np.max(np.abs(F))
@@ -202,8 +198,8 @@ def native_pair(record: PairRecord, index: int, num_points: int) -> EvalPair:
     d = load_native(record)
     n = int(num_points)
     return EvalPair(
-        index=int(index), label=_label(record), image1=d["image1"], image2=d["image2"], F=_maxabs(d["F"]),
-        points1=d["points1"][:n], points2=d["points2"][:n], K1=d["K1"], K2=d["K2"], R=d["R"], t=d["t"],
+        index=int(index), label=pair_label(record.image1, record.image2), image1=d["image1"], image2=d["image2"],
+        F=_maxabs(d["F"]), points1=d["points1"][:n], points2=d["points2"][:n], K1=d["K1"], K2=d["K2"], R=d["R"], t=d["t"],
         size1=tuple(d["size1"]), size2=tuple(d["size2"]),
     )
 

@@ -63,6 +63,15 @@ def test_thirds_compare_the_rows_on_their_own_pairs(geo, tmp_path):
     assert rot[2] == "| rotation | 6 – 8 | 3 | 3 | 9.0 vs 5.0 | 0% | 0% |"
 
 
+def test_labels_are_matched_as_eval_names_them(geo, tmp_path):
+    # a manifest with deeper (or absolute) image paths: eval.py's labels keep the last two parts
+    res, man = _write(tmp_path)
+    deep = tmp_path / "deep.jsonl"
+    deep.write_text("\n".join(json.dumps({**m, "image1": f"/data/x/{m['image1']}", "image2": f"/data/x/{m['image2']}"})
+                              for m in map(json.loads, man.read_text().splitlines())))
+    assert len(geo.load_set(res, deep, "net", "sift_ransac")) == 9
+
+
 def test_a_wrong_manifest_or_row_is_refused(geo, tmp_path):
     res, man = _write(tmp_path)
     lines = man.read_text().splitlines()

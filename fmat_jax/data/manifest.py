@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["PairRecord", "read_manifest", "write_manifest", "load_matches", "atomic_write_bytes"]
+__all__ = ["PairRecord", "pair_label", "read_manifest", "write_manifest", "load_matches", "atomic_write_bytes"]
 
 #: keys of a manifest line with a meaning of their own; all others go to ``PairRecord.extra``
 RESERVED_KEYS = ("image1", "image2", "F", "K1", "K2", "R", "t", "matches")
@@ -98,6 +98,12 @@ class PairRecord:
     def has_pose(self) -> bool:
         """True when ``K1``, ``K2``, ``R`` and ``t`` are all known."""
         return all(getattr(self, k) is not None for k in ("K1", "K2", "R", "t"))
+
+
+def pair_label(image1: str | os.PathLike[str], image2: str | os.PathLike[str]) -> str:
+    """How evaluations name a pair (``label`` of a results.json pair row): the last two path
+    components of each image, ``"set/a.png | set/b.png"``, the same for a relative or an absolute path."""
+    return " | ".join("/".join(Path(p).parts[-2:]) for p in (image1, image2))
 
 
 def _resolve(base: Path, value: Any, where: str, field: str) -> Path:
