@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from conftest import load_script
 
 from fmat_jax import compare, evaluation
 
@@ -188,17 +189,6 @@ def test_near_certainty_is_not_rounded_to_certainty(p, text):
     assert compare._pct(p) == text
 
 
-def _script():
-    import importlib.util
-    from pathlib import Path
-
-    spec = importlib.util.spec_from_file_location(
-        "compare_script", Path(__file__).resolve().parents[1] / "scripts" / "compare.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_script_pairs_every_file_and_names_bad_input(tmp_path, capsys):
     import json
 
@@ -210,7 +200,7 @@ def test_script_pairs_every_file_and_names_bad_input(tmp_path, capsys):
 
     good = tmp_path / "results.json"
     write(good, _table({"sift_ransac": _rows(0), "net": _rows(1), "net+MAGSAC": _rows(2)}))
-    main = _script().main
+    main = load_script("scripts/compare.py", "compare_script").main
     assert main([str(good), "--rows", "net", "--resamples", "50", "--json", str(tmp_path / "p.json")]) == 0
     out = capsys.readouterr().out
     assert f"## {good} (native)" in out and "| net |" in out and "| net+MAGSAC |" not in out
