@@ -21,7 +21,8 @@ def get_config(model: str = "e2e") -> ml_collections.ConfigDict:
     d = c.data = ml_collections.ConfigDict()
     # "synthetic" (embedded default) | "manifest" | "kitti_raw" | "fmbench"
     d.source = "synthetic"
-    # synthetic preset: kitti_stereo | kitti_odometry | tum_indoor | walkaround, or a mix "a+b"
+    # synthetic preset: kitti_stereo | kitti_odometry | tum_indoor | walkaround (| tum_indoor_rich |
+    # walkaround_rich: photograph-like textures), or a mix "a+b"
     # (half the pairs of every split from each, interleaved)
     d.preset = "kitti_stereo"
     # seed of the rendered world (train/val/test use distinct derived seeds and textures)

@@ -7,7 +7,8 @@
     python scripts/paper.py photos          # SIFT+PointCN on walkaround + tum_indoor mixed
     python scripts/paper.py generalization  # the stereo models on the odometry test set, and the reverse
     python scripts/paper.py realdata        # every trained model on ../shared/realdata (synthetic training only)
-    python scripts/paper.py all             # stereo, odometry, generalization, tum, walkaround, photos, realdata
+    python scripts/paper.py tum_rich        # the tum recipe on tum_indoor_rich (photograph-like textures)
+    python scripts/paper.py all             # stereo, odometry, generalization, tum, walkaround, photos, tum_rich, realdata
     python scripts/paper.py report          # docs/paper/: target checks, tables, figures from the runs
     python scripts/paper.py odometry tum report   # several, in the order given
     python scripts/paper.py stereo --dry_run   # print the commands, run nothing
@@ -78,6 +79,8 @@ PRESETS = {
     "walkaround": {"data.preset": "walkaround", "data.image_size": (192, 256)},
     # both 640x480 photo-like worlds mixed (half the pairs of every split from each)
     "photos": {"data.preset": "walkaround+tum_indoor", "data.image_size": (192, 256)},
+    # tum_indoor's cameras, poses and scenes with the photograph-like texture pool (docs/RESULTS.md §8.16)
+    "tum_rich": {"data.preset": "tum_indoor_rich", "data.image_size": (192, 256)},
 }
 
 CONFIGS = {
@@ -205,6 +208,9 @@ STEPS = {
     "walkaround": {"e2e_w8pt": 1600, "sift_pointcn": 800},
     # not a table of the paper: walkaround + tum_indoor mixed, for the real pairs (fountain + temple)
     "photos": {"sift_pointcn": 800},
+    # not a table of the paper: the tum chain's recipe, step for step, on tum_indoor_rich, for the
+    # real pairs (does a photograph-like texture pool move them? docs/RESULTS.md §8.16)
+    "tum_rich": {"e2e_w8pt": 800, "e2e_w8pt_long": 1600, "e2e_w8pt_long_ft2x": 300, "e2e_w8pt_long_ft2x_cons": 300},
 }
 
 
@@ -692,7 +698,8 @@ def main(argv=None) -> int:
     r = Runner(a.dry_run, a.reeval, a.python, a.train_only)
     todo = []
     for what in a.what:
-        todo += ["stereo", "odometry", "generalization", "tum", "walkaround", "photos", "realdata"] if what == "all" else [what]
+        todo += (["stereo", "odometry", "generalization", "tum", "walkaround", "photos", "tum_rich", "realdata"]
+                 if what == "all" else [what])
     if a.train_only:
         if any(w == "report" for w in todo):
             p.error("--train_only trains tables; 'report' reads evaluations: run it without --train_only")

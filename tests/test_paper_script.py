@@ -216,6 +216,18 @@ def test_eval_rows_and_fine_tune_overrides(paper):
                 assert names.index(paper.FINETUNE[row][0]) < names.index(row), (table, row)
 
 
+def test_tum_rich_is_the_tum_recipe_on_the_rich_world(paper):
+    """The texture A/B of docs/RESULTS.md §8.16: every tum_rich run has the same overrides as the
+    tum run of the same name, except the preset and the run it starts from."""
+    assert list(paper.STEPS["tum_rich"]) == ["e2e_w8pt", "e2e_w8pt_long", "e2e_w8pt_long_ft2x", "e2e_w8pt_long_ft2x_cons"]
+    for row in paper.STEPS["tum_rich"]:
+        a, b = paper.train_overrides("tum", row), paper.train_overrides("tum_rich", row)
+        assert b.pop("data.preset") == "tum_indoor_rich" and a.pop("data.preset") == "tum_indoor"
+        if "train.init_from" in a:
+            assert b.pop("train.init_from") == a.pop("train.init_from").replace("/tum/", "/tum_rich/")
+        assert a == b, row
+
+
 def test_start_step_of_fine_tune_chains(paper):
     assert paper.start_step("odometry", "e2e_w8pt") == 0
     assert paper.start_step("odometry", "e2e_w8pt_ft2x") == 2800

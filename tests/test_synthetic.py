@@ -5,6 +5,7 @@ Fast tests render at image_scale 0.1-0.5; the native-resolution SIFT check is ma
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -315,6 +316,86 @@ class TestTextures:
         assert not np.array_equal(a, T.procedural_texture("bricks", 6, 64))
         with pytest.raises(ValueError, match="kind"):
             T.procedural_texture("marble", 0)
+
+
+class TestRichTextures:
+    """The photograph-like ``"rich"`` texture set and the ``*_rich`` presets."""
+
+    @pytest.fixture(scope="class")
+    @classmethod
+    def photos(cls):
+        return [cv2.resize(T._load_photo(n), (64, 64), interpolation=cv2.INTER_AREA) for n in T.PHOTO_SPLITS["val"]]
+
+    @pytest.mark.parametrize("kind", T.RICH_KINDS)
+    def test_valid_and_deterministic(self, kind, photos):
+        a = T.rich_texture(kind, 3, photos, 64)
+        assert a.shape == (64, 64) and a.dtype == np.float32
+        assert a.min() >= 0.0 and a.max() <= 1.0
+        assert abs(a.mean() - 0.5) < 0.03 and 0.12 < a.std() < 0.2
+        assert np.array_equal(a, T.rich_texture(kind, 3, photos, 64))
+        assert not np.array_equal(a, T.rich_texture(kind, 4, photos, 64))
+
+    @pytest.mark.parametrize("kind", [k for k in T.RICH_KINDS if k != "collage"])
+    def test_periodic_kinds_tile(self, kind, photos):
+        """Across the wrap seam the texture changes no more than between neighbouring columns
+        (rows) inside it; a texture cut from a larger one would jump there."""
+        a = T.rich_texture(kind, 7, photos, 128).astype(np.float64)
+        inner_x = np.mean(np.abs(np.diff(a, axis=1)))
+        inner_y = np.mean(np.abs(np.diff(a, axis=0)))
+        assert np.mean(np.abs(a[:, 0] - a[:, -1])) < 1.35 * inner_x
+        assert np.mean(np.abs(a[0] - a[-1])) < 1.35 * inner_y
+        cut = a[:, :100]  # the control: a non-periodic crop jumps at its seam
+        assert np.mean(np.abs(cut[:, 0] - cut[:, -1])) > 1.35 * inner_x
+    @pytest.mark.parametrize("kind", [k for k in T.RICH_KINDS if k != "collage"])
+    def test_no_line_along_the_tile_border(self, kind, photos):
+        """No straight line where the tile wraps (e.g. a joint drawn where a stone is cut by the
+        border): after a high-pass, the border rows and columns are as bright on average as the
+        others. (A first version of the cobbles, which gave each copy of a seed its own stone,
+        had z = 2.7-6.7 here; the kinds now reach at most 2.05.)"""
+        a = T.rich_texture(kind, 8, photos, 256).astype(np.float64)
+        hp = a - T._wrap_blur(a.astype(np.float32), 3.0)
+        for prof in (hp.mean(axis=0), hp.mean(axis=1)):
+            z = np.abs(prof[[0, -1]] - prof.mean()) / prof.std()
+            assert z.max() < 2.5, z
+
+    def test_bad_input(self, photos):
+        with pytest.raises(ValueError, match="rich texture kind"):
+            T.rich_texture("marble", 0, photos)
+        with pytest.raises(ValueError, match="collage.*photo"):
+            T.rich_texture("collage", 0, [])
+        with pytest.raises(ValueError, match="texture_set"):
+            T.texture_pool("val", "fancy")
+        with pytest.raises(ValueError, match="texture_set"):
+            dataclasses.replace(S.PRESETS["tum_indoor"], texture_set="fancy")
+
+    def test_rich_pool_extends_the_base_pool(self):
+        base = [t.name for t in T.texture_pool("val")]
+        rich = T.texture_pool("val", "rich")
+        names = [t.name for t in rich]
+        assert names[: len(base)] == base
+        extra = names[len(base):]
+        assert extra[: len(T.PHOTO_SPLITS["val"])] == [f"photo_zoom:{n}" for n in T.PHOTO_SPLITS["val"]]
+        assert sorted({n.split(":")[0] for n in extra[len(T.PHOTO_SPLITS["val"]):]}) == sorted(T.RICH_KINDS)
+        for t in rich[len(base):]:
+            assert t.periodic == (not t.name.startswith(("collage", "photo_zoom")))
+            assert len(t.levels) == T.NUM_LEVELS and t.levels[0].shape == (T.TEXTURE_SIZE,) * 2
+        # the rich additions of the three splits are disjoint too (split-specific seeds and photos)
+        seen = {s: {t.name for t in T.texture_pool(s, "rich")} - {t.name for t in T.texture_pool(s)}
+                for s in ("val", "test")}
+        assert not seen["val"] & seen["test"]
+
+    @pytest.mark.parametrize("name", ["tum_indoor", "walkaround"])
+    def test_rich_preset_keeps_the_geometry(self, name):
+        rich = S.get_preset(f"{name}_rich")
+        assert rich.texture_set == "rich" and S.get_preset(name).texture_set == "base"
+        g0, g1 = S.pair_geometry(name, 4, 2), S.pair_geometry(rich, 4, 2)
+        for k in ("K1", "K2", "R", "t", "F"):
+            np.testing.assert_array_equal(g0[k], g1[k])
+        a = S.render_pair(name, 4, 2, "val", image_scale=0.2, max_points=50, num_queries=50)
+        b = S.render_pair(rich, 4, 2, "val", image_scale=0.2, max_points=50, num_queries=50)
+        assert b["preset"] == f"{name}_rich"
+        assert not np.array_equal(a["image1"], b["image1"])  # different textures on the surfaces
+        assert _sed(b["F"], b["points1"], b["points2"]).max() < 1e-6
 
 
 class TestRenderSet:

@@ -137,6 +137,11 @@ class Preset:
     vignetting_strength: tuple[float, float] = (0.05, 0.3)  # fall-off at the corners
     motion_blur_prob: float = 0.0
     motion_blur_px: tuple[float, float] = (1.0, 6.0)  # length of the linear blur kernel
+    # texture pool: "base", or "rich" (adds photograph-like textures; fmat_jax.data.textures)
+    texture_set: str = "base"
+    # name that seeds the random streams (calibration, pose, scene); "" = ``name``. A variant that
+    # keeps its base's name here sees the same cameras and poses as its base.
+    seed_name: str = ""
     description: str = ""
 
     def __post_init__(self) -> None:
@@ -159,6 +164,10 @@ class Preset:
             raise ValueError(
                 f"Preset {self.name!r}: expected 0 <= orbit_angle low <= high <= 40 deg and 0 < orbit_distance "
                 f"low <= high; got {self.orbit_angle}, {self.orbit_distance}"
+            )
+        if self.texture_set not in _textures.TEXTURE_SETS:
+            raise ValueError(
+                f"Preset {self.name!r}: texture_set must be one of {_textures.TEXTURE_SETS}, got {self.texture_set!r}"
             )
         if self.width < 8 or self.height < 8 or self.focal <= 0 or self.pairs_per_drive < 1:
             raise ValueError(
@@ -245,6 +254,21 @@ PRESETS: dict[str, Preset] = {
 }
 
 
+# The same worlds with photograph-like textures (docs/RESULTS.md §8.16): the same random streams
+# (seed_name), so every pair has the same cameras and pose as in the base preset; the scene's shapes
+# come from the same stream too, but each surface draws its texture from the larger pool.
+for _base in ("tum_indoor", "walkaround"):
+    PRESETS[f"{_base}_rich"] = dataclasses.replace(
+        PRESETS[_base],
+        name=f"{_base}_rich",
+        texture_set="rich",
+        seed_name=_base,
+        description=PRESETS[_base].description
+        + "; photograph-like textures (dead leaves, photo collages, masonry, cobbles, fine grain)",
+    )
+del _base
+
+
 def get_preset(preset: str | Preset) -> Preset:
     """Returns ``PRESETS[preset]`` for a name (ValueError naming the known presets otherwise) or
     the preset itself."""
@@ -319,7 +343,7 @@ def _check_ids(seed: int, index: int) -> None:
 
 def _drive_calibration(p: Preset, seed: int, drive: int) -> dict[str, Any]:
     """Per-drive intrinsics (native pixels) and, for a stereo rig, the rig pose."""
-    rng = np.random.default_rng(_seed_sequence(p.name, seed, 0, drive))
+    rng = np.random.default_rng(_seed_sequence(p.seed_name or p.name, seed, 0, drive))
     f = p.focal * (1.0 + rng.uniform(-p.focal_jitter, p.focal_jitter))
     cx = (p.width - 1) / 2.0 + p.principal_offset[0] + rng.uniform(-p.pp_jitter, p.pp_jitter)
     cy = (p.height - 1) / 2.0 + p.principal_offset[1] + rng.uniform(-p.pp_jitter, p.pp_jitter)
@@ -425,7 +449,7 @@ def pair_geometry(preset: str | Preset, seed: int, index: int, image_scale: floa
 
 
 def _pair_rngs(p: Preset, seed: int, index: int) -> dict[str, np.random.Generator]:
-    children = _seed_sequence(p.name, seed, 1, index).spawn(4)
+    children = _seed_sequence(p.seed_name or p.name, seed, 1, index).spawn(4)
     return {k: np.random.default_rng(c) for k, c in zip(("pose", "scene", "photo", "points"), children)}
 
 
@@ -1096,7 +1120,8 @@ def _render_scene(p: Preset, seed: int, index: int, geo: Mapping[str, Any], pool
     K1, K2, R, t = geo["K1"], geo["K2"], geo["R"], geo["t"]
     rngs = _pair_rngs(p, seed, index)
     # draw 0 is the pair's scene stream (every set rendered before redraws existed is unchanged)
-    srng = rngs["scene"] if attempt == 0 else np.random.default_rng(_seed_sequence(p.name, seed, 2, index, attempt))
+    srng = (rngs["scene"] if attempt == 0
+            else np.random.default_rng(_seed_sequence(p.seed_name or p.name, seed, 2, index, attempt)))
     if p.scene == "street":
         scene, world_to_cam1 = _street_scene(p, srng, len(pool))
     elif p.scene == "object":
@@ -1193,7 +1218,7 @@ def render_pair(
     _check_ids(seed, index)
     if max_points < 1 or num_queries < 1:
         raise ValueError(f"render_pair: max_points and num_queries must be >= 1, got {max_points}, {num_queries}")
-    pool = _textures.texture_pool(texture_split)
+    pool = _textures.texture_pool(texture_split, p.texture_set)
     geo = pair_geometry(p, seed, index, image_scale)
     size = geo["size"]
     K1, K2, R, t = geo["K1"], geo["K2"], geo["R"], geo["t"]
