@@ -1145,6 +1145,10 @@ def evaluate(
             note(f"{name}: the network was compiled for {n} input shapes during the per-pair loop (expected 1).")
 
     results: dict[str, Any] = {
+        # when and on what this ran (the ms/pair columns depend on it; paper.py report prints it)
+        "written_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "machine": {"jax": jax.__version__, "backend": jax.default_backend(), "devices": jax.device_count(),
+                    "cpu_count": os.cpu_count()},
         "title": f"{data_name} ({len(records)} pairs)" + (f", runs: {', '.join(r[0] for r in runs)}" if runs else
                                                           ", no trained run"),
         "data": {"manifest": str(manifest) if manifest is not None else None,

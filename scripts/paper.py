@@ -614,6 +614,18 @@ def _steps_cell(root: Path, table: str, row: str) -> str:
     return f"`{row}` {done}{extra}" + ("" if done >= planned else f" (of {planned} planned)")
 
 
+def evaluated_line(results: dict, path: Path) -> str:
+    """When and on what machine an evaluation ran (``results.json``'s ``written_utc`` / ``machine``;
+    older files lack them: then the file's modification time, said as such)."""
+    m = results.get("machine")
+    where = (f" on {m.get('backend')} ({m.get('devices')} device(s), {m.get('cpu_count')} CPU cores, "
+             f"jax {m.get('jax')})" if isinstance(m, dict) else "")
+    if results.get("written_utc"):
+        return f"Evaluated {results['written_utc']}{where}."
+    mtime = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(path.stat().st_mtime))
+    return f"Evaluated before dates were recorded (results.json modified {mtime})."
+
+
 def report(root: Path = ROOT, out: Path | None = None) -> Path:
     """Write ``docs/paper/README.md`` (target checks + every results.md) and its figures.
 
@@ -639,7 +651,7 @@ def report(root: Path = ROOT, out: Path | None = None) -> Path:
             continue
         results = json.loads(rj.read_text())
         key = title.replace("generalization: ", "gen_")
-        lines += [f"## {title}", ""]
+        lines += [f"## {title}", "", evaluated_line(results, rj), ""]
         if title in STEPS:
             lines += ["Training steps (batch 8): " + ", ".join(_steps_cell(root, title, r) for r in STEPS[title]), ""]
             lines += ["Targets:", ""] + target_lines(results)

@@ -86,6 +86,12 @@ def test_writes_tables_json_and_pictures_with_every_row(evaluated):
     # the network was compiled for one input shape during the per-pair loop, whatever the sizes
     assert saved["runs"][0]["compiled_sizes_batch1"] == 1
     assert saved["runs"][0]["name"] == "tiny" and saved["runs"][0]["step"] == 0
+    # when and on what it ran, for the ms/pair columns
+    import datetime
+
+    written = datetime.datetime.strptime(saved["written_utc"], "%Y-%m-%dT%H:%M:%SZ")
+    assert abs((datetime.datetime.now(datetime.timezone.utc).replace(tzinfo=None) - written).total_seconds()) < 3600
+    assert saved["machine"]["backend"] == "cpu" and saved["machine"]["devices"] == jax.device_count()
 
 
 def test_every_method_is_paired_against_sift_ransac(evaluated):

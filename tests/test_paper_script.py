@@ -146,7 +146,14 @@ def test_report_from_a_finished_eval(paper, tmp_path):
     (d / "pictures" / "native").mkdir(parents=True)
     base = {"M_ED": 2.0, "M_ED_median": 1.0, "M_EA": 1.0, "EA_coverage_points": 0.5,
             "recall@0.01": 0.5, "recall@0.05": 0.9}
-    (d / "results.json").write_text(json.dumps(_results({"sift_ransac": base, "e2e_w8pt": base})))
+    stamped = {**_results({"sift_ransac": base, "e2e_w8pt": base}), "written_utc": "2026-12-18T04:00:00Z",
+               "machine": {"jax": "0.10.2", "backend": "cpu", "devices": 1, "cpu_count": 2}}
+    (d / "results.json").write_text(json.dumps(stamped))
+    # an evaluation from before the dates were recorded: the report says so, with the file's time
+    old = tmp_path / "runs" / "paper" / "odometry" / "eval_test"
+    old.mkdir(parents=True)
+    (old / "results.json").write_text(json.dumps(_results({"sift_ransac": base})))
+    (old / "results.md").write_text("# Evaluation: y\n")
     (d / "results.md").write_text("# Evaluation: x\n\n## Resolution: native\n\n| a |\n")
     cv2.imwrite(str(d / "pictures" / "native" / "pair000_e2e_w8pt_ft2x.png"), np.zeros((100, 3000, 3), np.uint8))
     run = tmp_path / "runs" / "paper" / "stereo" / "e2e_w8pt"
@@ -164,7 +171,9 @@ def test_report_from_a_finished_eval(paper, tmp_path):
     assert f"`e2e_w8pt` 20 (of {paper.STEPS['stereo']['e2e_w8pt']} planned)" in text
     assert "`e2e_w8pt_ft2x` 300 after `e2e_w8pt`, at 2x" in text
     assert f"`deepf` {paper.STEPS['stereo']['deepf']} (not trained yet)" in text
-    assert "best E2E vs SIFT+RANSAC" in text and "Not evaluated yet" in text  # odometry/tum missing
+    assert "best E2E vs SIFT+RANSAC" in text and "Not evaluated yet" in text  # tum missing
+    assert "Evaluated 2026-12-18T04:00:00Z on cpu (1 device(s), 2 CPU cores, jax 0.10.2)." in text
+    assert "Evaluated before dates were recorded (results.json modified 20" in text
     pic = cv2.imread(str(path.parent / "stereo_pair000_e2e_w8pt_ft2x.jpg"))
     assert pic is not None and pic.shape[1] == 800
     assert (path.parent / "stereo_val_curves.png").is_file()
