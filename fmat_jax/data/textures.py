@@ -290,7 +290,7 @@ def _tex_dead_leaves(rng: np.random.Generator, s: int, photos: list[np.ndarray])
     rmin, rmax = rng.uniform(2.0, 5.0), rng.uniform(60.0, 160.0)
     for _ in range(int(rng.integers(1500, 3000))):
         m = _leaf_mask(rng, s, _leaf_radius(rng, rmin, rmax))
-        # each leaf: a gray level with a gentle gradient, or fine noise of its own
+        # each leaf: one flat gray level (the grain and shading come after)
         img[m] = rng.uniform(0.0, 1.0) + 0.05 * rng.standard_normal()
     return _grain_and_shading(rng, _wrap_blur(img.astype(np.float32), 0.6))
 
