@@ -272,7 +272,9 @@ def test_overrides_switch_on_the_consensus_head(trained_run, test_pair):
                                                   jax.random.fold_in(jax.random.PRNGKey(0), 0), hypotheses=16,
                                                   threshold=3.0, top=2, refine_iters=1)
     np.testing.assert_allclose(out["F"][0], np.asarray(F_ref), atol=1e-5)
-    np.testing.assert_allclose(out["weights_final"][0], np.asarray(w_ref), atol=1e-5)
+    # float32, jitted inside the network vs eagerly here: a few ulp apart after the SVDs (1.2e-5 on
+    # an AMD EPYC); a different head or key would differ by O(1)
+    np.testing.assert_allclose(out["weights_final"][0], np.asarray(w_ref), rtol=1e-4, atol=1e-5)
     plain = load_predictor(workdir)
     assert plain.config.model.get("consensus_hypotheses", 0) == 0  # the saved config is untouched
 
