@@ -981,6 +981,21 @@ def _sizes_header(pairs_sizes: Sequence[tuple[tuple[int, int], tuple[int, int]]]
 # ----------------------------------------------------------------------------- the run
 
 
+def _cpu_model() -> str:
+    """The host CPU's model name (Linux ``/proc/cpuinfo``; else ``platform.processor()``, which may be
+    empty): float32 training and timings differ between CPUs, so results record it."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor()
+
+
 def evaluate(
     config: ml_collections.ConfigDict,
     workdir: str | os.PathLike | None = None,
@@ -1148,7 +1163,7 @@ def evaluate(
         # when and on what this ran (the ms/pair columns depend on it; paper.py report prints it)
         "written_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "machine": {"jax": jax.__version__, "backend": jax.default_backend(), "devices": jax.device_count(),
-                    "cpu_count": os.cpu_count()},
+                    "cpu_count": os.cpu_count(), "cpu": _cpu_model()},
         "title": f"{data_name} ({len(records)} pairs)" + (f", runs: {', '.join(r[0] for r in runs)}" if runs else
                                                           ", no trained run"),
         "data": {"manifest": str(manifest) if manifest is not None else None,

@@ -618,8 +618,8 @@ def evaluated_line(results: dict, path: Path) -> str:
     """When and on what machine an evaluation ran (``results.json``'s ``written_utc`` / ``machine``;
     older files lack them: then the file's modification time, said as such)."""
     m = results.get("machine")
-    where = (f" on {m.get('backend')} ({m.get('devices')} device(s), {m.get('cpu_count')} CPU cores, "
-             f"jax {m.get('jax')})" if isinstance(m, dict) else "")
+    where = (f" on {m.get('backend')} ({m.get('devices')} device(s), {m.get('cpu_count')} CPU cores"
+             + (f" of {m['cpu']}" if m.get("cpu") else "") + f", jax {m.get('jax')})" if isinstance(m, dict) else "")
     if results.get("written_utc"):
         return f"Evaluated {results['written_utc']}{where}."
     mtime = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(path.stat().st_mtime))

@@ -92,6 +92,7 @@ def test_writes_tables_json_and_pictures_with_every_row(evaluated):
     written = datetime.datetime.strptime(saved["written_utc"], "%Y-%m-%dT%H:%M:%SZ")
     assert abs((datetime.datetime.now(datetime.timezone.utc).replace(tzinfo=None) - written).total_seconds()) < 3600
     assert saved["machine"]["backend"] == "cpu" and saved["machine"]["devices"] == jax.device_count()
+    assert isinstance(saved["machine"]["cpu"], str)
 
 
 def test_every_method_is_paired_against_sift_ransac(evaluated):

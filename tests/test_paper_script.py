@@ -147,7 +147,8 @@ def test_report_from_a_finished_eval(paper, tmp_path):
     base = {"M_ED": 2.0, "M_ED_median": 1.0, "M_EA": 1.0, "EA_coverage_points": 0.5,
             "recall@0.01": 0.5, "recall@0.05": 0.9}
     stamped = {**_results({"sift_ransac": base, "e2e_w8pt": base}), "written_utc": "2026-12-18T04:00:00Z",
-               "machine": {"jax": "0.10.2", "backend": "cpu", "devices": 1, "cpu_count": 2}}
+               "machine": {"jax": "0.10.2", "backend": "cpu", "devices": 1, "cpu_count": 2,
+                                                       "cpu": "AMD EPYC"}}
     (d / "results.json").write_text(json.dumps(stamped))
     # an evaluation from before the dates were recorded: the report says so, with the file's time
     old = tmp_path / "runs" / "paper" / "odometry" / "eval_test"
@@ -172,7 +173,7 @@ def test_report_from_a_finished_eval(paper, tmp_path):
     assert "`e2e_w8pt_ft2x` 300 after `e2e_w8pt`, at 2x" in text
     assert f"`deepf` {paper.STEPS['stereo']['deepf']} (not trained yet)" in text
     assert "best E2E vs SIFT+RANSAC" in text and "Not evaluated yet" in text  # tum missing
-    assert "Evaluated 2026-12-18T04:00:00Z on cpu (1 device(s), 2 CPU cores, jax 0.10.2)." in text
+    assert "Evaluated 2026-12-18T04:00:00Z on cpu (1 device(s), 2 CPU cores of AMD EPYC, jax 0.10.2)." in text
     assert "Evaluated before dates were recorded (results.json modified 20" in text
     pic = cv2.imread(str(path.parent / "stereo_pair000_e2e_w8pt_ft2x.jpg"))
     assert pic is not None and pic.shape[1] == 800
