@@ -304,6 +304,16 @@ def _tex_collage(rng: np.random.Generator, s: int, photos: list[np.ndarray]) -> 
     return _grain_and_shading(rng, img)
 
 
+def _joint_distance(label: np.ndarray) -> np.ndarray:
+    """Distance (px) of every pixel of a periodic ``(s, s)`` label image to the nearest joint (a
+    pixel whose label differs from its upper or left neighbour, wrapped), measured on the torus so
+    that the result tiles."""
+    s = label.shape[0]
+    edges = (label != np.roll(label, 1, axis=0)) | (label != np.roll(label, 1, axis=1))
+    dist = cv2.distanceTransform(np.pad((~edges).astype(np.uint8), s // 4, mode="wrap"), cv2.DIST_L2, 3)
+    return dist[s // 4 : -(s // 4), s // 4 : -(s // 4)]
+
+
 def _tex_masonry(rng: np.random.Generator, s: int, photos: list[np.ndarray]) -> np.ndarray:
     """Irregular ashlar: courses of random height, blocks of random width, per-block tone and
     grain, bevelled (darker) edges and mortar joints; periodic in both directions."""
@@ -330,11 +340,7 @@ def _tex_masonry(rng: np.random.Generator, s: int, photos: list[np.ndarray]) -> 
             label[y : y + h, cols] = len(tone) - 1
             x += w
         y += h
-    edges = np.zeros((s, s), bool)  # joints: label changes (wrapped, so the joints tile)
-    edges |= label != np.roll(label, 1, axis=0)
-    edges |= label != np.roll(label, 1, axis=1)
-    dist = cv2.distanceTransform(np.pad((~edges).astype(np.uint8), s // 4, mode="wrap"), cv2.DIST_L2, 3)
-    dist = dist[s // 4 : -(s // 4), s // 4 : -(s // 4)]
+    dist = _joint_distance(label)
     img = np.asarray(tone)[label] + 0.12 * _fbm(rng, s, beta=0.8)
     bevel = rng.uniform(2.0, 6.0)
     img = img * (1.0 - 0.35 * np.exp(-dist / bevel))
@@ -361,9 +367,7 @@ def _tex_cobbles(rng: np.random.Generator, s: int, photos: list[np.ndarray]) -> 
     lab = cell[lab[s : 2 * s, s : 2 * s]]
     tone = np.clip(rng.normal(0.5, 0.18, size=s * s), 0.05, 0.95)
     stone = tone[lab]
-    edges = (lab != np.roll(lab, 1, 0)) | (lab != np.roll(lab, 1, 1))
-    dist = cv2.distanceTransform(np.pad((~edges).astype(np.uint8), s // 4, mode="wrap"), cv2.DIST_L2, 3)
-    dist = dist[s // 4 : -(s // 4), s // 4 : -(s // 4)]
+    dist = _joint_distance(lab)
     joint = rng.uniform(1.0, 4.0)
     img = stone * (1.0 - 0.5 * np.exp(-dist / rng.uniform(2.0, 8.0))) + 0.1 * _fbm(rng, s, beta=0.8)
     img[dist < joint] = rng.uniform(0.05, 0.4)
