@@ -322,8 +322,7 @@ class TestRichTextures:
     """The photograph-like ``"rich"`` texture set and the ``*_rich`` presets."""
 
     @pytest.fixture(scope="class")
-    @classmethod
-    def photos(cls):
+    def photos(self):
         return [cv2.resize(T._load_photo(n), (64, 64), interpolation=cv2.INTER_AREA) for n in T.PHOTO_SPLITS["val"]]
 
     @pytest.mark.parametrize("kind", T.RICH_KINDS)
@@ -346,6 +345,7 @@ class TestRichTextures:
         assert np.mean(np.abs(a[0] - a[-1])) < 1.35 * inner_y
         cut = a[:, :100]  # the control: a non-periodic crop jumps at its seam
         assert np.mean(np.abs(cut[:, 0] - cut[:, -1])) > 1.35 * inner_x
+
     @pytest.mark.parametrize("kind", [k for k in T.RICH_KINDS if k != "collage"])
     def test_no_line_along_the_tile_border(self, kind, photos):
         """No straight line where the tile wraps (e.g. a joint drawn where a stone is cut by the
