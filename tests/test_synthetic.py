@@ -322,7 +322,8 @@ class TestRichTextures:
     """The photograph-like ``"rich"`` texture set and the ``*_rich`` presets."""
 
     @pytest.fixture(scope="class")
-    def photos(self):
+    @classmethod  # pytest 9 deprecates class-scoped fixtures as instance methods
+    def photos(cls):
         return [cv2.resize(T._load_photo(n), (64, 64), interpolation=cv2.INTER_AREA) for n in T.PHOTO_SPLITS["val"]]
 
     @pytest.mark.parametrize("kind", T.RICH_KINDS)
