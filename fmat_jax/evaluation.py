@@ -46,7 +46,7 @@ An interrupted evaluation loses nothing: every finished pair's rows are appended
 the pairs that are missing; the file is removed once ``results.json`` is written. Any change to the
 evaluation starts it afresh (``config.eval.resume = False`` always does).
 
-Metric definitions: ``/work/shared/design/PROTOCOL.md`` ("Metrics"); conventions (``x2ᵀ F x1 = 0``,
+Metric definitions: :mod:`fmat_jax.metrics` and ``docs/RESULTS.md`` ("Protocol"); conventions (``x2ᵀ F x1 = 0``,
 pixel centres, the resize map ``S``): ``docs/ARCHITECTURE.md``.
 """
 
@@ -89,6 +89,7 @@ __all__ = [
     "compute_prior",
     "build_prior",
     "load_eval_records",
+    "check_pairs_readable",
     "load_runs",
     "native_pair",
     "input_pair",
@@ -235,10 +236,13 @@ def load_eval_records(config: ml_collections.ConfigDict, manifest: str | os.Path
     Records of a manifest that have no ``matches`` get GT correspondences built by
     :func:`fmat_jax.data.gt_matches.ensure_gt_matches` into ``<data.cache_dir>/gt_matches``
     (threshold ``data.gt_threshold``, ``data.gt_num`` points, seed ``data.seed``). Only the first
-    ``num_pairs`` (default ``config.eval.num_pairs``) are kept when it is positive.
+    ``num_pairs`` (default ``config.eval.num_pairs``) are kept when it is positive. Every image
+    and GT-match file of the kept pairs is read once here (:func:`check_pairs_readable`), so an
+    unreadable one stops the evaluation before it starts, not in the middle of it.
 
     Raises:
-      FileNotFoundError / ValueError: from the manifest reader or the data sources, naming the file.
+      FileNotFoundError / ValueError: from the manifest reader or the data sources, or an image /
+        matches file that cannot be read, naming the file.
     """
     e = _eval_settings(config)
     if manifest is not None:
@@ -257,7 +261,40 @@ def load_eval_records(config: ml_collections.ConfigDict, manifest: str | os.Path
     if not records:
         raise ValueError(f"{where}: no pairs to evaluate")
     n = int(e["num_pairs"] if num_pairs is None else num_pairs)
-    return records[:n] if n > 0 else records
+    records = records[:n] if n > 0 else records
+    check_pairs_readable(records, where)
+    return records
+
+
+def check_pairs_readable(records: Sequence[PairRecord], where: str = "pairs") -> None:
+    """Decode every image (once per file) and load every GT-match file of ``records``.
+
+    Raises:
+      ValueError: listing the unreadable files (pair index, label, field, reason), at most 10.
+    """
+    from fmat_jax.data.features import read_gray
+
+    seen: dict[Path, str | None] = {}
+    bad = []
+    for i, record in enumerate(records):
+        for field in ("image1", "image2", "matches"):
+            path = getattr(record, field)
+            if path is None:
+                continue
+            if path not in seen:
+                try:
+                    if field == "matches":
+                        load_matches(path)
+                    else:
+                        read_gray(path)
+                    seen[path] = None
+                except (OSError, ValueError) as exc:
+                    seen[path] = str(exc)
+            if seen[path] is not None:
+                bad.append(f"pair {i} ({pair_label(record.image1, record.image2)}) {field}: {seen[path]}")
+    if bad:
+        raise ValueError(f"{where}: {len(bad)} file(s) of the pairs to evaluate cannot be read; fix or remove "
+                         f"those pairs: " + "; ".join(bad[:10]) + ("; ..." if len(bad) > 10 else ""))
 
 
 # ----------------------------------------------------------------------------- PriorF
@@ -388,7 +425,7 @@ def _val_points(record: PairRecord, num_points: int) -> tuple[np.ndarray, np.nda
 
 
 def compute_prior(train: Sequence[PairRecord], val: Sequence[PairRecord], num_points: int = 40) -> PriorF:
-    """The PriorF row: the better of two constant F's of the mean training geometry (issue 7).
+    """The PriorF row: the better of two constant F's of the mean training geometry.
 
     Candidate A (``"mean_pose"``): mean intrinsics (K1, K2 averaged over the train pairs with a
     pose) with the mean relative pose — rotation: chordal mean (SVD projection of ``Σ R``);

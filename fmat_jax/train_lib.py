@@ -11,14 +11,25 @@ Everything a step does is a pure function of ``(config, step)``: parameters come
 ``config.seed``, batch ``s`` from ``(data seed, s)``. A run killed at any point and restarted
 with the same command restores its last checkpoint and replays the same batches, so it ends
 with the same parameters as an uninterrupted run.
+
+Before anything is written to the workdir, the whole config is checked (:func:`check_config`:
+every count and cadence, and the model traced abstractly at the configured input size), and the
+workdir is locked (``train.lock``, :class:`WorkdirLock`): a second process training in the same
+workdir is refused, a lock left by a killed process is taken over. A resumed run restores the
+newest checkpoint that reads back intact (damaged steps are moved to ``checkpoints/damaged/``).
+See ``docs/RELIABILITY.md``.
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno
+import fcntl
 import json
 import logging
 import math
 import os
+import socket
 import sys
 import time
 from collections.abc import Callable, Mapping
@@ -37,7 +48,7 @@ from fmat_jax.checkpoint import CheckpointStore
 from fmat_jax.data.pipeline import BatchIterator, ExampleCache, shard_batch
 from fmat_jax.data.sources import load_splits
 from fmat_jax.losses import batch_loss
-from fmat_jax.models import build_model, init_params
+from fmat_jax.models import build_model, dummy_inputs, init_params
 
 log = logging.getLogger("fmat_jax.train")
 
@@ -50,6 +61,9 @@ __all__ = [
     "make_eval_step",
     "batch_iterator",
     "train_and_evaluate",
+    "check_config",
+    "WorkdirLock",
+    "WorkdirLockedError",
     "NonFiniteLossError",
     "RESUMABLE_FIELDS",
 ]
@@ -62,13 +76,142 @@ RESUMABLE_FIELDS = (
 )
 
 # fields added after runs were made, with the value that means "as before" (resume still works)
-ADDED_FIELDS = {"train.init_from": ""}
+ADDED_FIELDS = {"train.init_from": "", "model.fc_parametrization": "paper", "model.fc_init_F": []}
 
 Batch = Mapping[str, Any]
 
 
 class NonFiniteLossError(FloatingPointError):
     """The training loss became NaN or Inf."""
+
+
+class WorkdirLockedError(RuntimeError):
+    """Another live process holds the workdir's ``train.lock``."""
+
+
+LOCK_NAME = "train.lock"
+
+
+class WorkdirLock:
+    """``<workdir>/train.lock``: held by the one process that trains in a workdir.
+
+    The file holds the holder's pid, host and start time (JSON) and is locked with
+    ``fcntl.flock``, which the kernel releases when the holder exits in any way (``kill -9``
+    included): a lock file whose lock is free is stale and is taken over (with a warning naming
+    the dead holder). On a filesystem without ``flock`` the holder's pid is checked instead
+    (same host only; a lock of another host must then be removed by hand). Released (the file
+    removed) by :meth:`release` or on leaving a ``with`` block.
+    """
+
+    def __init__(self, workdir: str | os.PathLike[str]) -> None:
+        self.path = Path(workdir) / LOCK_NAME
+        self._fd: int | None = None
+
+    def _holder(self, fd: int | None = None) -> dict[str, Any]:
+        try:
+            if fd is not None:
+                os.lseek(fd, 0, os.SEEK_SET)
+                text = os.read(fd, 4096).decode("utf-8", "replace")
+            else:
+                text = self.path.read_text(encoding="utf-8", errors="replace")
+            holder = json.loads(text)
+            return holder if isinstance(holder, dict) else {}
+        except (OSError, ValueError):
+            return {}
+
+    def _refuse(self, holder: Mapping[str, Any]) -> WorkdirLockedError:
+        who = f"pid {holder.get('pid', '?')} on {holder.get('host', '?')}, since {holder.get('started', '?')}"
+        return WorkdirLockedError(
+            f"{self.path.parent}: another process is training in this workdir ({who}; lock file {self.path}). "
+            "Two writers would interleave checkpoints and metrics.jsonl: wait for it to finish, stop it, or use "
+            "another --workdir."
+        )
+
+    def _write_self(self, fd: int) -> None:
+        me = {"pid": os.getpid(), "host": socket.gethostname(),
+              "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "argv": sys.argv[:8]}
+        os.ftruncate(fd, 0)
+        os.lseek(fd, 0, os.SEEK_SET)
+        os.write(fd, (json.dumps(me) + "\n").encode())
+        os.fsync(fd)
+
+    def _warn_stale(self, holder: Mapping[str, Any]) -> None:
+        if holder:
+            log.warning("%s: taking over a stale lock of pid %s on %s (started %s; that process is gone)",
+                        self.path, holder.get("pid"), holder.get("host"), holder.get("started"))
+
+    def acquire(self) -> WorkdirLock:
+        """Take the lock; ``WorkdirLockedError`` naming the holder when a live process has it."""
+        if self._fd is not None:
+            return self
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        for _ in range(100):
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = self._holder(fd)
+                os.close(fd)
+                raise self._refuse(holder) from None
+            except OSError as err:
+                os.close(fd)
+                if err.errno in (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL):
+                    return self._acquire_by_pid()
+                raise
+            try:  # the file we locked must still be the one at the path (a holder may have just released it)
+                same = os.stat(self.path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                same = False
+            if not same:
+                os.close(fd)
+                continue
+            self._warn_stale(self._holder(fd))
+            self._write_self(fd)
+            self._fd = fd
+            return self
+        raise WorkdirLockedError(f"{self.path}: could not take the lock (it kept being replaced)")
+
+    def _acquire_by_pid(self) -> WorkdirLock:
+        """Fallback without ``flock``: ``O_EXCL`` creation, a dead holder's file removed first."""
+        for _ in range(2):
+            try:
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
+            except FileExistsError:
+                holder = self._holder()
+                pid = holder.get("pid")
+                alive = True
+                if holder.get("host") == socket.gethostname() and isinstance(pid, int):
+                    try:
+                        os.kill(pid, 0)
+                    except ProcessLookupError:
+                        alive = False
+                    except PermissionError:
+                        alive = True
+                if alive:
+                    raise self._refuse(holder) from None
+                self._warn_stale(holder)
+                self.path.unlink(missing_ok=True)
+                continue
+            self._write_self(fd)
+            self._fd = fd
+            return self
+        raise self._refuse(self._holder())
+
+    def release(self) -> None:
+        """Remove the lock file and release the lock (no-op when not held)."""
+        if self._fd is None:
+            return
+        try:
+            self.path.unlink(missing_ok=True)  # while still locked: nobody takes over a file being removed
+        finally:
+            os.close(self._fd)
+            self._fd = None
+
+    def __enter__(self) -> WorkdirLock:
+        return self.acquire()
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.release()
 
 
 def make_mesh(devices: list[Any] | None = None) -> Mesh:
@@ -215,8 +358,103 @@ def batch_iterator(records, config: ml_collections.ConfigDict, *, train: bool, s
         cache_mb=float(d.memory_cache_mb),
         cache=cache,
         roll_deg=float(d.get("augment_roll_deg", 0.0)) if train else 0.0,
+        photometric=float(d.get("augment_photometric", 0.0)) if train else 0.0,
+        sparse_query_fraction=float(d.get("sparse_query_fraction", 0.5)),
         name=name,
     )
+
+
+# -------------------------------------------------------------------------------------------
+# config checks (before anything is written)
+
+# the per-pair metrics of make_eval_step, reduced by metrics.aggregate into the val/ names
+_EVAL_TERMS = ("M_EC", "M_ED", "M_EA", "n_inliers", "n_points", "NSGD")
+
+
+def validation_metric_names() -> list[str]:
+    """The ``val/...`` names :func:`evaluate_split` reports (candidates for ``train.best_metric``)."""
+    agg = M.aggregate({k: np.ones(1) for k in _EVAL_TERMS})
+    return sorted(f"val/{k}" for k in agg if k not in ("pairs", "failures"))
+
+
+def best_metric_mode(metric: str) -> str:
+    """``"max"`` for the validation metrics where higher is better (recall, EA coverage), else ``"min"``."""
+    return "max" if metric.startswith(("val/recall@", "val/EA_coverage")) else "min"
+
+
+def _int_field(config: ml_collections.ConfigDict, name: str, minimum: int, errors: list[str]) -> int | None:
+    section, field = name.split(".")
+    value = config[section].get(field)
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        errors.append(f"{name}: expected an integer >= {minimum}, found {value!r}")
+        return None
+    if value < minimum:
+        errors.append(f"{name}: expected an integer >= {minimum}, found {value}")
+        return None
+    return int(value)
+
+
+def _float_field(config: ml_collections.ConfigDict, name: str, low: float, high: float, errors: list[str],
+                 low_open: bool = False) -> None:
+    section, field = name.split(".")
+    value = config[section].get(field)
+    ok = isinstance(value, (int, float, np.number)) and not isinstance(value, bool) and math.isfinite(value)
+    ok = ok and (value > low if low_open else value >= low) and value <= high
+    if not ok:
+        bound = f"{'(' if low_open else '['}{low:g}, {high:g}]"
+        errors.append(f"{name}: expected a finite number in {bound}, found {value!r}")
+
+
+def check_config(config: ml_collections.ConfigDict, num_devices: int | None = None) -> None:
+    """Refuse a config that cannot train, naming every bad field, before anything is written.
+
+    Checks the counts and cadences of ``train`` (``batch_size`` >= 1 and divisible by the
+    ``num_devices`` devices, default ``jax.device_count()``; ``num_steps``, ``log_every``,
+    ``eval_every``, ``checkpoint_every``, ``keep_checkpoints``, ``num_val_pairs`` >= 1), that
+    ``train.best_metric`` is a metric validation reports, the optimizer numbers, and the sizes
+    of ``data``; then builds the model and traces its initialization abstractly
+    (``jax.eval_shape``, nothing compiled) at ``data.image_size`` with the training inputs
+    (E2E: ``data.num_query`` dense queries), which catches an input size the network cannot
+    take or a head that does not fit the query count.
+
+    Raises:
+      ValueError: listing the bad fields (what was expected, what was found).
+    """
+    errors: list[str] = []
+    batch = _int_field(config, "train.batch_size", 1, errors)
+    n_dev = int(jax.device_count() if num_devices is None else num_devices)
+    if batch is not None and batch % n_dev:
+        errors.append(f"train.batch_size: expected a multiple of the {n_dev} devices, found {batch}")
+    for name in ("train.num_steps", "train.log_every", "train.eval_every", "train.checkpoint_every",
+                 "train.keep_checkpoints", "train.num_val_pairs", "data.num_points", "data.num_sift"):
+        _int_field(config, name, 1, errors)
+    _int_field(config, "data.num_query", 0, errors)
+    _int_field(config, "optim.warmup_steps", 0, errors)
+    _float_field(config, "optim.learning_rate", 0.0, math.inf, errors)
+    _float_field(config, "optim.weight_decay", 0.0, math.inf, errors)
+    _float_field(config, "optim.end_lr_fraction", 0.0, 1.0, errors)
+    _float_field(config, "optim.clip_norm", 0.0, math.inf, errors, low_open=True)
+    metric = config.train.get("best_metric")
+    names = validation_metric_names()
+    if metric not in names:
+        errors.append(f"train.best_metric: expected one of {names}, found {metric!r}")
+    size = config.data.get("image_size")
+    if (not isinstance(size, (list, tuple)) or len(size) != 2
+            or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1 for v in size)):
+        errors.append(f"data.image_size: expected (H, W), two integers >= 1, found {size!r}")
+        size = None
+    if errors:
+        raise ValueError("config: " + "; ".join(errors))
+    try:
+        model = build_model(config.model)
+        inputs = dummy_inputs(model, tuple(int(v) for v in size), num_sift=int(config.data.num_sift),
+                              num_queries=_num_query(config) or None)
+        jax.eval_shape(model.init, jax.random.PRNGKey(0), inputs)
+    except (ValueError, TypeError) as err:
+        raise ValueError(
+            f"config: model.name={config.model.get('name')!r} cannot train at data.image_size={tuple(size)} "
+            f"with data.num_query={_num_query(config)}: {err}"
+        ) from None
 
 
 # -------------------------------------------------------------------------------------------
@@ -245,7 +483,8 @@ def _check_resume_config(saved: Mapping[str, Any], current: Mapping[str, Any], p
         details = "; ".join(f"{k}: saved {a.get(k)!r}, now {b.get(k)!r}" for k in diff[:8])
         raise ValueError(
             f"{path}: this run directory was started with a different config ({details}). "
-            f"Use a new --workdir, or the saved config (python train.py --config {path})."
+            f"Use a new --workdir, or resume with the saved config: "
+            f"python train.py --config {path} --workdir {path.parent}"
         )
 
 
@@ -301,9 +540,18 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     validation metrics every ``eval_every`` steps), ``curves.png``, ``checkpoints/`` (last
     ``keep_checkpoints`` plus the best by ``best_metric``) and ``train_summary.json``.
 
+    Before anything is written, the config is checked (:func:`check_config`), the workdir is
+    locked (:class:`WorkdirLock`), a saved ``config.json`` is compared with ``config`` and the
+    data splits are loaded: a start that fails at any of these leaves the workdir as it was. A
+    rerun of a finished run trains nothing and rewrites ``train_summary.json`` with the
+    validation metrics of its last checkpoint.
+
     Returns:
       the summary dict (final step, last validation metrics, throughput).
     Raises:
+      ValueError: a bad config (every bad field named), or one that differs from the saved
+        ``config.json`` in a field that cannot change on resume.
+      WorkdirLockedError: another live process trains in ``workdir``.
       NonFiniteLossError: the loss became NaN/Inf (the last good checkpoint is kept).
     """
     if config.train.distributed:
@@ -313,34 +561,66 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         if int(config.train.process_id) >= 0:
             kw["process_id"] = int(config.train.process_id)
         jax.distributed.initialize(**kw)
+    check_config(config)
     workdir = Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
     is_main = jax.process_index() == 0
-    cfg_path = workdir / "config.json"
-    cfg_dict = config.to_dict()
-    if cfg_path.exists():
-        _check_resume_config(json.loads(cfg_path.read_text()), cfg_dict, cfg_path)
-    if is_main:
-        tmp = cfg_path.with_suffix(".tmp")
-        tmp.write_text(config.to_json(indent=2))
-        os.replace(tmp, cfg_path)
+    created = not workdir.exists()
+    lock = WorkdirLock(workdir) if is_main else None
+    if lock is not None:
+        lock.acquire()
+    workdir.mkdir(parents=True, exist_ok=True)
+    store: CheckpointStore | None = None
+    started = False
+    try:
+        cfg_path = workdir / "config.json"
+        cfg_dict = config.to_dict()
+        if cfg_path.exists():
+            try:
+                saved_cfg = json.loads(cfg_path.read_text())
+            except ValueError as err:
+                raise ValueError(f"{cfg_path}: the saved config is not valid JSON ({err})") from None
+            _check_resume_config(saved_cfg, cfg_dict, cfg_path)
+        splits = load_splits(config.data, require=("train", "val"))
+        if is_main:
+            tmp = cfg_path.with_suffix(".tmp")
+            tmp.write_text(config.to_json(indent=2))
+            os.replace(tmp, cfg_path)
+        started = True
+        store = CheckpointStore(workdir / "checkpoints", max_to_keep=int(config.train.keep_checkpoints),
+                                best_metric=config.train.best_metric,
+                                best_mode=best_metric_mode(config.train.best_metric))
+        return _train(config, workdir, splits, store, is_main)
+    finally:
+        if store is not None:
+            store.close()
+        if lock is not None:
+            lock.release()
+        if created and not started:
+            with contextlib.suppress(OSError):
+                workdir.rmdir()  # only if empty: a failed first start leaves no folder behind
 
-    splits = load_splits(config.data, require=("train", "val"))
+
+def _train(config: ml_collections.ConfigDict, workdir: Path, splits: Mapping[str, Any], store: CheckpointStore,
+           is_main: bool) -> dict[str, Any]:
+    """The training loop of :func:`train_and_evaluate` (config checked, workdir locked, store open)."""
     model = build_model(config.model)
     num_steps = int(config.train.num_steps)
     tx = make_optimizer(config.optim, num_steps)
     mesh = make_mesh()
     repl = NamedSharding(mesh, P())
     data_sharding = NamedSharding(mesh, P("data"))
-    if int(config.train.batch_size) % mesh.size:
-        raise ValueError(f"train.batch_size {config.train.batch_size} must be divisible by the {mesh.size} devices")
 
     state = jax.jit(lambda: create_train_state(config, model, tx), out_shardings=repl)()
-    store = CheckpointStore(workdir / "checkpoints", max_to_keep=int(config.train.keep_checkpoints),
-                            best_metric=config.train.best_metric, best_mode="min")
+    cfg_dict = config.to_dict()
+    last_val: dict[str, float] = {}
     start = store.latest_step()
     if start is not None:
-        state = store.restore_latest(state)
+        # the newest step that reads back intact; damaged ones are moved to checkpoints/damaged/
+        start, state = store.restore_latest_intact(state)
+        # the validation metrics it was saved with: carried into later saves and the summary,
+        # exactly as in an uninterrupted run
+        last_val = {k: float(v) for k, v in (store.metadata(start).get("metrics") or {}).items()
+                    if k.startswith("val/") and isinstance(v, (int, float)) and not isinstance(v, bool)}
         log.info("resumed from step %d in %s", start, workdir)
     elif str(config.train.get("init_from", "") or ""):
         state = {**state, "params": jax.device_put(init_params_from(config.train.init_from, state["params"]), repl)}
@@ -365,7 +645,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
             _plot(metrics_path, workdir / "curves.png")
         return vals
 
-    last_val: dict[str, float] = {}
     bs = int(config.train.batch_size)
     pbar = _progress(config, start, num_steps) if is_main else None
     t_log, n_log = time.perf_counter(), 0
@@ -420,8 +699,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         **{k: v for k, v in last_val.items()},
     }
     if is_main:
-        (workdir / "train_summary.json").write_text(json.dumps(summary, indent=2))
-    store.close()
+        tmp = workdir / "train_summary.json.tmp"
+        tmp.write_text(json.dumps(summary, indent=2))
+        os.replace(tmp, workdir / "train_summary.json")
     return summary
 
 

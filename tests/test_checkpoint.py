@@ -6,6 +6,7 @@ from __future__ import annotations
 import inspect
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -23,7 +24,13 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # the package is used from the checkout, not installed
     sys.path.insert(0, str(ROOT))
 
-from fmat_jax.checkpoint import CheckpointStore, restore_for_inference  # noqa: E402
+from fmat_jax.checkpoint import (  # noqa: E402
+    CheckpointError,
+    CheckpointStore,
+    export_inference_checkpoint,
+    params_checksum,
+    restore_for_inference,
+)
 
 
 def _params(seed: int) -> dict:
@@ -129,7 +136,13 @@ class TestRoundTrip:
                 store.save(6, _train_state(0), metadata={"step": 1})
             with pytest.raises(ValueError, match="metadata.bad"):
                 store.save(6, _train_state(0), metadata={"bad": object()})
-        assert meta == {"step": 5, "metrics": {"val/nsgd": 0.25, "train/loss": 1.5}, "config": config}
+        state = _train_state(0)
+        rest = {k: v for k, v in state.items() if k != "params"}
+        assert meta == {
+            "step": 5, "metrics": {"val/nsgd": 0.25, "train/loss": 1.5}, "config": config,
+            "checksums": {"params": params_checksum(state["params"]), "rest": params_checksum(rest)},
+            "best_by": {"metric": "val/nsgd", "mode": "min"},
+        }
         files = list((tmp_path / "last" / "5" / "metadata").glob("metadata*"))
         assert files and json.loads(files[0].read_text())["config"] == config  # plain JSON on disk
 
@@ -242,7 +255,9 @@ class TestInference:
         for path in (run, run / "checkpoints", str(run / "checkpoints" / "best" / "1")):
             params, meta = restore_for_inference(path)  # auto: the best step
             _assert_trees_equal(params, _train_state(1)["params"])
-            assert meta == {"step": 1, "metrics": {"val/nsgd": 0.1}, "config": {"seed": 3}}
+            assert {k: meta[k] for k in ("step", "metrics", "config")} == {
+                "step": 1, "metrics": {"val/nsgd": 0.1}, "config": {"seed": 3}}
+            assert meta["checksums"]["params"] == params_checksum(_train_state(1)["params"])
         params, meta = restore_for_inference(run, which="latest")
         _assert_trees_equal(params, _train_state(2)["params"])
         assert meta["step"] == 2
@@ -270,6 +285,94 @@ class TestInference:
             restore_for_inference(empty_run, which="newest")
 
 
+def _tree_snapshot(root: Path) -> list[tuple[str, int, int]]:
+    return sorted((str(p.relative_to(root)), p.stat().st_size, p.stat().st_mtime_ns) for p in root.rglob("*"))
+
+
+def _set_read_only(root: Path, read_only: bool) -> None:
+    for path in [root, *root.rglob("*")]:
+        if path.is_dir():
+            path.chmod(0o555 if read_only else 0o755)
+        else:
+            path.chmod(0o444 if read_only else 0o644)
+
+
+class TestExport:
+    def _run(self, tmp_path: Path) -> tuple[Path, dict]:
+        rng = np.random.default_rng(0)
+        state = {
+            "params": {"conv": {"kernel": jnp.asarray(rng.normal(size=(3, 3, 16, 64)), jnp.float32)},
+                       "dense": {"kernel": jnp.asarray(rng.normal(size=(512, 256)), jnp.float32),
+                                 "bias": jnp.asarray(rng.normal(size=(256,)), jnp.float32)}},
+            "opt_state": {"mu": jnp.ones((512, 256)), "nu": jnp.ones((512, 256))},
+            "step": jnp.int32(0),
+        }
+        run = tmp_path / "run"
+        config = {"model": {"name": "e2e"}, "data": {"image_size": [32, 96]}}
+        with CheckpointStore(run / "checkpoints") as store:
+            store.save(1, state, metrics={"val/nsgd": 0.2}, metadata={"config": config, "model_name": "e2e"})
+            later = {**state, "params": jax.tree.map(lambda x: x + 1, state["params"])}
+            store.save(2, later, metrics={"val/nsgd": 0.5}, metadata={"config": config, "model_name": "e2e"})
+        return run, state
+
+    def test_round_trip_size_and_read_only_copy(self, tmp_path):
+        run, state = self._run(tmp_path)
+        out = export_inference_checkpoint(run, tmp_path / "pkg" / "model", extra_metadata={"note": "shipped"})
+        assert out == (tmp_path / "pkg" / "model").absolute()
+        params, meta = restore_for_inference(out)
+        _assert_trees_equal(params, state["params"])  # auto: the best step (1), not the latest
+        assert meta["step"] == 1 and meta["metrics"] == {"val/nsgd": 0.2} and meta["note"] == "shipped"
+        assert meta["config"] == {"model": {"name": "e2e"}, "data": {"image_size": [32, 96]}}
+        assert meta["model_name"] == "e2e"
+        assert meta["checksums"] == {"params": params_checksum(state["params"])}
+        # parameters and metadata only: no optimizer state, nothing left beside it
+        assert sorted(p.name for p in out.iterdir() if p.is_dir()) == ["metadata", "params"]
+        assert sorted(p.name for p in out.parent.iterdir()) == ["model"]
+        # about the float32 bytes of the parameters (the optimizer state is 4x more)
+        nbytes = sum(np.asarray(x).nbytes for x in jax.tree.leaves(state["params"]))
+        size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
+        assert 0.8 * nbytes < size < 1.05 * nbytes + 32 * 1024, (size, nbytes)
+        # self-contained: no file names the folder it was written in
+        for path in out.rglob("*"):
+            if path.is_file():
+                assert str(tmp_path).encode() not in path.read_bytes(), path
+        # shipped inside an installed package: a read-only copy elsewhere restores, writing nothing
+        shipped = tmp_path / "site-packages" / "fmat_models" / "model"
+        shutil.copytree(out, shipped)
+        _set_read_only(shipped.parent, True)
+        try:
+            before = _tree_snapshot(shipped.parent)
+            params, meta = restore_for_inference(shipped)
+            _assert_trees_equal(params, state["params"])
+            assert meta["step"] == 1
+            assert _tree_snapshot(shipped.parent) == before
+        finally:
+            _set_read_only(shipped.parent, False)
+
+    def test_which_overwrite_and_errors(self, tmp_path):
+        run, state = self._run(tmp_path)
+        out = tmp_path / "model"
+        export_inference_checkpoint(run / "checkpoints" / "last" / "2", out)
+        assert restore_for_inference(out)[1]["step"] == 2
+        with pytest.raises(FileExistsError, match="overwrite=True"):
+            export_inference_checkpoint(run, out)
+        export_inference_checkpoint(run, out, which="best", overwrite=True)
+        params, meta = restore_for_inference(out)
+        assert meta["step"] == 1
+        _assert_trees_equal(params, state["params"])
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["model", "run"]  # no temporary left
+        (tmp_path / "notes").mkdir()
+        (tmp_path / "notes" / "a.txt").write_text("x")
+        with pytest.raises(FileExistsError, match="not a checkpoint step directory"):
+            export_inference_checkpoint(run, tmp_path / "notes", overwrite=True)
+        assert (tmp_path / "notes" / "a.txt").read_text() == "x"
+        with pytest.raises(ValueError, match="reserved"):
+            export_inference_checkpoint(run, tmp_path / "m2", extra_metadata={"checksums": {}})
+        with pytest.raises(FileNotFoundError, match="does not exist"):
+            export_inference_checkpoint(tmp_path / "nowhere", tmp_path / "m3")
+        assert not (tmp_path / "m2").exists() and not (tmp_path / "m3").exists()
+
+
 def _kill_state(step):
     """The state the kill-test child saves at `step` (its source is copied into the child)."""
     return {
@@ -285,12 +388,12 @@ import numpy as np
 from orbax.checkpoint.path import atomicity
 from fmat_jax.checkpoint import CheckpointStore
 
-KILL_STEP = 3
+KILL_STEP, KILL_FOLDER = 3, sys.argv[2]  # the save of KILL_FOLDER/3 ("last" or "best") is cut
 original_finalize = atomicity.AtomicRenameTemporaryPath.finalize
 
 async def finalize_then_hang(self):
     final = self.get_final()
-    if final.name == str(KILL_STEP) and final.parent.name == "last":
+    if final.name == str(KILL_STEP) and final.parent.name == KILL_FOLDER:
         # Every item of step 3 is written into the temporary directory; the rename is next.
         print("FINALIZING", self.get(), flush=True)
         time.sleep(300)
@@ -305,8 +408,8 @@ for step in range(1, 10):
 """
 
 
-def test_sigkill_during_save_keeps_previous_checkpoint(tmp_path):
-    """SIGKILL after all of step 3 is written but before its rename: steps 1-2 stay restorable."""
+def _kill_child_during_save(tmp_path: Path, folder: str) -> tuple[Path, list[str]]:
+    """Run the kill child, SIGKILL it while the save of ``<folder>/3`` is being finalized."""
     script = tmp_path / "child.py"
     child_source = textwrap.dedent(_KILL_CHILD)
     marker = "store = CheckpointStore("
@@ -317,7 +420,7 @@ def test_sigkill_during_save_keeps_previous_checkpoint(tmp_path):
     lines = []
     with open(stderr_path, "w") as stderr:
         proc = subprocess.Popen(
-            [sys.executable, str(script), str(ckpt)],
+            [sys.executable, str(script), str(ckpt), folder],
             stdout=subprocess.PIPE, stderr=stderr, text=True, env=_child_env(),
         )
         try:
@@ -337,6 +440,12 @@ def test_sigkill_during_save_keeps_previous_checkpoint(tmp_path):
         f"child did not reach the save of step 3: {lines}\n{stderr_path.read_text()[-3000:]}"
     )
     assert lines[:2] == ["SAVED 1", "SAVED 2"]
+    return ckpt, lines
+
+
+def test_sigkill_during_save_keeps_previous_checkpoint(tmp_path):
+    """SIGKILL after all of step 3 is written but before its rename: steps 1-2 stay restorable."""
+    ckpt, _ = _kill_child_during_save(tmp_path, "last")
     listing = sorted(os.listdir(ckpt / "last"))
     tmp_dirs = [name for name in listing if ".orbax-checkpoint-tmp" in name]
     assert tmp_dirs and tmp_dirs[0].startswith("3."), f"expected the half-written step 3, found {listing}"
@@ -352,6 +461,204 @@ def test_sigkill_during_save_keeps_previous_checkpoint(tmp_path):
     params, meta = restore_for_inference(ckpt)
     _assert_trees_equal(params, _kill_state(3)["params"])
     assert meta["step"] == 3
+
+
+def test_sigkill_during_best_save_repairs_best(tmp_path):
+    """SIGKILL after last/3 is saved, while best/3 (a better step) is being finalized: best/ is
+    behind. Inference serves step 3 anyway; the next writable open copies it into best/."""
+    ckpt, _ = _kill_child_during_save(tmp_path, "best")
+    assert (ckpt / "last" / "3").is_dir()
+    assert any(".orbax-checkpoint-tmp" in p.name for p in (ckpt / "best").iterdir())
+    assert sorted(p.name for p in (ckpt / "best").iterdir() if p.name.isdigit()) == ["2"]
+    before = sorted(str(p) for p in ckpt.rglob("*"))
+    params, meta = restore_for_inference(ckpt)  # read-only: the better step 3 of last/
+    _assert_trees_equal(params, _kill_state(3)["params"])
+    assert meta["step"] == 3
+    assert sorted(str(p) for p in ckpt.rglob("*")) == before  # and nothing changed on disk
+    with CheckpointStore(ckpt, max_to_keep=2) as store:
+        assert store.best_step() == 3 and store.best_value() == pytest.approx(1 / 3)
+        assert store.all_steps("best") == [3]
+        _assert_trees_equal(store.restore_best(_kill_state(0)), _kill_state(3))
+        assert not [p for p in (ckpt / "best").iterdir() if ".orbax-checkpoint-tmp" in p.name]
+        store.save(4, _kill_state(4), metrics={"val/nsgd": 0.5})  # worse: best stays
+        store.save(5, _kill_state(5), metrics={"val/nsgd": 0.2})
+        assert store.all_steps("best") == [5]
+
+
+def test_unfinished_save_is_removed_before_the_store_is_returned(tmp_path, monkeypatch):
+    """Opening a store removes a leftover ``<step>.orbax-checkpoint-tmp-*`` before returning,
+    not in a background thread (orbax's own cleanup, slowed down here, would race a caller)."""
+    from orbax.checkpoint._src.path import temporary_paths
+
+    original = temporary_paths.cleanup_temporary_paths
+
+    async def slow_cleanup(*args, **kwargs):
+        time.sleep(3)
+        return await original(*args, **kwargs)
+
+    monkeypatch.setattr(temporary_paths, "cleanup_temporary_paths", slow_cleanup)
+    with CheckpointStore(tmp_path) as store:
+        store.save(1, _kill_state(1))
+    leftover = tmp_path / "last" / "2.orbax-checkpoint-tmp-1234567"
+    (leftover / "params").mkdir(parents=True)
+    (leftover / "params" / "data").write_bytes(b"x" * 100)
+    with CheckpointStore(tmp_path) as store:
+        assert not leftover.exists()
+        assert store.all_steps() == [1]
+
+
+def _largest_file(folder: Path) -> Path:
+    return max((p for p in folder.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+
+
+def _flip_middle(path: Path, n: int = 64) -> None:
+    data = bytearray(path.read_bytes())
+    mid = len(data) // 2
+    data[mid:mid + n] = bytes(b ^ 0xFF for b in data[mid:mid + n])
+    path.write_bytes(bytes(data))  # same size
+
+
+def _damage(step_dir: Path, how: str) -> Path:
+    """Damage one file of a step directory; returns the file."""
+    if how == "flip_params_data":
+        path = _largest_file(step_dir / "params")
+        _flip_middle(path)
+    elif how == "truncate_params_data":
+        path = _largest_file(step_dir / "params")
+        os.truncate(path, 50)
+    elif how == "truncate_manifest":
+        path = step_dir / "params" / "manifest.ocdbt"
+        os.truncate(path, 50)
+    elif how == "truncate_metadata_json":
+        path = next((step_dir / "metadata").glob("metadata*"))
+        os.truncate(path, 50)
+    elif how == "truncate_params_metadata_json":
+        path = step_dir / "params" / "_METADATA"
+        os.truncate(path, 50)
+    else:
+        raise ValueError(how)
+    return path
+
+
+DAMAGE = ["flip_params_data", "truncate_params_data", "truncate_manifest", "truncate_metadata_json",
+          "truncate_params_metadata_json"]
+
+
+def _big_state(step: int) -> dict:
+    rng = np.random.default_rng(step)
+    return {"params": {"w": rng.normal(size=(96, 96)).astype(np.float32), "b": np.full(5, step, np.float32)},
+            "opt_state": {"m": rng.normal(size=(96, 96)).astype(np.float32)}, "step": np.int32(step)}
+
+
+class TestDamage:
+    @pytest.mark.parametrize("how", DAMAGE)
+    def test_damaged_step_raises_checkpoint_error_naming_it(self, tmp_path, how):
+        with CheckpointStore(tmp_path / "checkpoints") as store:
+            store.save(1, _big_state(1), metrics={"val/nsgd": 0.1})
+            store.save(2, _big_state(2), metrics={"val/nsgd": 0.3})
+        best = tmp_path / "checkpoints" / "best" / "1"
+        _damage(best, how)
+        for path in (tmp_path, best):  # run dir (auto: best) and the step dir itself
+            with pytest.raises(CheckpointError, match=str(best)):
+                restore_for_inference(path)
+        # the latest step is intact and still restores
+        _assert_trees_equal(restore_for_inference(tmp_path, which="latest")[0], _big_state(2)["params"])
+        with CheckpointStore(tmp_path / "checkpoints", read_only=True) as store:
+            with pytest.raises(CheckpointError, match=str(best)):
+                store.restore_best(_big_state(0))
+            with pytest.raises(CheckpointError, match=str(best)):
+                store.restore_params(which="best")
+
+    def test_damage_in_a_subprocess_is_one_clear_error(self, tmp_path):
+        """No bare tensorstore Exception, no pages of 'Event loop is closed' on stderr."""
+        with CheckpointStore(tmp_path / "checkpoints") as store:  # jax arrays: orbax writes array_metadatas/
+            store.save(1, jax.tree.map(jnp.asarray, _big_state(1)), metrics={"val/nsgd": 0.1})
+        step = tmp_path / "checkpoints" / "best" / "1"
+        os.truncate(_largest_file(step / "params"), 50)
+        os.truncate(step / "params" / "array_metadatas" / "process_0", 20)
+        code = ("import sys; from fmat_jax.checkpoint import restore_for_inference, CheckpointError\n"
+                "try:\n    restore_for_inference(sys.argv[1])\n"
+                "except CheckpointError as e:\n    print('CLEAR', e)\n")
+        res = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True,
+                             env=_child_env(), timeout=120)
+        assert res.returncode == 0 and "CLEAR" in res.stdout and str(step) in res.stdout, res.stderr[-2000:]
+        assert "Event loop is closed" not in res.stderr and "Exception ignored" not in res.stderr, res.stderr[-2000:]
+
+    def test_non_finite_parameters_are_refused(self, tmp_path):
+        state = _big_state(1)
+        state["params"]["b"][2] = np.nan
+        with CheckpointStore(tmp_path) as store:
+            store.save(1, state)
+            with pytest.raises(CheckpointError, match=r"not finite in b \(1 of 5 values\)"):
+                store.restore_latest(_big_state(0))
+        with pytest.raises(CheckpointError, match="not finite"):
+            restore_for_inference(tmp_path)
+
+    def test_checkpoint_without_checksums_still_restores(self, tmp_path):
+        """Steps saved before checksums were recorded: restored, finiteness still checked."""
+        with CheckpointStore(tmp_path) as store:
+            store.save(1, _big_state(1))
+        meta_file = next((tmp_path / "last" / "1" / "metadata").glob("metadata*"))
+        meta = json.loads(meta_file.read_text())
+        del meta["checksums"], meta["best_by"]
+        meta_file.write_text(json.dumps(meta))
+        with CheckpointStore(tmp_path) as store:
+            _assert_trees_equal(store.restore_latest(_big_state(0)), _big_state(1))
+
+    def test_damaged_optimizer_state_is_caught_by_its_checksum(self, tmp_path):
+        with CheckpointStore(tmp_path) as store:
+            store.save(1, _big_state(1))
+        _flip_middle(_largest_file(tmp_path / "last" / "1" / "rest"))
+        with CheckpointStore(tmp_path) as store:
+            with pytest.raises(CheckpointError, match=str(tmp_path / "last" / "1")):
+                store.restore_latest(_big_state(0))
+            _assert_trees_equal(store.restore_params(), _big_state(1)["params"])  # params alone are intact
+
+    @pytest.mark.parametrize("how", ["flip_params_data", "truncate_manifest", "truncate_metadata_json"])
+    def test_resume_falls_back_to_the_newest_intact_step(self, tmp_path, how):
+        with CheckpointStore(tmp_path, max_to_keep=3) as store:
+            for step in (1, 2, 3):
+                store.save(step, _big_state(step))
+        _damage(tmp_path / "last" / "3", how)
+        with CheckpointStore(tmp_path, max_to_keep=3) as store:
+            step, state = store.restore_latest_intact(_big_state(0))
+            assert step == 2
+            _assert_trees_equal(state, _big_state(2))
+            assert store.all_steps() == [1, 2]
+            moved = sorted(p.name for p in (tmp_path / "damaged").iterdir())
+            assert len(moved) == 2 and moved[0].startswith("last-3-") and moved[1] == moved[0] + ".txt"
+            assert "last/3" in (tmp_path / "damaged" / moved[1]).read_text()
+            assert store.save(3, _big_state(3))  # the replayed step is saved again
+            _assert_trees_equal(store.restore_latest(_big_state(0)), _big_state(3))
+        # every step damaged: a clear error, and nothing is left to resume from
+        for step in (1, 2, 3):
+            _damage(tmp_path / "last" / str(step), "truncate_params_data")
+        with CheckpointStore(tmp_path, max_to_keep=3) as store:
+            with pytest.raises(CheckpointError, match="no intact step left"):
+                store.restore_latest_intact(_big_state(0))
+            assert store.latest_step() is None
+        # a target that does not fit is not damage: raised at once, nothing moved
+        with CheckpointStore(tmp_path / "other") as store:
+            store.save(1, _big_state(1))
+            wrong = _big_state(0)
+            wrong["params"]["b"] = np.zeros(6, np.float32)
+            with pytest.raises(ValueError, match="b: target float32\\[6\\], saved float32\\[5\\]"):
+                store.restore_latest_intact(wrong)
+            assert store.all_steps() == [1]
+
+    def test_damaged_best_is_replaced_on_a_writable_open(self, tmp_path):
+        with CheckpointStore(tmp_path, max_to_keep=3) as store:
+            for step, value in ((1, 0.5), (2, 0.1), (3, 0.3)):
+                store.save(step, _big_state(step), metrics={"val/nsgd": value})
+        _flip_middle(_largest_file(tmp_path / "best" / "2" / "params"))
+        with CheckpointStore(tmp_path, max_to_keep=3) as store:  # best/2 damaged; last/2 is intact
+            assert store.best_step() == 2 and store.best_value() == pytest.approx(0.1)
+            _assert_trees_equal(store.restore_best(_big_state(0)), _big_state(2))
+        assert [p.name for p in (tmp_path / "damaged").iterdir() if p.is_dir()][0].startswith("best-2-")
+        os.truncate(next((tmp_path / "best" / "2" / "metadata").glob("metadata*")), 10)
+        _damage(tmp_path / "last" / "2", "truncate_params_data")
+        with CheckpointStore(tmp_path, max_to_keep=3) as store:  # both copies of 2 damaged: 3 is best
+            assert store.best_step() == 3 and store.best_value() == pytest.approx(0.3)
 
 
 _SHARDED_CHILD = """

@@ -240,6 +240,28 @@ def _fake_results(names):
                                        "num_points": 10, "methods": _fake_methods(names)}}}
 
 
+def test_unreadable_files_are_refused_before_the_run_starts(tmp_path, tiny_cache):
+    c = make_tiny_config(tiny_cache)
+    c.eval.classical = ("sift_8point",)
+    c.eval.resolutions = ("native",)
+    test = load_splits(c.data)["test"]
+    broken = tmp_path / "broken.png"
+    broken.write_bytes(b"\x89PNG\r\n\x1a\n" + b"\x00" * 40)  # a PNG signature, then nothing
+    garbage = tmp_path / "garbage.npz"
+    garbage.write_bytes(b"not a zip")
+    bad = [dataclasses.replace(test[1], image2=broken), dataclasses.replace(test[2], matches=garbage)]
+    manifest = write_manifest(tmp_path / "pairs.jsonl", [test[0], *bad, test[3]])
+    out = tmp_path / "out"
+    with pytest.raises(ValueError, match=r"2 file\(s\) of the pairs to evaluate cannot be read") as info:
+        evaluation.evaluate(c, tmp_path / "no_run", manifest=manifest, out_dir=out, progress=False, verbose=False)
+    msg = str(info.value)
+    assert "pair 1 (" in msg and "image2: cannot decode image: " + str(broken) in msg
+    assert "pair 2 (" in msg and "matches: " + str(garbage) + ": not an .npz file" in msg
+    assert not out.exists()  # refused before anything was computed or written
+    # the first pair alone is fine
+    evaluation.check_pairs_readable([test[0]])
+
+
 def test_table_format_and_ablation_tables():
     md = evaluation.format_tables(_fake_results(["sift_ransac", "e2e_kitti", "e2e_no_le", "PriorF", "GroundTruth"]))
     header = next(line for line in md.splitlines() if line.startswith("| method | M_EC"))

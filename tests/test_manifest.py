@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
+from fmat_jax.data import manifest
 from fmat_jax.data.manifest import PairRecord, load_matches, read_manifest, write_manifest
 
 REALDATA_CANDIDATES = [
@@ -17,7 +18,11 @@ REALDATA_CANDIDATES = [
     Path("/work/shared/realdata/pairs.jsonl"),
 ]
 
-F0 = [[0.0, -1e-3, 0.2], [1e-3, 0.0, -0.5], [-0.2, 0.5, 1.0]]
+F0 = [[0.0, -1e-3, 0.2], [1e-3, 0.0, -0.5], [-0.2, 0.5, 0.0]]  # [e]x: a rank-2 F (pure translation)
+
+
+def _skew(v) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def _png(path: Path, h: int = 6, w: int = 8, seed: int = 0) -> Path:
@@ -71,9 +76,9 @@ class TestPairRecord:
 
 class TestRoundTrip:
     def test_write_then_read(self, pair_dir, tmp_path):
-        rng = np.random.default_rng(0)
-        F = rng.normal(size=(3, 3)) * np.array([1e-7, 1e-3, 1.0])
         K = np.array([[500.0, 0, 320.1], [0, 501.0, 240.2], [0, 0, 1]])
+        t = np.array([0.1, 0.2, 1 / 3])
+        F = 123.4 * np.linalg.inv(K).T @ _skew(t) @ np.linalg.inv(K)  # the pose's F (R = I), any scale
         recs = [
             PairRecord(image1=pair_dir / "img/a.png", image2=pair_dir / "img/b.png", F=F, K1=K, K2=K,
                        R=np.eye(3), t=[0.1, 0.2, 1 / 3], matches=pair_dir / "img/m.npz",
@@ -193,12 +198,102 @@ class TestLoadMatches:
     def test_never_unpickles(self, tmp_path):
         p = tmp_path / "obj.npz"
         np.savez(p, points1=np.array([{"a": 1}], dtype=object), points2=np.zeros((1, 2)))
-        with pytest.raises(ValueError, match="without pickle"):
+        with pytest.raises(ValueError, match=r"obj\.npz: array 'points1' holds Python objects \(pickled data\)"):
             load_matches(p)
+
+    def test_garbage_and_damaged_files_say_what_they_are(self, tmp_path):
         garbage = tmp_path / "garbage.npz"
-        garbage.write_bytes(b"not a zip")
-        with pytest.raises(ValueError, match="garbage.npz"):
+        garbage.write_bytes(b"not a zip, just bytes")
+        with pytest.raises(ValueError, match=r"garbage\.npz: not an \.npz file .*starts with b'not '") as info:
             load_matches(garbage)
+        assert "pickle" not in str(info.value)
+        good = tmp_path / "good.npz"
+        np.savez(good, points1=np.zeros((50, 2)), points2=np.ones((50, 2)))
+        data = good.read_bytes()
+        (tmp_path / "cut.npz").write_bytes(data[: len(data) // 2])
+        with pytest.raises(ValueError, match=r"cut\.npz: cannot read as \.npz, the file is damaged"):
+            load_matches(tmp_path / "cut.npz")
+        np.save(tmp_path / "plain.npy", np.zeros(3))
+        with pytest.raises(ValueError, match=r"plain\.npy: not an \.npz file"):
+            load_matches(tmp_path / "plain.npy")
+
+
+def _pose_line(**kw) -> dict:
+    """A line whose F is the F of its pose (K1, K2, R, t)."""
+    K1 = np.array([[500.0, 0, 320.0], [0, 505.0, 240.0], [0, 0, 1]])
+    K2 = np.array([[520.0, 0, 310.0], [0, 515.0, 250.0], [0, 0, 1]])
+    c, s = np.cos(0.1), np.sin(0.1)
+    R = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    t = np.array([0.5, 0.1, 0.05])
+    F = np.linalg.inv(K2).T @ _skew(t) @ R @ np.linalg.inv(K1)
+    obj = {"K1": K1.tolist(), "K2": K2.tolist(), "R": R.tolist(), "t": t.tolist(), "F": (F / np.abs(F).max()).tolist()}
+    obj.update(kw)
+    return _line(**obj)
+
+
+class TestGeometryChecks:
+    def test_consistent_pose_passes_up_to_scale_and_sign(self, pair_dir):
+        F = np.array(_pose_line()["F"])
+        m = _write_lines(pair_dir / "m.jsonl", [_pose_line(), _pose_line(F=(-3.7 * F).tolist()), _line()])
+        recs = read_manifest(m)
+        assert len(recs) == 3 and recs[0].has_pose
+
+    @pytest.mark.parametrize(
+        "bad, pattern",
+        [
+            (_pose_line(K1=[[500.0, 0, 320.0], [0, 505.0, 240.0], [0, 0, 0]]),
+             r"field K1: expected an invertible intrinsics matrix, got a singular one"),
+            (_pose_line(K2=[[-520.0, 0, 310.0], [0, 515.0, 250.0], [0, 0, 1]]),
+             r"field K2: expected positive focal lengths K\[0,0\], K\[1,1\], got -520, 515"),
+            (_pose_line(R=(1.01 * np.eye(3)).tolist()), r"field R: expected a rotation .*max\|RᵀR - I\| = 0\.0201"),
+            (_pose_line(R=np.diag([1.0, 1.0, -1.0]).tolist()), r"field R: expected a rotation .*det R = -1"),
+            (_line(F=[[1e-6, 2e-6, 1e-3], [3e-6, -1e-6, 2e-3], [1e-3, -2e-3, 1.0]]),
+             r"field F: expected a fundamental matrix of rank 2 .*got sigma3/sigma1 = "),
+            (_pose_line(t=[0.0, 0.5, 0.05]), r"field F: expected the fundamental matrix of the pose .*got distance"),
+            (_pose_line(t=[0.0, 0.0, 0.0]), r"field t: expected a non-zero translation"),
+        ],
+    )
+    def test_bad_geometry_names_line_and_field(self, pair_dir, bad, pattern):
+        m = _write_lines(pair_dir / "m.jsonl", [_pose_line(), bad])
+        with pytest.raises(ValueError, match=r"m\.jsonl line 2: " + pattern):
+            read_manifest(m)
+        assert len(read_manifest(m, check_geometry_=False)) == 2  # inspectable without the checks
+
+    def test_rank_residual_is_unit_free(self):
+        rng = np.random.default_rng(0)
+        for _ in range(20):
+            K = np.array([[rng.uniform(100, 3000), 0, rng.uniform(0, 2000)],
+                          [0, rng.uniform(100, 3000), rng.uniform(0, 2000)], [0, 0, 1]])
+            R, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+            R *= np.sign(np.linalg.det(R))
+            F = np.linalg.inv(K).T @ _skew(rng.normal(size=3)) @ R @ np.linalg.inv(K)
+            assert manifest.f_rank2_residual(F) < 1e-12
+            assert manifest.f_rank2_residual(F + 1e-3 * np.linalg.norm(F) * rng.normal(size=(3, 3))) > 1e-5
+            # the same geometry with the images resized by a (pixel coordinates times a)
+            a = rng.uniform(0.1, 10)
+            S = np.diag([1 / a, 1 / a, 1.0])
+            assert manifest.f_rank2_residual(S @ F @ S) < 1e-12
+            # a rank-3 matrix of pixel scale: the raw sigma3/sigma1 is tiny, the residual is not
+            G = np.linalg.inv(K).T @ rng.normal(size=(3, 3)) @ np.linalg.inv(K)
+            sv = np.linalg.svd(G, compute_uv=False)
+            assert manifest.f_rank2_residual(G) > 100 * sv[2] / sv[0] and manifest.f_rank2_residual(G) > 1e-3
+
+
+REALDATA_DIR = next((p.parent for p in REALDATA_CANDIDATES if p.is_file()), None)
+
+
+@pytest.mark.skipif(REALDATA_DIR is None, reason="shared/realdata not present")
+@pytest.mark.parametrize("name", ["pairs", "kitti_train", "kitti_val", "kitti_test", "tum_train", "tum_val",
+                                  "tum_test", "photos_train"])
+def test_every_realdata_manifest_passes_the_geometry_checks(name):
+    path = REALDATA_DIR / f"{name}.jsonl"
+    if not path.is_file():
+        pytest.skip(f"{path} not present")
+    recs = read_manifest(path, check_files=False)
+    assert recs and all(r.has_pose for r in recs)
+    # with a margin: the checks would pass at 100x tighter tolerances
+    assert max(manifest.f_rank2_residual(r.F) for r in recs) < manifest.F_RANK_TOL / 100
+    assert max(manifest.f_pose_distance(r.F, r.K1, r.K2, r.R, r.t) for r in recs) < manifest.F_POSE_TOL / 100
 
 
 def test_realdata_manifest_loads():

@@ -1,10 +1,15 @@
-"""Training: loss decreases, resume after SIGKILL is exact, 2 devices == 1, NaN stops the run."""
+"""Training: loss decreases, resume after SIGKILL is exact, 2 devices == 1, NaN stops the run;
+a bad config or a second writer is refused before anything is written, a damaged checkpoint is
+skipped on resume."""
 
 from __future__ import annotations
 
 import copy
 import json
+import logging
 import os
+import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -16,8 +21,9 @@ import jax
 import numpy as np
 import pytest
 
+from conftest import make_tiny_config
 from fmat_jax import train_lib
-from fmat_jax.checkpoint import restore_for_inference
+from fmat_jax.checkpoint import CheckpointError, restore_for_inference
 from fmat_jax.data.sources import load_splits
 from fmat_jax.models import build_model, tiny_model_config
 
@@ -105,13 +111,132 @@ def test_resume_after_sigkill_matches_uninterrupted_run(tmp_path, tiny_cache):
     assert (killed / "config.json").exists() and (killed / "curves.png").exists()
 
 
-def test_resume_with_a_different_config_is_refused(tmp_path, tiny_config):
-    c = tiny_config
-    c.train.num_steps = 2
-    train_lib.train_and_evaluate(c, tmp_path)
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory, tiny_cache):
+    """A tiny run trained to step 4 (a checkpoint every step, validation at 2 and 4); copy it
+    before changing it."""
+    c = make_tiny_config(tiny_cache)
+    c.train.num_steps = 4
+    c.train.checkpoint_every = 1
+    c.train.eval_every = 2
+    workdir = tmp_path_factory.mktemp("finished") / "run"
+    summary = train_lib.train_and_evaluate(c, workdir)
+    return c, workdir, summary
+
+
+def _copy_run(finished_run, tmp_path):
+    c, workdir, summary = finished_run
+    dst = tmp_path / "run"
+    shutil.copytree(workdir, dst)
+    return copy.deepcopy(c), dst, summary
+
+
+BAD_CONFIGS = [
+    ("train.batch_size", 0, r"train\.batch_size: expected an integer >= 1, found 0"),
+    ("train.keep_checkpoints", 0, r"train\.keep_checkpoints: expected an integer >= 1, found 0"),
+    ("train.num_steps", -1, r"train\.num_steps: expected an integer >= 1, found -1"),
+    ("train.log_every", 0, r"train\.log_every: expected an integer >= 1, found 0"),
+    ("train.best_metric", "val/nope", r"train\.best_metric: expected one of \[.*'val/M_ED_median'"),
+    ("data.image_size", (30, 90), r"data\.image_size=\(30, 90\).*multiples of 8"),
+    ("model.head", "fc", r"num_query=64.*fc head flattens"),
+]
+
+
+@pytest.mark.parametrize("field,value,pattern", BAD_CONFIGS, ids=[b[0] + "=" + str(b[1]) for b in BAD_CONFIGS])
+def test_bad_config_is_refused_before_anything_is_written(tmp_path, tiny_config, field, value, pattern):
+    section, name = field.split(".")
+    tiny_config[section][name] = value
+    workdir = tmp_path / "run"
+    with pytest.raises(ValueError, match=pattern):
+        train_lib.train_and_evaluate(tiny_config, workdir)
+    assert not workdir.exists()  # so the corrected command starts afresh, nothing to refuse
+
+
+def test_failed_start_leaves_an_existing_run_as_it_was(tmp_path, finished_run):
+    c, workdir, _ = _copy_run(finished_run, tmp_path)
+    before = {p: p.read_bytes() for p in workdir.rglob("*") if p.is_file()}
+    c.train.batch_size = 0
+    with pytest.raises(ValueError, match="train.batch_size"):
+        train_lib.train_and_evaluate(c, workdir)
+    assert {p: p.read_bytes() for p in workdir.rglob("*") if p.is_file()} == before
+
+
+def test_resume_with_a_different_config_is_refused_with_a_command_that_works(tmp_path, finished_run):
+    c, workdir, summary = _copy_run(finished_run, tmp_path)
     c.optim.learning_rate = 0.5
-    with pytest.raises(ValueError, match="optim.learning_rate"):
-        train_lib.train_and_evaluate(c, tmp_path)
+    with pytest.raises(ValueError, match="optim.learning_rate") as info:
+        train_lib.train_and_evaluate(c, workdir)
+    command = re.search(r"python train\.py --config (\S+) --workdir (\S+)", str(info.value))
+    assert command, str(info.value)
+    assert Path(command.group(1)) == workdir / "config.json" and Path(command.group(2)) == workdir
+    # the suggested command runs: the saved config.json is a valid --config (no extra steps to train)
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    res = subprocess.run([sys.executable, str(ROOT / "train.py"), "--config", command.group(1)], env=env,
+                         cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert f"trained to step 4 in {workdir}" in res.stdout
+    # a rerun of a finished run keeps the validation metrics in its summary
+    rerun = json.loads((workdir / "train_summary.json").read_text())
+    assert rerun["step"] == 4 and rerun["steps_trained_this_run"] == 0
+    val = {k: v for k, v in summary.items() if k.startswith("val/")}
+    assert val and {k: rerun[k] for k in val} == pytest.approx(val, nan_ok=True)
+    assert rerun["best_step"] == summary["best_step"]
+
+
+def test_damaged_last_checkpoint_resumes_from_the_previous_step(tmp_path, finished_run):
+    c, workdir, _ = _copy_run(finished_run, tmp_path)
+    want, _ = _params_of(workdir)
+    last4 = workdir / "checkpoints" / "last" / "4"
+    data = max((p for p in (last4 / "params").rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+    os.truncate(data, 50)
+    summary = train_lib.train_and_evaluate(c, workdir)  # step 4 is replayed from step 3
+    assert summary["step"] == 4 and summary["steps_trained_this_run"] == 1
+    got, meta = _params_of(workdir)
+    assert meta["step"] == 4
+    for x, y in zip(want, got, strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert [p.name for p in (workdir / "checkpoints" / "damaged").iterdir() if p.is_dir()][0].startswith("last-4-")
+    lines = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+    logged = [r["step"] for r in lines if "loss" in r]
+    assert logged == sorted(set(logged))
+    # a damaged best step: inference says so instead of returning NaN
+    best = workdir / "checkpoints" / "best" / str(summary["best_step"])
+    data = max((p for p in (best / "params").rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+    raw = bytearray(data.read_bytes())
+    raw[len(raw) // 2:len(raw) // 2 + 64] = bytes(b ^ 0xFF for b in raw[len(raw) // 2:len(raw) // 2 + 64])
+    data.write_bytes(bytes(raw))
+    from fmat_jax.predict import load_predictor
+
+    with pytest.raises(CheckpointError, match=str(best)):
+        load_predictor(workdir)
+
+
+def test_a_second_writer_is_refused_and_a_stale_lock_taken_over(tmp_path, tiny_config, caplog):
+    workdir = tmp_path / "run"
+    with train_lib.WorkdirLock(workdir):  # held: by this process, through another open file
+        with pytest.raises(train_lib.WorkdirLockedError, match=rf"pid {os.getpid()} on .*train\.lock"):
+            train_lib.train_and_evaluate(tiny_config, workdir)
+        assert sorted(p.name for p in workdir.iterdir()) == ["train.lock"]  # nothing else written
+    assert not (workdir / "train.lock").exists()
+    # a holder killed with SIGKILL leaves its lock file behind: stale, taken over
+    code = ("import sys, time; from fmat_jax.train_lib import WorkdirLock\n"
+            "WorkdirLock(sys.argv[1]).acquire(); print('HELD', flush=True); time.sleep(120)")
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen([sys.executable, "-c", code, str(workdir)], stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        assert proc.stdout.readline().strip() == "HELD"
+        holder = json.loads((workdir / "train.lock").read_text())
+        assert holder["pid"] == proc.pid
+        with pytest.raises(train_lib.WorkdirLockedError, match=rf"pid {proc.pid}"):
+            train_lib.WorkdirLock(workdir).acquire()
+    finally:
+        proc.kill()
+        proc.wait(timeout=30)
+    assert (workdir / "train.lock").exists()
+    with caplog.at_level(logging.WARNING, logger="fmat_jax.train"):
+        with train_lib.WorkdirLock(workdir):
+            assert json.loads((workdir / "train.lock").read_text())["pid"] == os.getpid()
+    assert f"stale lock of pid {proc.pid}" in caplog.text
 
 
 def test_non_finite_loss_stops_the_run(tmp_path, tiny_config, monkeypatch):

@@ -8,7 +8,9 @@ holding float arrays ``points1``, ``points2`` of shape (N, 2)), and any extra ke
 kept in :attr:`PairRecord.extra`.
 
 Reading validates every line and names the manifest, the line number and the field in every
-error; writing is atomic (temporary file, then ``os.replace``).
+error, including the geometry (:func:`check_geometry`: K invertible with positive focal lengths,
+R a rotation, F of rank 2 and, when K1, K2, R and t are all given, the F of that pose); writing
+is atomic (temporary file, then ``os.replace``).
 """
 
 from __future__ import annotations
@@ -24,10 +26,25 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["PairRecord", "pair_label", "read_manifest", "write_manifest", "load_matches", "atomic_write_bytes"]
+__all__ = [
+    "PairRecord",
+    "pair_label",
+    "check_geometry",
+    "read_manifest",
+    "write_manifest",
+    "load_matches",
+    "atomic_write_bytes",
+]
 
 #: keys of a manifest line with a meaning of their own; all others go to ``PairRecord.extra``
 RESERVED_KEYS = ("image1", "image2", "F", "K1", "K2", "R", "t", "matches")
+
+#: tolerances of :func:`check_geometry`. Real manifests (KITTI, TUM, COLMAP photos, Strecha,
+#: Middlebury) reach 1.4e-12 (R), 6.1e-7 (F rank) and 1.6e-7 (F vs pose); renders 1e-16.
+ROTATION_TOL = 1e-4  # max |RᵀR − I| and |det R − 1|
+F_RANK_TOL = 1e-4  # σ3 / σ1 of F in the pixel scaling where it is largest
+F_POSE_TOL = 1e-3  # ‖E_F − E_pose‖ of unit-norm essential matrices, up to sign
+K_COND_MAX = 1e10  # condition number of an intrinsics matrix
 
 
 def _as_matrix(value: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
@@ -100,6 +117,94 @@ class PairRecord:
         return all(getattr(self, k) is not None for k in ("K1", "K2", "R", "t"))
 
 
+def _skew(t: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+
+
+def f_rank2_residual(F: np.ndarray) -> float:
+    """How far ``F`` is from rank 2, independently of the pixel unit: ``max_s σ3/σ1`` of
+    ``D F D`` with ``D = diag(s, s, 1)`` over ``s`` in ``[1e-3, 1e5]`` (6 per decade).
+
+    A pixel F mixes entries of order ``1/L²``, ``1/L`` and 1 (``L`` the image size), so its raw
+    ``σ3/σ1`` is small for any matrix; the scaling ``s ≈ L`` balances them, and the ratio is
+    largest there. Exactly rank 2 gives the rounding of the stored entries (~1e-16).
+    Args: ``F`` ``(3, 3)``. Returns: the ratio in ``[0, 1]``.
+    """
+    F = np.asarray(F, np.float64)
+    s = np.logspace(-3, 5, 49)
+    d = np.stack([s, s, np.ones_like(s)], axis=1)  # (S, 3)
+    sv = np.linalg.svd(d[:, :, None] * F[None] * d[:, None, :], compute_uv=False)  # (S, 3)
+    ok = sv[:, 0] > 0
+    return float(np.max(sv[ok, 2] / sv[ok, 0])) if ok.any() else 0.0
+
+
+def f_pose_distance(F: np.ndarray, K1: np.ndarray, K2: np.ndarray, R: np.ndarray, t: np.ndarray) -> float:
+    """Distance between ``F`` and the fundamental matrix of the pose, up to scale and sign.
+
+    Compared as essential matrices, ``E_F = K2ᵀ F K1`` and ``E_pose = [t]ₓ R`` (so that pixel
+    units and the size of ``t`` drop out), each scaled to unit Frobenius norm:
+    ``min(‖E_F − E_pose‖, ‖E_F + E_pose‖)``, in ``[0, √2]``; 1e-3 is about 0.001 rad of epipolar
+    line direction in normalized camera coordinates. ``t`` must be non-zero.
+    """
+    E_f = np.asarray(K2, np.float64).T @ np.asarray(F, np.float64) @ np.asarray(K1, np.float64)
+    E_p = _skew(np.asarray(t, np.float64).reshape(3)) @ np.asarray(R, np.float64)
+    a, b = E_f / np.linalg.norm(E_f), E_p / np.linalg.norm(E_p)
+    return float(min(np.linalg.norm(a - b), np.linalg.norm(a + b)))
+
+
+def check_geometry(record: PairRecord) -> None:
+    """Check that a record's geometry is one a camera pair can have (what :func:`read_manifest` does).
+
+    * ``K1``, ``K2``: positive focal lengths ``K[0, 0]``, ``K[1, 1]`` and invertible (condition
+      number below :data:`K_COND_MAX`);
+    * ``R``: a rotation, ``RᵀR = I`` and ``det R = +1`` within :data:`ROTATION_TOL`;
+    * ``F``: rank 2 within :data:`F_RANK_TOL` (:func:`f_rank2_residual`);
+    * with ``K1``, ``K2``, ``R`` and ``t`` all given: ``t ≠ 0`` and ``F`` the fundamental matrix
+      ``K2⁻ᵀ [t]ₓ R K1⁻¹`` of that pose up to scale and sign, within :data:`F_POSE_TOL`
+      (:func:`f_pose_distance`).
+
+    Raises:
+      ValueError: ``"<field>: expected ..., got ..."`` for the first failed check.
+    """
+    for name in ("K1", "K2"):
+        K = getattr(record, name)
+        if K is None:
+            continue
+        if not (K[0, 0] > 0 and K[1, 1] > 0):
+            raise ValueError(
+                f"{name}: expected positive focal lengths K[0,0], K[1,1], got {K[0, 0]:g}, {K[1, 1]:g} "
+                f"(K = {K.tolist()})"
+            )
+        cond = np.linalg.cond(K)
+        if not np.isfinite(cond) or cond > K_COND_MAX:
+            raise ValueError(f"{name}: expected an invertible intrinsics matrix, got a singular one "
+                             f"(condition number {cond:.3g}, K = {K.tolist()})")
+    if record.R is not None:
+        R = record.R
+        ortho = float(np.abs(R.T @ R - np.eye(3)).max())
+        det = float(np.linalg.det(R))
+        if ortho > ROTATION_TOL or abs(det - 1.0) > ROTATION_TOL:
+            raise ValueError(
+                f"R: expected a rotation (RᵀR = I and det R = +1 within {ROTATION_TOL:g}), got "
+                f"max|RᵀR - I| = {ortho:.3g}, det R = {det:.6g}"
+            )
+    residual = f_rank2_residual(record.F)
+    if residual > F_RANK_TOL:
+        raise ValueError(
+            f"F: expected a fundamental matrix of rank 2 (sigma3/sigma1 <= {F_RANK_TOL:g} in any pixel "
+            f"scaling), got sigma3/sigma1 = {residual:.3g}"
+        )
+    if record.has_pose:
+        if not np.linalg.norm(record.t) > 0:
+            raise ValueError("t: expected a non-zero translation (a pure rotation has no fundamental matrix), got 0")
+        distance = f_pose_distance(record.F, record.K1, record.K2, record.R, record.t)
+        if distance > F_POSE_TOL:
+            raise ValueError(
+                f"F: expected the fundamental matrix of the pose K1, K2, R, t (K2^-T [t]x R K1^-1 up to "
+                f"scale and sign, distance <= {F_POSE_TOL:g}), got distance {distance:.3g}"
+            )
+
+
 def pair_label(image1: str | os.PathLike[str], image2: str | os.PathLike[str]) -> str:
     """How evaluations name a pair (``label`` of a results.json pair row): the last two path
     components of each image, ``"set/a.png | set/b.png"``, the same for a relative or an absolute path."""
@@ -112,19 +217,25 @@ def _resolve(base: Path, value: Any, where: str, field: str) -> Path:
     return Path(os.path.abspath(base / value))  # normalizes '..'; absolute values are kept
 
 
-def read_manifest(path: str | os.PathLike[str], *, check_files: bool = True) -> list[PairRecord]:
+def read_manifest(
+    path: str | os.PathLike[str], *, check_files: bool = True, check_geometry_: bool = True
+) -> list[PairRecord]:
     """Read and validate a ``pairs.jsonl`` manifest.
 
     Args:
       path: the manifest file; relative paths inside it are relative to its folder.
       check_files: raise ``FileNotFoundError`` for a missing image or matches file (default).
+      check_geometry_: check every line's K, R, F and their consistency (:func:`check_geometry`,
+        default); off only to inspect a manifest that fails it.
     Returns:
       the records in file order, with absolute paths. Blank lines are skipped.
     Raises:
       FileNotFoundError: the manifest, or a file one of its lines names, does not exist (the
         message names the manifest line and the path).
-      ValueError: invalid JSON, a line that is not an object, a missing key, or a field of the
-        wrong shape / non-finite / an all-zero F (the message names the line and the field).
+      ValueError: invalid JSON, a line that is not an object, a missing key, a field of the
+        wrong shape / non-finite / an all-zero F, or geometry that fails :func:`check_geometry`
+        (a singular K, an R that is no rotation, an F of rank 3 or not that of the pose; the
+        message names the line and the field).
     """
     path = Path(path)
     if not path.is_file():
@@ -157,6 +268,8 @@ def read_manifest(path: str | os.PathLike[str], *, check_files: bool = True) -> 
             extra = {k: v for k, v in obj.items() if k not in RESERVED_KEYS}
             try:
                 rec = PairRecord(image1=image1, image2=image2, matches=matches, extra=extra, **fields)
+                if check_geometry_:
+                    check_geometry(rec)
             except ValueError as e:
                 raise ValueError(f"{where}: field {e}") from None
             if check_files:
@@ -266,7 +379,9 @@ def load_matches(record: PairRecord | str | os.PathLike[str]) -> dict[str, np.nd
       ``depth1`` ``(N,)``, ``query1``, ``query2`` ``(Q, 2)`` and ``query_visible`` ``(Q,)`` are
       validated too.
     Raises:
-      ValueError: the record has no matches, a key is missing or an array has the wrong shape.
+      ValueError: the record has no matches, the file is not an .npz (zip) or is damaged, an
+        array holds Python objects (never unpickled), a key is missing or an array has the wrong
+        shape (the message names the file).
       FileNotFoundError: the file does not exist.
     """
     if isinstance(record, PairRecord):
@@ -277,13 +392,29 @@ def load_matches(record: PairRecord | str | os.PathLike[str]) -> dict[str, np.nd
         path = Path(record)
     if not path.is_file():
         raise FileNotFoundError(f"matches file not found: {path}")
+    with path.open("rb") as f:
+        magic = f.read(4)
+    if magic not in (b"PK\x03\x04", b"PK\x05\x06"):  # an .npz is a zip archive
+        raise ValueError(f"{path}: not an .npz file (a zip archive of .npy arrays); it starts with {magic!r}")
+    def damaged(e: BaseException) -> ValueError:  # a truncated zip, a CRC error, a bad .npy header
+        return ValueError(f"{path}: cannot read as .npz, the file is damaged: {type(e).__name__}: {e}")
+
     try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: np.array(z[k]) for k in z.files}
-    except ValueError as e:  # object arrays (pickles) land here, as do corrupt files
-        raise ValueError(f"{path}: cannot read as a plain .npz without pickle: {e}") from None
-    except (OSError, EOFError) as e:
-        raise ValueError(f"{path}: cannot read as .npz: {e}") from None
+        z = np.load(path, allow_pickle=False)
+    except Exception as e:
+        raise damaged(e) from None
+    arrays = {}
+    with z:
+        for k in z.files:
+            try:
+                arrays[k] = np.array(z[k])
+            except ValueError as e:
+                if "allow_pickle" not in str(e):
+                    raise damaged(e) from None
+                raise ValueError(f"{path}: array {k!r} holds Python objects (pickled data), which are never "
+                                 "loaded; expected plain numeric arrays") from None
+            except Exception as e:
+                raise damaged(e) from None
     missing = [k for k in ("points1", "points2") if k not in arrays]
     if missing:
         raise ValueError(f"{path}: missing array(s) {missing}; found {sorted(arrays)}")
