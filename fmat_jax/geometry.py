@@ -32,6 +32,12 @@ __all__ = [
     "normalize_frobenius",
     "align_sign",
     "reconstruct_rank2",
+    "FC_PARAMETRIZATIONS",
+    "reconstruct_rank2_pivoted",
+    "orthonormal_pair_from_6d",
+    "rank2_from_svd_params",
+    "reconstruct_fc",
+    "fc_params_from_fundamental",
     "smallest_eigenvector",
     "enforce_rank2",
     "hartley_normalize",
@@ -192,8 +198,162 @@ def reconstruct_rank2(params: jax.Array) -> jax.Array:
     return jnp.stack([f1, f2, f3], axis=1)
 
 
+# number of head outputs of each F parametrization of reconstruct_fc (the fc heads' last layer width)
+FC_PARAMETRIZATIONS = {"paper": 8, "transposed": 8, "pivot1": 8, "pivot2": 8, "svd": 13}
+
+
+def reconstruct_rank2_pivoted(params: jax.Array, pivot: int = 2, transpose: bool = False) -> jax.Array:
+    """The reconstruction layer with a chosen dependent column (or row).
+
+    Column ``pivot`` is ``α g1 + β g2`` where ``g1``, ``g2`` are the two other columns, in
+    increasing index order; ``pivot = 2`` is the paper's layer (:func:`reconstruct_rank2`).
+    ``transpose``: the same with rows (``r_pivot = α r_i + β r_j``).
+
+    Which F it can express: exactly the rank ≤ 2 matrices whose right null vector ``n``
+    (``F n = 0``, the epipole of image 1; the left null vector, epipole of image 2, with
+    ``transpose``) has ``n_pivot ≠ 0``, and then ``α = −n_i/n_pivot``, ``β = −n_j/n_pivot``: for
+    the paper's layer, ``(−α, −β)`` *is* the epipole of image 1 in the head's coordinates. A
+    rectified-stereo F (epipoles at infinity along x, ``n = (1, 0, 0)``) is only the limit
+    ``|α| → ∞`` of the paper's layer, and is ``pivot = 0`` with ``α = β = 0``.
+
+    Args:
+      params: ``(8,)`` = ``[g1 (3), g2 (3), α, β]``.
+      pivot: 0, 1 or 2 (static).
+      transpose: rows instead of columns (static).
+    Returns:
+      ``(3, 3)``, rank ≤ 2 by construction.
+    """
+    if pivot not in (0, 1, 2):
+        raise ValueError(f"pivot: expected 0, 1 or 2, got {pivot!r}")
+    params = _float(_check_shape(params, (8,), "params"))
+    g1, g2 = params[0:3], params[3:6]
+    vecs = [None, None, None]
+    i, j = (k for k in range(3) if k != pivot)
+    vecs[i], vecs[j] = g1, g2
+    vecs[pivot] = params[6] * g1 + params[7] * g2
+    return jnp.stack(vecs, axis=0 if transpose else 1)
+
+
+def _safe_unit(v: jax.Array) -> jax.Array:
+    """``v / |v|`` with ``0 ↦ 0`` and finite gradients at 0."""
+    n2 = jnp.sum(v * v)
+    ok = n2 > _TINY**2
+    return v / jnp.where(ok, jnp.sqrt(jnp.where(ok, n2, 1.0)), 1.0)
+
+
+def orthonormal_pair_from_6d(v: jax.Array) -> jax.Array:
+    """Gram–Schmidt of two 3-vectors: the continuous 6-D rotation representation.
+
+    Zhou et al., "On the Continuity of Rotation Representations in Neural Networks", CVPR 2019:
+    ``b1 = a1/|a1|``, ``b2 = (a2 − (b1·a2) b1)/|…|`` (``b3 = b1 × b2`` completes the rotation).
+    Degenerate input (a zero vector, parallel vectors) gives a zero vector in place of the unit one
+    it cannot define, with finite gradients.
+
+    Args:
+      v: ``(6,)`` = ``[a1 (3), a2 (3)]``.
+    Returns:
+      ``(3, 2)`` columns ``[b1, b2]`` (orthonormal for non-degenerate input).
+    """
+    v = _float(_check_shape(v, (6,), "v"))
+    b1 = _safe_unit(v[0:3])
+    a2 = v[3:6]
+    b2 = _safe_unit(a2 - jnp.dot(b1, a2) * b1)
+    return jnp.stack([b1, b2], axis=1)
+
+
+def rank2_from_svd_params(params: jax.Array) -> jax.Array:
+    """``F = U diag(1, s, 0) Vᵀ`` from 13 numbers: a complete rank-2 parametrization.
+
+    ``U``, ``V`` rotations in the 6-D representation (:func:`orthonormal_pair_from_6d`; only their
+    first two columns enter, ``F = s1 u1 v1ᵀ + s u2 v2ᵀ``), ``s`` the ratio of the two non-zero
+    singular values (a negative ``s`` is the reflection that ``U``, ``V`` ∈ SO(3) lack). Every
+    rank-2 F is ``c · rank2_from_svd_params(p)`` for some ``p`` with ``|s| ≤ 1`` and ``c > 0``
+    (take its SVD); no parameter has to be large, whatever the epipoles, and rank ≤ 2 holds by
+    construction, as the paper's reconstruction layer intends.
+
+    Args:
+      params: ``(13,)`` = ``[u (6), v (6), s]``.
+    Returns:
+      ``(3, 3)``.
+    """
+    params = _float(_check_shape(params, (13,), "params"))
+    U = orthonormal_pair_from_6d(params[0:6])
+    V = orthonormal_pair_from_6d(params[6:12])
+    sv = jnp.stack([jnp.ones_like(params[12]), params[12]])
+    return (U * sv[None, :]) @ V.T
+
+
+def _pivot_of(parametrization: str) -> tuple[int, bool]:
+    return {"paper": (2, False), "transposed": (2, True), "pivot1": (0, False), "pivot2": (1, False)}[parametrization]
+
+
+def _check_parametrization(parametrization: str) -> None:
+    if parametrization not in FC_PARAMETRIZATIONS:
+        raise ValueError(
+            f"parametrization: expected one of {sorted(FC_PARAMETRIZATIONS)}, got {parametrization!r}"
+        )
+
+
+def reconstruct_fc(params: jax.Array, parametrization: str = "paper") -> jax.Array:
+    """The fc heads' F-matrix reconstruction layer, by name (:data:`FC_PARAMETRIZATIONS`).
+
+    * ``"paper"``: ``[f1 | f2 | α f1 + β f2]`` (:func:`reconstruct_rank2`; Zhang et al., after
+      DeepF), 8 numbers;
+    * ``"transposed"``: rows, ``r3 = α r1 + β r2``, 8 numbers;
+    * ``"pivot1"`` / ``"pivot2"``: column 1 / column 2 is ``α·`` + ``β·`` the other two
+      (:func:`reconstruct_rank2_pivoted`), 8 numbers; ``pivot1`` suits sideways motion
+      (stereo: ``α = β = 0``), ``paper`` forward motion;
+    * ``"svd"``: ``U diag(1, s, 0) Vᵀ`` (:func:`rank2_from_svd_params`), 13 numbers, complete.
+
+    Args:
+      params: ``(P,)`` with ``P = FC_PARAMETRIZATIONS[parametrization]``.
+      parametrization: a key of :data:`FC_PARAMETRIZATIONS` (static).
+    Returns:
+      ``(3, 3)`` rank ≤ 2 (not normalized).
+    """
+    _check_parametrization(parametrization)
+    params = _check_shape(params, (FC_PARAMETRIZATIONS[parametrization],), "params")
+    if parametrization == "svd":
+        return rank2_from_svd_params(params)
+    pivot, transpose = _pivot_of(parametrization)
+    return reconstruct_rank2_pivoted(params, pivot, transpose)
+
+
+def fc_params_from_fundamental(F: jax.Array, parametrization: str = "paper") -> jax.Array:
+    """Closed-form inverse of :func:`reconstruct_fc`: parameters whose F is ``F``'s rank-2 part.
+
+    ``F`` is projected to rank 2 (SVD) and scaled to max-abs 1; for the column/row layers the
+    two free vectors are its columns/rows and ``(α, β) = (−n_i, −n_j)/n_pivot`` from its null
+    vector ``n``; for ``"svd"`` the first two singular vectors and ``s = σ2/σ1``. Then
+    ``reconstruct_fc(p) = c · enforce_rank2(F)`` with ``c > 0``. Where the layer cannot express
+    ``F`` (``n_pivot = 0``: e.g. rectified stereo with ``"paper"``), ``α``, ``β`` are inf/NaN:
+    check the result with ``isfinite``.
+
+    Args:
+      F: ``(3, 3)`` in the coordinates of the head (the fc heads: [-1, 1], see
+        ``models.layers.fc_head_to_pixels``).
+      parametrization: a key of :data:`FC_PARAMETRIZATIONS` (static).
+    Returns:
+      ``(P,)``.
+    """
+    _check_parametrization(parametrization)
+    F = _float(_check_shape(F, (3, 3), "F"))
+    U, s, Vt = jnp.linalg.svd(F)
+    if parametrization == "svd":
+        ratio = s[1] / jnp.where(s[0] > _TINY, s[0], 1.0)
+        return jnp.concatenate([U[:, 0], U[:, 1], Vt[0], Vt[1], ratio[None]])
+    pivot, transpose = _pivot_of(parametrization)
+    F2 = normalize_maxabs((U * s.at[2].set(0.0)[None, :]) @ Vt)
+    if transpose:
+        F2, n = F2.T, U[:, 2]
+    else:
+        n = Vt[2]
+    i, j = (k for k in range(3) if k != pivot)
+    return jnp.concatenate([F2[:, i], F2[:, j], jnp.stack([-n[i] / n[pivot], -n[j] / n[pivot]])])
+
+
 def _gap_floor(w: jax.Array) -> jax.Array:
-    # relative eigen-gap clamp (1e-6 λmax, as in LESSONS.md) with an absolute floor; callers
+    # relative eigen-gap clamp (1e-6 λmax) with an absolute floor; callers
     # pass matrices with entries of order one (normalized coordinates, max-abs scaled F)
     return jnp.maximum(1e-6 * jnp.max(jnp.abs(w)), 1e-6)
 
@@ -306,8 +466,8 @@ def weighted_eight_point(
     the smallest eigenvector of ``XᵀWX`` (``X`` the ``N×9`` design matrix), then the rank-2
     projection (optional) and de-normalization ``F = T2ᵀ F̂ T1``.
 
-    The normalizing transforms are treated as constants in the gradient (as in
-    ``LESSONS.md``); the eigenvector uses :func:`smallest_eigenvector`'s clamped-gap JVP,
+    The normalizing transforms are treated as constants in the gradient; the eigenvector
+    uses :func:`smallest_eigenvector`'s clamped-gap JVP,
     so degenerate input (all weights zero, fewer than eight non-zero weights, collinear or
     duplicated points) gives a finite value and a finite gradient.
 

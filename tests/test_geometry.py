@@ -142,6 +142,153 @@ class TestReconstructRank2:
             g.reconstruct_rank2(jnp.zeros(9))
 
 
+# rectified stereo (x2ᵀ F x1 = y1 − y2): both epipoles at infinity along x, first column zero
+_STEREO = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+
+
+def _up_to_scale_error(F, ref):
+    """max |F/|F| ∓ ref/|ref|| over the better sign (Frobenius-normalized, float64)."""
+    a, b = np.asarray(F, np.float64), np.asarray(ref, np.float64)
+    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+    return min(np.abs(a - b).max(), np.abs(a + b).max())
+
+
+def _random_rank2(rng):
+    return rng.normal(size=(3, 2)) @ rng.normal(size=(2, 3))
+
+
+class TestReconstructFC:
+    NAMES = sorted(g.FC_PARAMETRIZATIONS)
+
+    def _params(self, rng, name):
+        return rng.normal(size=g.FC_PARAMETRIZATIONS[name])
+
+    @pytest.mark.parametrize("name", NAMES)
+    def test_rank2_by_construction(self, name):
+        rng = np.random.default_rng(21)
+        for _ in range(20):
+            s = np.linalg.svd(np.asarray(g.reconstruct_fc(self._params(rng, name), name)), compute_uv=False)
+            assert s[2] <= 1e-12 * s[0]
+
+    def test_paper_is_the_literal_layer(self):
+        rng = np.random.default_rng(22)
+        for _ in range(5):
+            p = rng.normal(size=8)
+            ref = np.asarray(g.reconstruct_rank2(p))
+            np.testing.assert_array_equal(np.asarray(g.reconstruct_fc(p, "paper")), ref)
+            np.testing.assert_array_equal(np.asarray(g.reconstruct_fc(p)), ref)
+            np.testing.assert_array_equal(np.asarray(g.reconstruct_rank2_pivoted(p, 2)), ref)
+            np.testing.assert_array_equal(np.asarray(g.reconstruct_fc(p, "transposed")), ref.T)
+
+    def test_pivot_columns(self):
+        p = np.random.default_rng(23).normal(size=8)
+        g1, g2, a, b = p[0:3], p[3:6], p[6], p[7]
+        F1 = np.asarray(g.reconstruct_fc(p, "pivot1"))
+        np.testing.assert_allclose(F1[:, 1], g1, rtol=0, atol=0)
+        np.testing.assert_allclose(F1[:, 2], g2, rtol=0, atol=0)
+        np.testing.assert_allclose(F1[:, 0], a * g1 + b * g2, rtol=1e-14)
+        F2 = np.asarray(g.reconstruct_fc(p, "pivot2"))
+        np.testing.assert_allclose(F2[:, [0, 2]], np.c_[g1, g2], rtol=0, atol=0)
+        np.testing.assert_allclose(F2[:, 1], a * g1 + b * g2, rtol=1e-14)
+
+    def test_svd_layer_matches_numpy(self):
+        """U diag(1, s, 0) Vᵀ with U, V from a float64 NumPy Gram–Schmidt of the 6-D inputs."""
+        rng = np.random.default_rng(24)
+
+        def gs(v):
+            b1 = v[0:3] / np.linalg.norm(v[0:3])
+            b2 = v[3:6] - (b1 @ v[3:6]) * b1
+            return np.c_[b1, b2 / np.linalg.norm(b2)]
+
+        for _ in range(5):
+            p = rng.normal(size=13)
+            U, V = gs(p[0:6]), gs(p[6:12])
+            np.testing.assert_allclose(np.asarray(g.orthonormal_pair_from_6d(p[0:6])), U, rtol=1e-12, atol=1e-14)
+            want = U @ np.diag([1.0, p[12]]) @ V.T
+            np.testing.assert_allclose(np.asarray(g.reconstruct_fc(p, "svd")), want, rtol=1e-12, atol=1e-14)
+            s = np.linalg.svd(want, compute_uv=False)
+            np.testing.assert_allclose(s[:2], sorted([1.0, abs(p[12])], reverse=True), rtol=1e-12)
+
+    @pytest.mark.parametrize("name", NAMES)
+    def test_gradients(self, name):
+        p = jnp.asarray(self._params(np.random.default_rng(25), name))
+        # second order for the polynomial layers; first order (cheaper to trace) for the normalizations of svd
+        check_grads(lambda q: g.reconstruct_fc(q, name), (p,), order=1 if name == "svd" else 2, modes=("fwd", "rev"))
+
+    @pytest.mark.parametrize("name", NAMES)
+    def test_finite_gradients_at_degenerate_input(self, name):
+        n = g.FC_PARAMETRIZATIONS[name]
+        v = np.random.default_rng(26).normal(size=3)
+        cases = [np.zeros(n), np.r_[v, v, np.zeros(n - 6)]]  # zeros; equal first two vectors
+        if name == "svd":
+            cases += [np.r_[np.zeros(3), v, v, 2 * v, 0.5],  # zero first vector of U, parallel ones of V
+                      np.r_[v, -3 * v, np.zeros(6), 1.0]]
+        weights = jnp.arange(9.0).reshape(3, 3) + 1.0
+        for p in cases:
+            F = g.reconstruct_fc(jnp.asarray(p), name)
+            gr = jax.grad(lambda q: jnp.sum(weights * g.reconstruct_fc(q, name)))(jnp.asarray(p))
+            assert np.all(np.isfinite(np.asarray(F))) and np.all(np.isfinite(np.asarray(gr))), p
+
+    @pytest.mark.parametrize("name", NAMES)
+    def test_jit_and_vmap(self, name):
+        rng = np.random.default_rng(27)
+        P = np.stack([self._params(rng, name) for _ in range(4)])
+        eager = np.stack([np.asarray(g.reconstruct_fc(p, name)) for p in P])
+        jitted = jax.jit(g.reconstruct_fc, static_argnums=1)
+        np.testing.assert_allclose(np.stack([np.asarray(jitted(p, name)) for p in P]), eager, rtol=1e-12)
+        np.testing.assert_allclose(np.asarray(jax.vmap(lambda p: g.reconstruct_fc(p, name))(P)), eager, rtol=1e-12)
+
+    @pytest.mark.parametrize("name", NAMES)
+    def test_inverse_represents_random_rank2(self, name):
+        """Closed form: every generic rank-2 matrix, to 1e-6 (up to scale), by every layer."""
+        rng = np.random.default_rng(28)
+        for _ in range(20):
+            A = _random_rank2(rng)
+            p = g.fc_params_from_fundamental(A, name)
+            got = np.asarray(g.reconstruct_fc(p, name))
+            assert _up_to_scale_error(got, A) < 1e-6
+            assert np.sum(got * A) > 0  # same sign
+
+    def test_rectified_stereo(self):
+        """pivot1 and svd express rectified stereo with small parameters; paper, transposed and pivot2 cannot."""
+        for name in ("pivot1", "svd"):
+            p = np.asarray(g.fc_params_from_fundamental(_STEREO, name))
+            assert np.all(np.isfinite(p)) and np.abs(p).max() <= 1.0 + 1e-12
+            assert _up_to_scale_error(g.reconstruct_fc(p, name), _STEREO) < 1e-6
+        np.testing.assert_allclose(np.asarray(g.fc_params_from_fundamental(_STEREO, "pivot1"))[6:], 0.0, atol=1e-15)
+        for name in ("paper", "transposed", "pivot2"):
+            assert not np.all(np.isfinite(np.asarray(g.fc_params_from_fundamental(_STEREO, name))))
+
+    def test_paper_coefficients_are_the_epipole(self):
+        """In the paper's layer (−α, −β) is the epipole of image 1: far epipole, large coefficients."""
+        rng = np.random.default_rng(29)
+        for dist in (2.0, 50.0, 1e3):
+            e = np.r_[dist * np.array([np.cos(0.3), np.sin(0.3)]), 1.0]  # epipole of image 1 (F e = 0)
+            F = g.skew(rng.normal(size=3)) @ g.skew(e)  # any F with F e = 0
+            p = np.asarray(g.fc_params_from_fundamental(np.asarray(F), "paper"))
+            np.testing.assert_allclose(-p[6:8], e[:2], rtol=1e-9)
+        # with |α|, |β| <= 10 the paper's layer is exact for the epipole 2 away and off by ~1/10 for the
+        # one 1e3 away (the closest F with F m = 0, m = (α, β, −1), is F (I − m̂ m̂ᵀ); its residual is |F m̂|)
+        a, b = np.meshgrid(np.linspace(-10.0, 10.0, 401), np.linspace(-10.0, 10.0, 401))
+        m = np.stack([a.ravel(), b.ravel(), -np.ones(a.size)])  # (3, K)
+        for dist, lo, hi in ((2.0, 0.0, 1e-3), (1e3, 0.05, 0.1)):
+            Fs = np.asarray(g.skew(np.array([0.0, 0.0, 1.0])) @ g.skew(np.array([dist, 0.0, 1.0])))
+            best = np.min(np.linalg.norm(Fs @ m, axis=0) / np.linalg.norm(m, axis=0)) / np.linalg.norm(Fs)
+            assert lo <= best < hi, (dist, best)
+
+    def test_bad_input(self):
+        with pytest.raises(ValueError, match=r"parametrization: expected one of .*got 'rows'"):
+            g.reconstruct_fc(jnp.zeros(8), "rows")
+        with pytest.raises(ValueError, match=r"params: expected shape \(13\), got \(8,\)"):
+            g.reconstruct_fc(jnp.zeros(8), "svd")
+        with pytest.raises(ValueError, match=r"pivot: expected 0, 1 or 2, got 3"):
+            g.reconstruct_rank2_pivoted(jnp.zeros(8), 3)
+        with pytest.raises(ValueError, match=r"F: expected shape \(3, 3\)"):
+            g.fc_params_from_fundamental(jnp.zeros(9), "paper")
+        with pytest.raises(ValueError, match=r"v: expected shape \(6\)"):
+            g.orthonormal_pair_from_6d(jnp.zeros(5))
+
+
 class TestEnforceRank2:
     def test_matches_svd_projection(self):
         rng = np.random.default_rng(6)

@@ -21,6 +21,7 @@ N_GRID = (H // 8) * (W // 8)
 CASES = [
     ("e2e_w8pt", "e2e", {}),
     ("e2e_fc", "e2e", {"head": "fc"}),
+    ("e2e_fc_svd", "e2e", {"head": "fc", "fc_parametrization": "svd"}),
     ("deepf", "deepf", {}),
     ("sift_pointcn", "sift_pointcn", {}),
 ]
@@ -500,6 +501,100 @@ def test_fc_head_init_is_forward_motion():
     F = np.asarray(layers.fc_head_to_pixels(out, W, H)[0], np.float64)
     s = np.linalg.svd(F, compute_uv=False)
     assert np.all(np.isfinite(F)) and s[2] / s[0] < 1e-5 and s[1] / s[0] > 1e-3
+
+
+def _pixel_F(t, rot=(0.002, -0.001, 0.003)) -> np.ndarray:
+    """F in model-input pixels (W, H) of a camera pair with translation ``t``, max-abs normalized."""
+    K = np.array([[60.0, 0.0, W / 2 - 1.0], [0.0, 60.0, H / 2 + 0.5], [0.0, 0.0, 1.0]])
+    a = np.asarray(rot, np.float64)
+    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    R = np.eye(3) + k + 0.5 * k @ k
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    F = np.linalg.inv(K).T @ tx @ R @ np.linalg.inv(K)
+    return F / np.abs(F).max()
+
+
+F_NEAR_STEREO = _pixel_F((-0.54, 0.002, 0.004))  # epipole ~140 image half-widths away
+F_FORWARD = _pixel_F((0.05, -0.02, -1.0))
+
+
+def _same_F(a, b) -> float:
+    """max-entry difference of two max-abs normalized F's over the better sign."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return float(min(np.abs(a - b).max(), np.abs(a + b).max()))
+
+
+def test_fc_options_default_to_paper():
+    for name in ("e2e", "deepf"):
+        cfg = models.default_model_config(name)
+        assert cfg.fc_parametrization == "paper" and tuple(cfg.fc_init_F) == ()
+    built = _BUILT.get("e2e_fc") or _Built("e2e", {"head": "fc"})
+    out = built.params["fc_head"]["params_out"]
+    assert out["kernel"].shape == (16, 8)  # tiny fc_hidden[-1] → [f1, f2, α, β]: checkpoints unchanged
+    np.testing.assert_array_equal(np.asarray(out["bias"]), np.asarray(layers.FC_INIT_PARAMS, np.float32))
+
+
+def test_fc_default_inits_are_cross_product_matrices():
+    from fmat_jax import geometry
+
+    axis = {"paper": 2, "transposed": 2, "svd": 2, "pivot1": 0, "pivot2": 1}
+    assert set(axis) == set(geometry.FC_PARAMETRIZATIONS) == set(layers.FC_INIT_PARAMS_BY_PARAMETRIZATION)
+    for name, k in axis.items():
+        p = np.asarray(layers.FC_INIT_PARAMS_BY_PARAMETRIZATION[name], np.float64)
+        assert p.shape == (geometry.FC_PARAMETRIZATIONS[name],)
+        want = np.asarray(geometry.skew(np.eye(3)[k]))
+        np.testing.assert_array_equal(np.asarray(geometry.reconstruct_fc(p, name)), want)
+        if name != "svd":
+            assert np.all(p[6:8] == 0.0)  # the dependent vector starts as zero: α = β = 0
+
+
+@pytest.mark.parametrize("name,F", [("svd", F_NEAR_STEREO), ("pivot1", F_NEAR_STEREO), ("paper", F_NEAR_STEREO),
+                                    ("paper", F_FORWARD), ("transposed", F_FORWARD), ("svd", F_FORWARD)])
+def test_fc_head_starts_at_init_F(name, F):
+    init = layers.fc_init_params(F.ravel(), name, W, H)
+    head = layers.FCHead((8,), name, init)
+    x = np.zeros((1, 10), np.float32)  # hidden ReLUs are 0: the output is the bias
+    params = head.init(_key(), x)
+    out = head.apply(params, x)
+    np.testing.assert_array_equal(np.asarray(out[0]), np.asarray(init, np.float32))
+    got = np.asarray(layers.fc_head_to_pixels(out, W, H, name)[0], np.float64)
+    assert _same_F(got, F) < 1e-4 and np.sum(got * F) > 0  # the same F, with its sign
+    # a default start is elsewhere (so the check above can fail)
+    dflt = layers.FCHead((8,), name).apply(layers.FCHead((8,), name).init(_key(), x), x)
+    assert _same_F(layers.fc_head_to_pixels(dflt, W, H, name)[0], F) > 0.2
+
+
+@pytest.mark.parametrize("name,overrides", [("e2e", {"head": "fc"}), ("deepf", {})])
+def test_untrained_model_outputs_fc_init_F(name, overrides):
+    """The untrained network (small last-layer kernel, real inputs) starts within 0.1 of fc_init_F."""
+    inputs = _inputs(name)
+    for par in ("svd", "pivot1"):
+        cfg = models.tiny_model_config(name, fc_parametrization=par, fc_init_F=tuple(F_NEAR_STEREO.ravel()), **overrides)
+        model = models.build_model(cfg)
+        params = models.init_params(model, _key(), (H, W), compiler_options=FAST_COMPILE)
+        F = np.asarray(_jit(model.apply)({"params": params}, inputs)["F"])
+        for b in range(B):
+            assert _same_F(F[b], F_NEAR_STEREO) < 0.1, (par, F[b])
+
+
+def test_fc_options_bad_values():
+    def init_shape(**kw):
+        model = models.build_model(models.tiny_model_config("e2e", head="fc", **kw))
+        return jax.eval_shape(model.init, _key(), models.dummy_inputs(model, (H, W)))
+
+    stereo = (0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 1.0, 0.0)  # exactly rectified: epipoles at infinity
+    with pytest.raises(ValueError, match=r"model.fc_init_F: the 'paper' reconstruction layer cannot start at this F"):
+        init_shape(fc_init_F=stereo)
+    assert init_shape(fc_init_F=stereo, fc_parametrization="svd")["params"]["fc_head"]["params_out"]["bias"].shape == (13,)
+    with pytest.raises(ValueError, match=r"model.fc_init_F: expected \(\) or 9 numbers"):
+        init_shape(fc_init_F=(1.0,) * 8)
+    with pytest.raises(ValueError, match=r"model.fc_init_F: expected 9 finite numbers, not all zero"):
+        init_shape(fc_init_F=(0.0,) * 9)
+    with pytest.raises(ValueError, match=r"model.fc_parametrization: expected one of .*got 'rows'"):
+        init_shape(fc_parametrization="rows")
+    deepf = models.build_model(models.tiny_model_config("deepf", fc_parametrization="rows"))
+    with pytest.raises(ValueError, match=r"model.fc_parametrization"):
+        jax.eval_shape(deepf.init, _key(), models.dummy_inputs(deepf, (H, W)))
 
 
 def _exact_matches(rng: np.random.Generator, n: int, pose=None) -> tuple[np.ndarray, np.ndarray]:

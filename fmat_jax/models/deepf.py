@@ -12,7 +12,8 @@ Image pair → F with no correspondences:
 * ``post_channels``: a 3×3 conv, then 3×3 stride-2 convs (leaky ReLU 0.1) down to stride
   ``8 · 2^(len − 1)``; flatten; fully connected ``fc_hidden`` (ReLU) → 8 →
   reconstruction layer ``[f1, f2, α f1 + β f2]`` in [-1, 1] coordinates → ``F = Tᵀ F_n T`` →
-  ``F / max|F|`` (:func:`~fmat_jax.models.layers.fc_head_to_pixels`).
+  ``F / max|F|`` (:func:`~fmat_jax.models.layers.fc_head_to_pixels`); ``fc_parametrization``
+  and ``fc_init_F`` as in E2E's fc head (another reconstruction layer; start at a given F).
 
 The flatten fixes the input image size at initialization. Output of ``DeepF.apply``: only
 ``{"F": (B, 3, 3)}``, in model-input pixels, max-abs normalized.
@@ -44,6 +45,10 @@ def default_config() -> ml_collections.ConfigDict:
     c.post_channels = (64, 64, 64)
     # hidden widths of the fully connected layers before the 8 outputs; tiny: (32,)
     c.fc_hidden = (256,)
+    # reconstruction layer (geometry.reconstruct_fc): paper (f3 = a f1 + b f2), transposed, pivot1, pivot2, svd
+    c.fc_parametrization = "paper"
+    # start: () = layers.FC_INIT_PARAMS_BY_PARAMETRIZATION, or 9 numbers: row-major F in model-input pixels (a prior)
+    c.fc_init_F = ()
     return c
 
 
@@ -54,12 +59,17 @@ class DeepF(nn.Module):
     encoder_channels: Sequence[int] = (16, 32, 64)
     post_channels: Sequence[int] = (64, 64, 64)
     fc_hidden: Sequence[int] = (256,)
+    fc_parametrization: str = "paper"
+    fc_init_F: Sequence[float] = ()
 
     @nn.compact
     def __call__(self, inputs: dict) -> dict[str, jax.Array]:
         b, h, w = layers.check_images(inputs, multiple=2 * STRIDE)
         if len(self.post_channels) < 1:
             raise ValueError("model.post_channels: expected at least one value, got ()")
+        layers.check_fc_parametrization(self.fc_parametrization)
+        if len(self.fc_init_F) not in (0, 9):
+            raise ValueError(f"model.fc_init_F: expected () or 9 numbers (row-major F), got {len(self.fc_init_F)} numbers")
         x = jnp.concatenate(
             [layers.standardize_images(inputs["image1"]), layers.standardize_images(inputs["image2"])],
             axis=-1,
@@ -69,5 +79,6 @@ class DeepF(nn.Module):
         for i, c in enumerate(self.post_channels):
             stride = (1, 1) if i == 0 else (2, 2)
             x = nn.leaky_relu(nn.Conv(c, (3, 3), strides=stride, padding="SAME", name=f"post{i}")(x), 0.1)
-        params = layers.FCHead(tuple(self.fc_hidden), name="fc_head")(x.reshape(b, -1))
-        return {"F": layers.fc_head_to_pixels(params, w, h)}
+        init = layers.fc_init_params(self.fc_init_F, self.fc_parametrization, w, h) if self.fc_init_F else None
+        params = layers.FCHead(tuple(self.fc_hidden), self.fc_parametrization, init, name="fc_head")(x.reshape(b, -1))
+        return {"F": layers.fc_head_to_pixels(params, w, h, self.fc_parametrization)}

@@ -23,8 +23,7 @@ and the design below is our choice.
      image 2 (cosine similarity scaled by a learned inverse temperature ``s_c``, initialized to
      ``corr_inv_temperature``); ``pts2_coarse`` = soft-argmax: the softmax-weighted mean of
      the cells' LAP positions. A soft-argmax keeps the match differentiable and gives a
-     supervisable distribution (cross-entropy against the GT cell), as in the probe
-     of LESSONS.md where supervising the matcher was what made it learn.
+     supervisable distribution (cross-entropy against the GT cell: the ``match_ce`` loss term).
    * Refinement at stride 4: the correlation of ``d1`` with image 2's stride-4 descriptor
      map, bilinearly interpolated on a ``refine_window²`` grid of stride-4 steps centred on
      ``pts2_coarse`` (:func:`~fmat_jax.models.layers.window_correlation`: only a small patch
@@ -44,9 +43,12 @@ and the design below is our choice.
      ``[f1, f2, α f1 + β f2]`` (rank ≤ 2) in [-1, 1] coordinates → ``F = Tᵀ F_n T`` →
      ``F / max|F|``. The flatten fixes ``N`` to the grid size ``H W / 64``: a ``query1``
      with another count raises ``ValueError``. The last layer starts near a forward-motion F
-     (:data:`~fmat_jax.models.layers.FC_INIT_PARAMS`). Note that this parametrization needs
-     independent first two columns, so it cannot express e.g. the rectified-stereo F (first
-     column zero) exactly.
+     (:data:`~fmat_jax.models.layers.FC_INIT_PARAMS`), or at ``fc_init_F`` (e.g. the training
+     set's prior F). In this layer ``(−α, −β)`` is the epipole of image 1 in [-1, 1]
+     coordinates, so a near-rectified stereo F needs ``|α|`` in the hundreds (exact rectified
+     stereo only as a limit); ``fc_parametrization`` selects another layer
+     (:func:`~fmat_jax.geometry.reconstruct_fc`: the dependent column moved, rows, or the
+     complete ``U diag(1, s, 0) Vᵀ``); ``benchmarks/paper_head_expressiveness.py`` measures it.
    * ``"w8pt"`` — the weighted 8-point problem the paper says its FC layers approximate:
      :func:`~fmat_jax.models.layers.weighted_eight_point_head` (``geometry.weighted_eight_point``
      plus ``reweight_iters`` rounds of Sampson-residual reweighting with scale
@@ -135,6 +137,10 @@ def default_config() -> ml_collections.ConfigDict:
     c.head = "w8pt"
     # hidden widths of the fc head
     c.fc_hidden = (512, 256)
+    # fc head reconstruction layer (geometry.reconstruct_fc): paper (f3 = a f1 + b f2), transposed, pivot1, pivot2, svd
+    c.fc_parametrization = "paper"
+    # fc head start: () = layers.FC_INIT_PARAMS_BY_PARAMETRIZATION, or 9 numbers: row-major F in model-input pixels (a prior)
+    c.fc_init_F = ()
     # the w8pt head's fields (layers.W8PT_HEAD_FIELDS: reweighting, rank-2, consensus head; unused by fc)
     layers.add_w8pt_head_config(c)
     return c
@@ -157,6 +163,8 @@ class E2E(layers.W8ptHeadFields):
     cn_eps: float = 1e-3
     head: str = "w8pt"
     fc_hidden: Sequence[int] = (512, 256)
+    fc_parametrization: str = "paper"
+    fc_init_F: Sequence[float] = ()
     # (and the w8pt head's fields, layers.W8PT_HEAD_FIELDS, from layers.W8ptHeadFields)
 
     def _check_fields(self) -> None:
@@ -165,6 +173,9 @@ class E2E(layers.W8ptHeadFields):
         if self.consensus_hypotheses > 0 and self.head != "w8pt":
             raise ValueError(f"model.consensus_hypotheses: the consensus head replaces the w8pt head's 8-point; "
                              f"it needs head='w8pt', got head={self.head!r}")
+        layers.check_fc_parametrization(self.fc_parametrization)
+        if len(self.fc_init_F) not in (0, 9):
+            raise ValueError(f"model.fc_init_F: expected () or 9 numbers (row-major F), got {len(self.fc_init_F)} numbers")
         if self.refine_window < 1 or self.refine_window % 2 == 0:
             raise ValueError(f"model.refine_window: expected an odd number >= 1, got {self.refine_window}")
 
@@ -230,7 +241,9 @@ class E2E(layers.W8ptHeadFields):
         # 3. F head
         if self.head == "fc":
             fc_in = jnp.concatenate([p1n, p2n, weights[..., None]], axis=-1).reshape(b, -1)
-            F = layers.fc_head_to_pixels(layers.FCHead(tuple(self.fc_hidden), name="fc_head")(fc_in), w, h)
+            init = layers.fc_init_params(self.fc_init_F, self.fc_parametrization, w, h) if self.fc_init_F else None
+            head = layers.FCHead(tuple(self.fc_hidden), self.fc_parametrization, init, name="fc_head")
+            F = layers.fc_head_to_pixels(head(fc_in), w, h, self.fc_parametrization)
             weights_final = weights
         else:
             F, weights_final = self.w8pt_head(pts1, pts2, weights, width=w, height=h)
