@@ -7,6 +7,8 @@ a misspelt field is an error (the config is locked).
 
 from __future__ import annotations
 
+import os
+
 import ml_collections
 
 from fmat_jax.losses import LOSS_FIELDS
@@ -49,12 +51,24 @@ def get_config(model: str = "e2e") -> ml_collections.ConfigDict:
     # training augmentation: camera 2 rolled about its optical axis by a uniform angle in
     # +-augment_roll_deg degrees (an exact new pair: F, GT points and pose follow; 0 = off)
     d.augment_roll_deg = 0.0
+    # training augmentation: photometric jitter of each image (gamma, contrast, brightness, blur,
+    # sensor noise; pipeline.photometric_jitter) at this strength in [0, 1] (0 = off)
+    d.augment_photometric = 0.0
+    # real training pairs (manifest, kitti_raw, fmbench): num_query sparse matcher targets from
+    # SIFT matches verified under F_gt (squared symmetric epipolar distance < query_threshold px²),
+    # at most sparse_query_fraction of the queries; the rest are uniform points of image 1 whose
+    # inlier label comes from F_gt
+    d.query_threshold = 1.0
+    d.sparse_query_fraction = 0.5
     # keep decoded, resized examples in memory (MB)
     d.memory_cache_mb = 2048
-    # manifest source: paths of pairs.jsonl per split ("" = empty split)
+    # manifest source: paths of pairs.jsonl per split ("" = empty split; several joined by "+")
     d.manifest_train = ""
     d.manifest_val = ""
     d.manifest_test = ""
+    # manifest source: mix_fraction of the training pairs from this synthetic preset ("" = none)
+    d.mix_preset = ""
+    d.mix_fraction = 0.25
     # kitti_raw / fmbench sources (see fmat_jax/data/sources.py)
     d.root = ""
     d.date = ""
@@ -63,9 +77,34 @@ def get_config(model: str = "e2e") -> ml_collections.ConfigDict:
     d.step = 1
     d.dataset = ""
     d.split_fractions = (0.8, 0.1, 0.1)
+    # kitti_odometry / tum_rgbd sources (also use root, mode, step, split_fractions; see sources.py):
+    # sequences (KITTI "07", TUM folder names) each cut in time at split_fractions
+    d.sequences = ()
+    # ... or whole sequences per split (instead of data.sequences)
+    d.sequences_train = ()
+    d.sequences_val = ()
+    d.sequences_test = ()
+    # frames within this many seconds after a time cut of data.sequences belong to no split
+    d.split_margin_s = 0.0
+    # frame gaps k -> k+gap of temporal / cross pairs (() = (data.step,))
+    d.frame_gaps = ()
+    # camera of temporal pairs and (left, right) cameras of stereo / cross pairs (also kitti_raw)
+    d.cam = 0
+    d.cams = (0, 1)
+    # pairs kept: min_baseline <= |t| <= max_baseline (m), rotation within [min, max] deg (max 0 = no limit)
+    d.min_baseline = 0.015
+    d.max_baseline = 0.0
+    d.min_rotation_deg = 0.0
+    d.max_rotation_deg = 0.0
+    # tum_rgbd camera: "freiburg1" | "freiburg2" | "freiburg3" ("" = from the folder name)
+    d.camera = ""
+    # tum_rgbd: images between GT samples further apart than this (s), or outside the GT, are dropped
+    d.max_gt_gap_s = 0.05
     # GT matches for real data: squared symmetric epipolar threshold (px^2) and count
     d.gt_threshold = 0.1
     d.gt_num = 40
+    # threads computing those GT matches (SIFT) on first use; cached afterwards
+    d.gt_workers = 1
 
     c.model = default_model_config(model)
 
@@ -89,7 +128,9 @@ def get_config(model: str = "e2e") -> ml_collections.ConfigDict:
     t.num_val_pairs = 64
     t.checkpoint_every = 250
     t.keep_checkpoints = 3
-    # best checkpoint by this validation metric (lower is better)
+    # best checkpoint by this validation metric, one of train_lib.validation_metric_names() (lower
+    # is better, except val/recall@* and val/EA_coverage_*: higher); all train counts and cadences
+    # are >= 1, checked with the model before anything is written (train_lib.check_config)
     t.best_metric = "val/M_ED_median"
     # start from the parameters of another run (fine-tuning, e.g. at a larger data.image_size);
     # used only when the workdir has no checkpoint yet ("" = random init from seed)
@@ -137,4 +178,21 @@ def get_config(model: str = "e2e") -> ml_collections.ConfigDict:
     # fmat_jax.compare); "" or 0 resamples: none
     e.paired_reference = "sift_ransac"
     e.paired_resamples = 2000
+    return c
+
+
+# where the real KITTI / TUM / photo manifests live, relative to the repository root (the
+# FMAT_REALDATA environment variable, or the data.manifest_* fields themselves, point elsewhere)
+REALDATA = os.environ.get("FMAT_REALDATA", "../shared/realdata")
+
+
+def use_real_manifests(c: ml_collections.ConfigDict, name: str) -> ml_collections.ConfigDict:
+    """Point ``c.data`` at ``<REALDATA>/<name>_{train,val,test}.jsonl``, keeping every pair of them."""
+    c.data.source = "manifest"
+    c.data.manifest_train = f"{REALDATA}/{name}_train.jsonl"
+    c.data.manifest_val = f"{REALDATA}/{name}_val.jsonl"
+    c.data.manifest_test = f"{REALDATA}/{name}_test.jsonl"
+    # real sources keep at most num_<split> pairs: keep them all
+    c.data.num_train, c.data.num_val, c.data.num_test = 100_000, 100_000, 100_000
+    c.data.gt_workers = 2
     return c

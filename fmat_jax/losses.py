@@ -9,8 +9,8 @@ same geometry), and the last term ``l_e`` over the GT inlier correspondences of 
 Defaults α=0.1, β=0.01, γ=0.001.
 
 Auxiliary terms — **not in the paper**, off unless a config sets their weight (the
-paper-faithful configs keep them at 0). They exist because, as the feasibility probe in
-``LESSONS.md`` measured, an F loss alone does not teach the matcher to match:
+paper-faithful configs keep them at 0). They exist because an F loss alone does not teach the
+matcher to match in a CPU budget (the ``e2e`` rows of docs/RESULTS.md):
 
 * ``match_ce``: cross-entropy of each keypoint's correlation softmax (``match_logits``)
   against the candidate cell nearest to its GT match (dense synthetic targets only);
@@ -118,14 +118,24 @@ def inlier_labels(
     inlier_px: float,
     target2: jax.Array | None = None,
     target_valid: jax.Array | None = None,
+    target_known: jax.Array | None = None,
 ) -> jax.Array:
-    """Inlier labels ``(N,)`` for putative matches: GT-match distance where dense targets exist, else epipolar."""
+    """Inlier labels ``(N,)`` for putative matches: GT-match distance where dense targets exist, else epipolar.
+
+    With ``target2`` a match is an inlier when within ``inlier_px`` of its target and the target
+    is visible (``target_valid``); where ``target_known`` ``(N,)`` is 0 (a query of a real pair
+    whose target is unknown) the label falls back to the epipolar test under ``F_gt``.
+    """
     d_epi = symmetric_epipolar_distance_per_point(F_gt, pts1, pts2)
     epi = (d_epi < inlier_px**2).astype(pts1.dtype)
     if target2 is None:
         return epi
     close = (jnp.sqrt(jnp.sum((pts2 - target2) ** 2, axis=-1) + 1e-12) < inlier_px).astype(pts1.dtype)
-    return close * target_valid.astype(pts1.dtype)
+    dense = close * target_valid.astype(pts1.dtype)
+    if target_known is None:
+        return dense
+    known = target_known.astype(pts1.dtype)
+    return known * dense + (1.0 - known) * epi
 
 
 def inlier_bce(logits: jax.Array, labels: jax.Array, mask: jax.Array) -> jax.Array:
@@ -147,11 +157,12 @@ def _pair_terms(out: Mapping[str, jax.Array], ex: Mapping[str, jax.Array], cfg: 
     terms["geometric"] = geometric_term(F, ex["points1"], ex["points2"], ex["points_mask"], cfg["geometric_clamp_px"])
     if "logits" in out:
         if dense and "match_logits" in out:
-            valid = ex["query_visible"] * ex["query_mask"]
+            known = ex.get("query_known")
+            valid = ex["query_visible"] * ex["query_mask"] * (1.0 if known is None else known)
             cell = out["cell_xy"]
             terms["match_ce"] = match_cross_entropy(out["match_logits"], cell, ex["query2"], valid)
             terms["match_l1"] = match_l1(out["pts2"], ex["query2"], valid, cfg["match_clamp_px"])
-            labels = inlier_labels(out["pts1"], out["pts2"], ex["F"], cfg["inlier_px"], ex["query2"], valid)
+            labels = inlier_labels(out["pts1"], out["pts2"], ex["F"], cfg["inlier_px"], ex["query2"], valid, known)
             mask = ex["query_mask"]
         else:
             labels = inlier_labels(out["pts1"], out["pts2"], ex["F"], cfg["inlier_px"])
@@ -194,7 +205,7 @@ def batch_loss(
         in_axes_out["cell_xy"] = 0 if outputs["cell_xy"].ndim == 3 else None
     ex_keys = ["F", "points1", "points2", "points_mask"]
     if dense:
-        ex_keys += ["query2", "query_visible", "query_mask"]
+        ex_keys += ["query2", "query_visible", "query_mask"] + (["query_known"] if "query_known" in batch else [])
     elif "sift_mask" in batch and "pts1" in outputs and outputs["pts1"].shape[1] == batch["sift_mask"].shape[1]:
         ex_keys += ["sift_mask"]  # correspondences are the (padded) SIFT matches
     ex = {k: batch[k] for k in ex_keys}

@@ -1,4 +1,4 @@
-"""GT correspondences for real pairs, the paper's protocol (``PROTOCOL.md``, "GT correspondences").
+"""GT correspondences for real pairs, as the paper's evaluation builds them.
 
 SIFT + Lowe ratio test (0.8), keep the matches whose squared symmetric epipolar distance under
 ``F_gt`` is below a threshold (0.1 px² in the authors' evaluation code), then sample ``N = 40``
@@ -6,6 +6,13 @@ of them with a fixed seed. The result is cached as an ``.npz`` (``points1``, ``p
 float32, plus the counts and parameters) under a cache folder; writes are atomic and nothing is
 ever pickled. A pair with fewer consistent matches than asked for keeps all it has, is flagged
 (``extra['gt_matches_short'] = True``) and logged; no pair is dropped.
+
+For training on real pairs the same ``.npz`` can also carry sparse matcher targets
+(``num_query > 0``): up to ``num_query`` ratio-test matches whose squared symmetric epipolar
+distance under ``F_gt`` is below ``query_threshold`` (a looser test than the metric points', so
+that blurred or less precisely calibrated sets still give enough), stored as ``query1``,
+``query2``, ``query_visible`` (ones) and ``query_sparse = True``: the pipeline then fills the rest
+of a training example's queries with points whose target is unknown (``pipeline.finalize_example``).
 """
 
 from __future__ import annotations
@@ -54,7 +61,8 @@ def symmetric_epipolar_sq(F: np.ndarray, pts1: np.ndarray, pts2: np.ndarray) -> 
     return r**2 * (1.0 / np.maximum(l2[:, 0] ** 2 + l2[:, 1] ** 2, tiny) + 1.0 / np.maximum(l1[:, 0] ** 2 + l1[:, 1] ** 2, tiny))
 
 
-def _pair_key(record: PairRecord, threshold: float, num: int, seed: int, ratio: float, max_features: int) -> str:
+def _pair_key(record: PairRecord, threshold: float, num: int, seed: int, ratio: float, max_features: int,
+              num_query: int = 0, query_threshold: float = 1.0) -> str:
     """Stable hash of everything the cached result depends on."""
     st1, st2 = record.image1.stat(), record.image2.stat()
     key = {
@@ -69,6 +77,9 @@ def _pair_key(record: PairRecord, threshold: float, num: int, seed: int, ratio: 
         "ratio": float(ratio),
         "max_features": int(max_features),
     }
+    if num_query > 0:  # keys of caches without matcher targets stay as they were
+        key["num_query"] = int(num_query)
+        key["query_threshold"] = float(query_threshold)
     return hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()
 
 
@@ -80,9 +91,11 @@ def cache_path(
     seed: int = 0,
     ratio: float = 0.8,
     max_features: int = 4000,
+    num_query: int = 0,
+    query_threshold: float = 1.0,
 ) -> Path:
     """Where :func:`ensure_gt_matches` keeps the ``.npz`` of ``record`` (named by a content hash)."""
-    h = _pair_key(record, threshold, num, seed, ratio, max_features)
+    h = _pair_key(record, threshold, num, seed, ratio, max_features, num_query, query_threshold)
     stem = f"{record.image1.parent.name}_{record.image1.stem}__{record.image2.stem}"
     stem = "".join(c if (c.isalnum() or c in "-_.") else "_" for c in stem)[:80]
     return Path(cache_dir) / f"{stem}__{h[:16]}.npz"
@@ -95,6 +108,8 @@ def gt_matches_for_pair(
     seed: int = 0,
     ratio: float = 0.8,
     max_features: int = 4000,
+    num_query: int = 0,
+    query_threshold: float = 1.0,
 ) -> dict[str, np.ndarray]:
     """Compute the GT correspondences of one pair (no caching).
 
@@ -105,20 +120,35 @@ def gt_matches_for_pair(
       seed: sampling seed; the generator is seeded by ``(seed, hash of the image paths)`` so a
         pair's sample does not depend on its position in a list.
       ratio, max_features: SIFT matching (see :func:`fmat_jax.data.features.sift_matches`).
+      num_query: also return up to this many sparse matcher targets (0: none), a random subset
+        (same generator) of the matches under ``query_threshold``.
+      query_threshold: squared symmetric epipolar distance (px²) below which a match is a target.
     Returns:
       ``points1``, ``points2`` ``(n, 2)`` float32 (``n = min(num, consistent)``, best ratio
       first), ``num_sift`` and ``num_consistent`` (int64 scalars), ``sed`` ``(n,)`` float32
-      squared distances of the kept points.
+      squared distances of the kept points; with ``num_query > 0`` also ``query1``, ``query2``
+      ``(q, 2)`` float32, ``query_visible`` ``(q,)`` ones and ``query_sparse`` (bool scalar).
     """
     img1, img2 = read_gray(record.image1), read_gray(record.image2)
     p1, p2, _ = sift_matches(img1, img2, ratio=ratio, max_features=max_features)
     d = symmetric_epipolar_sq(record.F, p1, p2)
     ok = np.flatnonzero(d < threshold)
+    path_hash = int(hashlib.sha1(f"{record.image1.name}|{record.image2.name}".encode()).hexdigest()[:8], 16)
+    rng = np.random.default_rng([int(seed), path_hash])
     if len(ok) > num:
-        path_hash = int(hashlib.sha1(f"{record.image1.name}|{record.image2.name}".encode()).hexdigest()[:8], 16)
-        rng = np.random.default_rng([int(seed), path_hash])
         ok = np.sort(rng.choice(ok, size=num, replace=False))  # keep the ratio order
-    return {
+    extra: dict[str, np.ndarray] = {}
+    if num_query > 0:
+        q = np.flatnonzero(d < query_threshold)
+        if len(q) > num_query:
+            q = np.sort(rng.choice(q, size=num_query, replace=False))
+        extra = {
+            "query1": p1[q].astype(np.float32).reshape(-1, 2),
+            "query2": p2[q].astype(np.float32).reshape(-1, 2),
+            "query_visible": np.ones(len(q), np.float32),
+            "query_sparse": np.bool_(True),
+        }
+    return {**extra,
         "points1": p1[ok].astype(np.float32).reshape(-1, 2),
         "points2": p2[ok].astype(np.float32).reshape(-1, 2),
         "sed": d[ok].astype(np.float32),
@@ -145,6 +175,8 @@ def ensure_gt_matches(
     ratio: float = 0.8,
     max_features: int = 4000,
     workers: int = 1,
+    num_query: int = 0,
+    query_threshold: float = 1.0,
 ) -> list[PairRecord]:
     """Return ``records`` with ``matches`` set, computing and caching GT matches where missing.
 
@@ -154,7 +186,8 @@ def ensure_gt_matches(
     ``extra['gt_matches'] = n`` (matches stored); when ``n < num`` also
     ``extra['gt_matches_short'] = True`` and a warning names the pairs. Order and length of
     ``records`` are preserved; the result does not depend on ``workers`` (threads running
-    SIFT in parallel; OpenCV releases the GIL).
+    SIFT in parallel; OpenCV releases the GIL). ``num_query``, ``query_threshold``: sparse matcher
+    targets stored beside the points (see :func:`gt_matches_for_pair`).
     """
     cache_dir = Path(cache_dir)
     todo = [i for i, r in enumerate(records) if r.matches is None]
@@ -165,13 +198,13 @@ def ensure_gt_matches(
 
     def one(i: int) -> tuple[int, Path, int, bool]:
         rec = records[i]
-        path = cache_path(rec, cache_dir, threshold, num, seed, ratio, max_features)
+        path = cache_path(rec, cache_dir, threshold, num, seed, ratio, max_features, num_query, query_threshold)
         if path.is_file():
             try:
                 return i, path, int(load_matches(path)["points1"].shape[0]), False
             except ValueError as e:
                 log.warning("GT matches: ignoring unreadable cache %s (%s); recomputing", path, e)
-        arrays = gt_matches_for_pair(rec, threshold, num, seed, ratio, max_features)
+        arrays = gt_matches_for_pair(rec, threshold, num, seed, ratio, max_features, num_query, query_threshold)
         _save_npz(path, arrays)
         return i, path, int(arrays["points1"].shape[0]), True
 

@@ -6,8 +6,9 @@ A training example is the dict of ``docs/ARCHITECTURE.md`` ("A training example"
 ``image1``, ``image2`` (H, W) float32 in [0, 1]     grayscale, resized with ``cv2.INTER_AREA``
 ``F`` (3, 3) float32                                F_gt in model-input pixels, max-abs normalized
 ``points1``, ``points2`` (P, 2), ``points_mask``    GT correspondences (model-input pixels), padded
-``query1``, ``query2`` (Q, 2), ``query_visible``,   dense targets (zero masks when the source has
-``query_mask`` (Q,)                                 none)
+``query1``, ``query2`` (Q, 2), ``query_visible``,   matcher targets (zero masks when the source has
+``query_mask``, ``query_known`` (Q,)                none); ``query_known`` 0 marks a query whose
+                                                    target is unknown (sparse real-data targets)
 ``sift1``, ``sift2`` (M, 2), ``sift_mask`` (M,)     SIFT ratio-test matches (only with ``sift_matches``)
 ``K1``, ``K2``, ``R`` (3, 3), ``t`` (3,),           intrinsics rescaled to the model input;
 ``has_pose`` ()                                     identity / zeros and ``has_pose = 0`` when unknown
@@ -48,6 +49,7 @@ __all__ = [
     "prepare_pair",
     "finalize_example",
     "roll_camera2",
+    "photometric_jitter",
     "load_example",
     "load_native",
     "BatchIterator",
@@ -140,6 +142,7 @@ def prepare_pair(
             out["query1"] = transform_points_np(S1, m["query1"])
             out["query2"] = transform_points_np(S2, m["query2"])
             out["query_visible"] = np.asarray(m["query_visible"], np.float64).reshape(-1)
+            out["query_sparse"] = bool(m.get("query_sparse", False))
     if sift_matches:
         if sift_resolution == "native":
             p1, p2, _ = _sift_matches(to_uint8_gray(raw1), to_uint8_gray(raw2), ratio=sift_ratio)
@@ -206,6 +209,32 @@ def roll_camera2(prepared: Mapping[str, Any], angle_deg: float) -> dict[str, Any
     return out
 
 
+def photometric_jitter(image: np.ndarray, rng: np.random.Generator, strength: float = 1.0) -> np.ndarray:
+    """A real camera's photometric variation applied to one float32 ``(H, W)`` image in [0, 1].
+
+    Gamma ``exp(±0.3 s)``, contrast about the mean ``exp(±0.3 s)``, brightness ``±0.08 s``, with
+    probability ``0.3 s`` a Gaussian blur of sigma 0.3–1.2 px (defocus, motion), and Gaussian noise
+    of sigma up to ``0.02 s`` (sensor noise); all drawn from ``rng``, ``s = strength`` in [0, 1].
+    Geometry is untouched, so F and every point target stay exact. Returns a new array.
+    """
+    s = float(strength)
+    if not (np.isfinite(s) and 0.0 <= s <= 1.0):
+        raise ValueError(f"strength (data.augment_photometric): expected a value in [0, 1], got {strength}")
+    img = np.clip(np.asarray(image, np.float32), 0.0, 1.0)
+    if s == 0.0:
+        return img.copy()
+    gamma, contrast = np.exp(rng.uniform(-0.3, 0.3, 2) * s)
+    brightness = rng.uniform(-0.08, 0.08) * s
+    out = img ** np.float32(gamma)
+    mean = float(out.mean())
+    out = (out - mean) * np.float32(contrast) + mean + np.float32(brightness)
+    if rng.uniform() < 0.3 * s:
+        out = cv2.GaussianBlur(out, (0, 0), float(rng.uniform(0.3, 1.2)))
+    sigma = rng.uniform(0.0, 0.02 * s)
+    out = out + rng.normal(0.0, sigma, out.shape).astype(np.float32)
+    return np.clip(out, 0.0, 1.0).astype(np.float32)
+
+
 def _take(n: int, k: int, rng: np.random.Generator | None) -> np.ndarray:
     """Indices of ``min(n, k)`` items: the first ones, or a sorted random subset when ``rng``."""
     if rng is None or n <= k:
@@ -224,6 +253,26 @@ def _pad_points(a: np.ndarray, b: np.ndarray, k: int, rng: np.random.Generator |
     return pa, pb, mask, idx
 
 
+def _sparse_queries(prepared: Mapping[str, Any], num_query: int, fraction: float,
+                    rng: np.random.Generator | None, index: int):
+    """Queries of a pair with sparse targets: at most ``round(fraction Q)`` of the known targets,
+    the rest points drawn uniformly in image 1 whose target is unknown (``known = 0``), so that the
+    matcher and PointCN also see the textureless places they meet on a keypoint grid."""
+    q1, q2, qmask, qidx = _pad_points(prepared["query1"], prepared["query2"],
+                                      min(num_query, int(round(fraction * num_query))), rng)
+    k = len(qidx)
+    h, w = prepared["image1"].shape[:2]
+    r = rng if rng is not None else np.random.default_rng([int(index), 7])
+    fill = np.stack([r.uniform(0, w - 1, num_query - k), r.uniform(0, h - 1, num_query - k)], axis=1)
+    query1 = np.concatenate([q1[:k], fill.astype(np.float32)])
+    query2 = np.concatenate([q2[:k], np.zeros((num_query - k, 2), np.float32)])
+    visible = np.zeros(num_query, np.float32)
+    visible[:k] = prepared["query_visible"][qidx]
+    known = np.zeros(num_query, np.float32)
+    known[:k] = 1.0
+    return query1, query2, visible, np.ones(num_query, np.float32), known
+
+
 def finalize_example(
     prepared: Mapping[str, Any],
     num_points: int,
@@ -231,13 +280,17 @@ def finalize_example(
     num_sift: int = 0,
     rng: np.random.Generator | None = None,
     index: int = 0,
+    sparse_query_fraction: float = 0.5,
 ) -> dict[str, np.ndarray]:
     """Pad / sample a :func:`prepare_pair` result to fixed shapes (see the module table).
 
     Points and queries are subsampled with ``rng`` when there are more than asked for (a
     sorted random subset), else the first ones in stored order; SIFT matches are always the
     ``num_sift`` best. Padding is zeros with mask 0. ``sift*`` keys appear only when the
-    prepared pair has SIFT matches.
+    prepared pair has SIFT matches. A pair with sparse matcher targets (``query_sparse``: the
+    verified SIFT matches of a real pair, ``gt_matches``) fills all ``num_query`` queries: at most
+    ``sparse_query_fraction`` of them known targets, the rest uniform points of image 1 with
+    ``query_known = 0`` (their inlier label then comes from F_gt, ``losses.inlier_labels``).
     """
     ex: dict[str, np.ndarray] = {
         "image1": prepared["image1"],
@@ -247,10 +300,17 @@ def finalize_example(
     ex["points1"], ex["points2"], ex["points_mask"], _ = _pad_points(
         prepared["points1"], prepared["points2"], int(num_points), rng
     )
-    q1, q2, qmask, qidx = _pad_points(prepared["query1"], prepared["query2"], int(num_query), rng)
-    qvis = np.zeros(int(num_query), np.float32)
-    qvis[: len(qidx)] = prepared["query_visible"][qidx]
-    ex.update(query1=q1, query2=q2, query_visible=qvis, query_mask=qmask)
+    if prepared.get("query_sparse", False) and int(num_query) > 0:
+        if not 0.0 <= float(sparse_query_fraction) <= 1.0:
+            raise ValueError(f"sparse_query_fraction (data.sparse_query_fraction): expected a fraction in [0, 1], "
+                             f"got {sparse_query_fraction}")
+        q1, q2, qvis, qmask, qknown = _sparse_queries(prepared, int(num_query), float(sparse_query_fraction), rng, index)
+    else:
+        q1, q2, qmask, qidx = _pad_points(prepared["query1"], prepared["query2"], int(num_query), rng)
+        qvis = np.zeros(int(num_query), np.float32)
+        qvis[: len(qidx)] = prepared["query_visible"][qidx]
+        qknown = qmask.copy()
+    ex.update(query1=q1, query2=q2, query_visible=qvis, query_mask=qmask, query_known=qknown)
     if "sift1" in prepared:
         ex["sift1"], ex["sift2"], ex["sift_mask"], _ = _pad_points(prepared["sift1"], prepared["sift2"], int(num_sift), None)
     eye = np.eye(3, dtype=np.float32)
@@ -438,6 +498,9 @@ class BatchIterator:
       roll_deg: augmentation (training): camera 2 of every example rolled about its optical axis
         by an angle drawn uniformly in ``±roll_deg`` from ``default_rng([seed, s, j, 1])``
         (:func:`roll_camera2`: F, points and pose follow exactly); 0 leaves examples unchanged.
+      photometric: augmentation (training): :func:`photometric_jitter` of this strength applied to
+        each image independently, drawn from ``default_rng([seed, s, j, 2])``; 0 = off.
+      sparse_query_fraction: see :func:`finalize_example`.
       name: split name used in messages.
     """
 
@@ -467,6 +530,8 @@ class BatchIterator:
         require_same_size: bool = False,
         sift_resolution: str = "native",
         roll_deg: float = 0.0,
+        photometric: float = 0.0,
+        sparse_query_fraction: float = 0.5,
         name: str = "split",
     ):
         self.records = list(records)
@@ -511,6 +576,13 @@ class BatchIterator:
         if not (np.isfinite(roll_deg) and 0.0 <= float(roll_deg) <= 180.0):
             raise ValueError(f"roll_deg (data.augment_roll_deg): expected degrees in [0, 180], got {roll_deg}")
         self.roll_deg = float(roll_deg)
+        if not (np.isfinite(photometric) and 0.0 <= float(photometric) <= 1.0):
+            raise ValueError(f"photometric (data.augment_photometric): expected a strength in [0, 1], got {photometric}")
+        self.photometric = float(photometric)
+        if not (np.isfinite(sparse_query_fraction) and 0.0 <= float(sparse_query_fraction) <= 1.0):
+            raise ValueError(f"sparse_query_fraction (data.sparse_query_fraction): expected a fraction in [0, 1], "
+                             f"got {sparse_query_fraction}")
+        self.sparse_query_fraction = float(sparse_query_fraction)
         self.num_workers = max(1, int(num_workers))
         self.cache = cache if cache is not None else (ExampleCache(cache_mb) if cache_mb > 0 else None)
         self._perm_epoch: int | None = None
@@ -579,7 +651,12 @@ class BatchIterator:
         if self.roll_deg > 0:
             angle = np.random.default_rng([self.seed, int(step), int(j), 1]).uniform(-self.roll_deg, self.roll_deg)
             prepared = roll_camera2(prepared, angle)
-        ex = finalize_example(prepared, self.num_points, self.num_query, self.num_sift, rng, int(i))
+        if self.photometric > 0:
+            prng = np.random.default_rng([self.seed, int(step), int(j), 2])
+            prepared = {**prepared, "image1": photometric_jitter(prepared["image1"], prng, self.photometric),
+                        "image2": photometric_jitter(prepared["image2"], prng, self.photometric)}
+        ex = finalize_example(prepared, self.num_points, self.num_query, self.num_sift, rng, int(i),
+                              self.sparse_query_fraction)
         ex["valid"] = np.float32(1.0 if valid else 0.0)
         return ex
 

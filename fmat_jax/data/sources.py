@@ -4,7 +4,8 @@
 set take the defaults below.
 
 =================  ============================================================================
-all sources        ``source`` ("synthetic" | "manifest" | "kitti_raw" | "fmbench"), ``seed`` (0),
+all sources        ``source`` ("synthetic" | "manifest" | "kitti_raw" | "fmbench" | "kitti_odometry" |
+                   "tum_rgbd"), ``seed`` (0),
                    ``num_train`` / ``num_val`` / ``num_test`` (1600 / 200 / 200; real sources keep
                    at most that many, evenly spaced), ``cache_dir`` ("cache"), ``progress`` (True)
 synthetic          ``preset``, ``image_scale`` (1.0), ``render_workers`` (1): rendered (or reused)
@@ -12,19 +13,58 @@ synthetic          ``preset``, ``image_scale`` (1.0), ``render_workers`` (1): re
                    presets: every split takes ``num // k`` pairs of each of the ``k`` presets
                    (the first ones get the remainder), interleaved a, b, a, b, …; they are the
                    same pairs as the first ones of each preset's own set (same cache)
-manifest           ``manifest_train`` / ``manifest_val`` / ``manifest_test`` (unset or "" → empty)
+manifest           ``manifest_train`` / ``manifest_val`` / ``manifest_test`` (unset or "" → empty;
+                   several manifests joined by ``+`` are read as one split, in that order);
+                   ``mix_preset`` ("": none) and ``mix_fraction`` (0.25): that fraction of the
+                   training pairs drawn from a synthetic preset's train split (rendered like
+                   the synthetic source), the rest from ``manifest_train``
 kitti_raw          ``root``, ``date``, ``drives`` (list → split by ``split_fractions``, or a dict
                    ``{split: [drives]}``), ``mode`` ("stereo" | "temporal"), ``step`` (1),
                    ``cams`` ((0, 1), stereo), ``cam`` (0, temporal), ``frame_stride`` (1),
                    ``split_fractions`` ((0.8, 0.1, 0.1))
 fmbench            ``root`` (FM-Bench's ``Dataset`` folder), ``dataset`` ("TUM", ...),
                    ``split_fractions`` ((0, 0, 1): all test), ``one_based`` (False)
+kitti_odometry     ``root`` (holding ``sequences/`` and ``poses/``), ``sequences`` or
+                   ``sequences_<split>`` (see below),
+                   ``mode`` ("temporal" | "cross" | "stereo", or several joined by ``+``),
+                   ``frame_gaps`` (() → (``step``,)), ``cam`` (0, temporal), ``cams`` ((0, 1),
+                   cross / stereo), the pair filters below
+tum_rgbd           ``root`` (holding the sequence folders), ``sequences`` (folder names, see
+                   below), ``camera`` ("": from the folder name), ``frame_gaps``, ``max_gt_gap_s``
+                   (0.05), the pair filters below; undistorted images in
+                   ``<cache_dir>/tum_undistorted``
+pair filters       ``min_baseline`` (0.015 m), ``max_baseline`` (0: no limit),
+                   ``min_rotation_deg`` (0), ``max_rotation_deg`` (0: no limit)
 real sources       ``gt_threshold`` (0.1 px²), ``gt_num`` (40), ``gt_workers`` (1):
-                   :func:`ensure_gt_matches` into ``<cache_dir>/gt_matches``
+                   :func:`ensure_gt_matches` into ``<cache_dir>/gt_matches``; for the train split
+                   also ``num_query`` sparse matcher targets (verified SIFT matches under
+                   ``query_threshold`` px², 1.0) when ``num_query > 0``
 =================  ============================================================================
 
 Real data is split by group (KITTI drive, FM-Bench subset), so frames of one sequence never
 land in two splits.
+
+KITTI odometry and TUM RGB-D as downloaded (readers: :mod:`fmat_jax.data.kitti_odometry`,
+:mod:`fmat_jax.data.tum_rgbd`). KITTI odometry: ``root`` holds ``sequences/NN/image_0/``,
+``image_1/``, ``calib.txt``, ``times.txt`` and ``poses/NN.txt`` (GT poses exist for 00–10)::
+
+    --config.data.source=kitti_odometry --config.data.root=/data/kitti/dataset
+    --config.data.sequences_train='("00", "02")' --config.data.sequences_val='("05",)'
+    --config.data.sequences_test='("07",)' --config.data.mode=temporal+cross
+    --config.data.frame_gaps='(1, 2)'
+
+TUM RGB-D: ``root`` holds the extracted sequence folders (``<seq>/rgb.txt``, ``rgb/``,
+``groundtruth.txt``); the camera comes from the name ``rgbd_dataset_freiburgN_…``::
+
+    --config.data.source=tum_rgbd --config.data.root=/data/tum
+    --config.data.sequences='("rgbd_dataset_freiburg1_desk",)' --config.data.frame_gaps='(2, 5, 10)'
+    --config.data.max_rotation_deg=35
+
+``sequences_train`` / ``_val`` / ``_test`` (or ``sequences`` as a dict ``{split: [...]}``) keep whole
+sequences per split. ``sequences`` as a list cuts each sequence's time span (``time1`` to
+``time2`` of its pairs) at ``split_fractions`` ((0.8, 0.1, 0.1)) in time order: a pair goes to the
+split holding both of its frames (pairs across a cut are left out), and frames less than
+``split_margin_s`` (0) seconds after a cut are left out.
 """
 
 from __future__ import annotations
@@ -41,11 +81,11 @@ from fmat_jax.data.gt_matches import ensure_gt_matches
 from fmat_jax.data.kitti import kitti_stereo_pairs, kitti_temporal_pairs
 from fmat_jax.data.manifest import PairRecord, read_manifest
 
-__all__ = ["SOURCES", "SPLITS", "load_splits", "split_groups", "subsample_evenly"]
+__all__ = ["SOURCES", "SPLITS", "load_splits", "manifest_paths", "split_groups", "subsample_evenly"]
 
 log = logging.getLogger(__name__)
 
-SOURCES = ("synthetic", "manifest", "kitti_raw", "fmbench")
+SOURCES = ("synthetic", "manifest", "kitti_raw", "fmbench", "kitti_odometry", "tum_rgbd")
 SPLITS = ("train", "val", "test")
 _DEFAULT_SIZES = {"train": 1600, "val": 200, "test": 200}
 
@@ -113,7 +153,11 @@ def _gt(cfg: Any, splits: dict[str, list[PairRecord]]) -> dict[str, list[PairRec
         progress=bool(_get(cfg, "progress", True)),
         workers=int(_get(cfg, "gt_workers", 1)),
     )
-    return {s: ensure_gt_matches(r, cache, **kw) if r else [] for s, r in splits.items()}
+    # sparse matcher targets: training pairs only (val / test keep the metric points alone)
+    train_kw = dict(num_query=max(0, int(_get(cfg, "num_query", 0) or 0)),
+                    query_threshold=float(_get(cfg, "query_threshold", 1.0)))
+    return {s: ensure_gt_matches(r, cache, **kw, **(train_kw if s == "train" else {})) if r else []
+            for s, r in splits.items()}
 
 
 def _interleave(lists: Sequence[list]) -> list:
@@ -168,13 +212,59 @@ def _synthetic(cfg: Any) -> dict[str, list[PairRecord]]:
     return {s: _interleave([p[s] for p in per_preset]) for s in SPLITS}
 
 
+def manifest_paths(value: Any) -> list[str]:
+    """The manifest files of a ``data.manifest_<split>`` value: one path, or several joined by ``+``
+    (a path that exists as given is one path, even if it contains ``+``)."""
+    text = str(value or "").strip()
+    if not text:
+        return []
+    if Path(text).exists():
+        return [text]
+    parts = [p.strip() for p in text.split("+")]
+    if any(not p for p in parts):
+        raise ValueError(f"data.manifest_*: expected a path or paths joined by '+', got {value!r}")
+    return parts
+
+
+class _Fields:
+    """Attribute view of a data config with some fields replaced (for the synthetic mix)."""
+
+    def __init__(self, base: Any, **fields: Any):
+        self._base, self._fields = base, fields
+
+    def __getattr__(self, name: str) -> Any:
+        if name.startswith("_"):
+            raise AttributeError(name)
+        return self._fields[name] if name in self._fields else _get(self._base, name, None)
+
+
+def _mix_synthetic(cfg: Any, num_real: int) -> list[PairRecord]:
+    """Training pairs of ``data.mix_preset`` so that they are ``data.mix_fraction`` of the training set."""
+    preset = str(_get(cfg, "mix_preset", "") or "")
+    if not preset:
+        return []
+    f = float(_get(cfg, "mix_fraction", 0.25))
+    if not 0.0 < f < 1.0:
+        raise ValueError(f"data.mix_fraction: expected a fraction in (0, 1) of synthetic training pairs, got {f}")
+    n = int(round(num_real * f / (1.0 - f)))
+    if n <= 0:
+        return []
+    return _synthetic(_Fields(cfg, preset=preset, num_train=n, num_val=0, num_test=0))["train"]
+
+
 def _manifest(cfg: Any) -> dict[str, list[PairRecord]]:
     sizes = _sizes(cfg)
     out = {}
     for s in SPLITS:
-        p = _get(cfg, f"manifest_{s}", None)
-        out[s] = subsample_evenly(read_manifest(p), sizes[s]) if p else []
-    return _gt(cfg, out)
+        recs = [r for p in manifest_paths(_get(cfg, f"manifest_{s}", None)) for r in read_manifest(p)]
+        out[s] = subsample_evenly(recs, sizes[s]) if recs else []
+    out = _gt(cfg, out)
+    syn = _mix_synthetic(cfg, len(out["train"])) if out["train"] else []
+    if syn:
+        log.info("data manifest: %d synthetic %s pairs mixed into %d training pairs", len(syn),
+                 _get(cfg, "mix_preset"), len(out["train"]))
+        out["train"] = out["train"] + syn
+    return out
 
 
 def _kitti(cfg: Any) -> dict[str, list[PairRecord]]:
@@ -220,7 +310,93 @@ def _fmbench(cfg: Any) -> dict[str, list[PairRecord]]:
     return _gt(cfg, {s: subsample_evenly(r, sizes[s]) for s, r in splits.items()})
 
 
-_LOADERS = {"synthetic": _synthetic, "manifest": _manifest, "kitti_raw": _kitti, "fmbench": _fmbench}
+def _split_by_time(records: Sequence[PairRecord], fractions: Sequence[float], margin: float) -> dict[str, list[PairRecord]]:
+    """Cut the time span of ``records`` (``extra['time1']`` … ``extra['time2']``) at ``fractions``;
+    a pair goes to the split holding both of its times, none within ``margin`` s after a cut."""
+    out: dict[str, list[PairRecord]] = {s: [] for s in SPLITS}
+    if not records:
+        return out
+    t0 = min(r.extra["time1"] for r in records)
+    t1 = max(r.extra["time2"] for r in records)
+    cuts = t0 + np.cumsum(fractions)[:2] * (t1 - t0)
+
+    def split_of(t: float) -> int | None:
+        k = int(np.searchsorted(cuts, t, side="right"))
+        return None if k > 0 and t - cuts[k - 1] < margin else k
+
+    for r in records:
+        k = split_of(r.extra["time1"])
+        if k is not None and k == split_of(r.extra["time2"]):
+            out[SPLITS[k]].append(r)
+    return out
+
+
+def _sequence_splits(cfg: Any, source: str, pairs: Any) -> dict[str, list[PairRecord]]:
+    """Splits of a sequence source: whole sequences per split (``data.sequences_<split>``, or
+    ``data.sequences`` a dict) or ``data.sequences`` a list, each cut by time."""
+    seqs = _get(cfg, "sequences")
+    per_split = {s: _get(cfg, f"sequences_{s}", ()) for s in SPLITS}
+    if any(per_split.values()):
+        if seqs:
+            raise ValueError(f"data.sequences and data.sequences_<split>: expected one of the two for source {source!r}, "
+                             f"got both ({seqs!r} and {per_split})")
+        seqs = {s: [v] if isinstance(v, (str, int)) else list(v) for s, v in per_split.items()}
+    if not seqs:
+        raise ValueError(f"data.sequences (or data.sequences_train / _val / _test): required for source {source!r}, got {seqs!r}")
+    if isinstance(seqs, Mapping) or hasattr(seqs, "items"):
+        unknown = sorted(set(seqs.keys()) - set(SPLITS))
+        if unknown:
+            raise ValueError(f"data.sequences: unknown split(s) {unknown}; expected keys among {SPLITS}")
+        splits = {s: [r for q in seqs.get(s, ()) or () for r in pairs(q)] for s in SPLITS}
+    else:
+        seqs = [seqs] if isinstance(seqs, (str, int)) else list(seqs)
+        fr, margin = _fractions(cfg, (0.8, 0.1, 0.1)), float(_get(cfg, "split_margin_s", 0.0))
+        splits = {s: [] for s in SPLITS}
+        for q in seqs:
+            for s, recs in _split_by_time(pairs(q), fr, margin).items():
+                splits[s].extend(recs)
+    sizes = _sizes(cfg)
+    return _gt(cfg, {s: subsample_evenly(r, sizes[s]) for s, r in splits.items()})
+
+
+def _pair_filters(cfg: Any) -> dict[str, Any]:
+    max_b, max_r = float(_get(cfg, "max_baseline", 0.0)), float(_get(cfg, "max_rotation_deg", 0.0))
+    return dict(min_baseline=float(_get(cfg, "min_baseline", 0.015)), max_baseline=max_b if max_b > 0 else None,
+                min_rotation_deg=float(_get(cfg, "min_rotation_deg", 0.0)), max_rotation_deg=max_r if max_r > 0 else None)
+
+
+def _frame_gaps(cfg: Any) -> tuple[int, ...]:
+    gaps = _get(cfg, "frame_gaps", ())
+    gaps = (gaps,) if isinstance(gaps, int) else tuple(gaps)
+    return tuple(int(g) for g in gaps) or (int(_get(cfg, "step", 1)),)
+
+
+def _kitti_odometry(cfg: Any) -> dict[str, list[PairRecord]]:
+    from fmat_jax.data.kitti_odometry import MODES, kitti_odometry_pairs
+
+    root = _get(cfg, "root")
+    if not root:
+        raise ValueError(f"data.root: required for source 'kitti_odometry' (the folder holding sequences/ and poses/), got {root!r}")
+    mode = str(_get(cfg, "mode", "temporal"))
+    modes = tuple(m.strip() for m in mode.split("+"))
+    if any(m not in MODES for m in modes) or len(set(modes)) != len(modes):
+        raise ValueError(f"data.mode: expected distinct modes among {list(MODES)} joined by '+', got {mode!r}")
+    kw = dict(modes=modes, gaps=_frame_gaps(cfg), cam=int(_get(cfg, "cam", 0)),
+              cams=tuple(int(c) for c in _get(cfg, "cams", (0, 1))), **_pair_filters(cfg))
+    return _sequence_splits(cfg, "kitti_odometry", lambda q: kitti_odometry_pairs(root, q, **kw))
+
+
+def _tum_rgbd(cfg: Any) -> dict[str, list[PairRecord]]:
+    from fmat_jax.data.tum_rgbd import tum_rgbd_pairs
+
+    root = _get(cfg, "root", "")
+    kw = dict(cache_dir=Path(_get(cfg, "cache_dir", "cache")), camera=_get(cfg, "camera", "") or None,
+              gaps=_frame_gaps(cfg), max_gt_gap=float(_get(cfg, "max_gt_gap_s", 0.05)), **_pair_filters(cfg))
+    return _sequence_splits(cfg, "tum_rgbd", lambda q: tum_rgbd_pairs(Path(root) / str(q) if root else Path(str(q)), **kw))
+
+
+_LOADERS = {"synthetic": _synthetic, "manifest": _manifest, "kitti_raw": _kitti, "fmbench": _fmbench,
+            "kitti_odometry": _kitti_odometry, "tum_rgbd": _tum_rgbd}
 
 
 def load_splits(data_cfg: Any, require: Sequence[str] = ()) -> dict[str, list[PairRecord]]:
