@@ -13,6 +13,7 @@ back to the pixels of the images given (``F = S2ᵀ F' S1``) and max-abs normali
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -29,7 +30,23 @@ from fmat_jax.models import build_model, layers
 from fmat_jax.models.e2e import CELL
 
 __all__ = ["Predictor", "load_predictor", "preprocess_image", "INFERENCE_FIELDS", "SUBPIX_DEFAULTS",
-           "KEYPOINT_DEFAULTS", "keypoint_grid", "parse_overrides"]
+           "KEYPOINT_DEFAULTS", "keypoint_grid", "parse_overrides", "effective_matches", "MIN_EFFECTIVE_MATCHES"]
+
+log = logging.getLogger(__name__)
+
+#: an estimate resting on fewer effective weighted matches than this (the eight-point minimum) is
+#: flagged as not meaningful (logged; ``predict_with_matches`` returns ``degenerate``)
+MIN_EFFECTIVE_MATCHES = 8.0
+
+
+def effective_matches(weights: Any) -> float:
+    """The effective number of matches of non-negative ``weights`` ``(N,)``: ``(Σw)² / Σw²`` (0 for none).
+
+    It equals the count when the weights are equal and shrinks when a few matches carry the weight.
+    """
+    w = np.clip(np.asarray(weights, np.float64).reshape(-1), 0.0, None)
+    s2 = float(np.sum(w * w))
+    return float(np.sum(w) ** 2 / s2) if s2 > 0 else 0.0
 
 # test-time sub-pixel refinement of the matches on the images as given (fmat_jax.subpixel), off by
 # default: ``subpix_radius > 0`` refines every weighted match in a (2r+1)² ZNCC patch within
@@ -162,6 +179,11 @@ class Predictor:
         for i, (a, b) in enumerate(zip(imgs1, imgs2)):
             f1, s1 = preprocess_image(a, self.image_size, f"img1[{i}]")
             f2, s2 = preprocess_image(b, self.image_size, f"img2[{i}]")
+            for name, f in ((f"img1[{i}]", f1), (f"img2[{i}]", f2)):
+                if float(np.ptp(f)) == 0.0:
+                    log.warning("%s is constant (no texture): F cannot be estimated from it", name)
+            if np.shape(a) == np.shape(b) and np.array_equal(np.asarray(a), np.asarray(b)):
+                log.warning("pair %d: the two images are identical (no baseline): F is undefined", i)
             x1.append(f1), x2.append(f2), S1.append(s1), S2.append(s2)
         inputs = {"image1": np.stack(x1), "image2": np.stack(x2)}
         if self._query1 is not None:
@@ -203,6 +225,7 @@ class Predictor:
             raise ValueError("predict_batch: no image pairs given")
         inputs, S1, S2 = self._inputs(imgs1, imgs2)
         out = self.forward(inputs)
+        self._warn_degenerate(out)
         if self.subpix["subpix_radius"] > 0:
             return np.stack([self._refined(out, i, S1[i], S2[i], imgs1[i], imgs2[i])["F"] for i in range(len(S1))])
         return np.stack([self._to_original(out["F"][i], S1[i], S2[i]) for i in range(len(S1))])
@@ -214,20 +237,38 @@ class Predictor:
         ``weights`` ``(N,)`` (e.g. to feed a robust estimator): the weights of the F head's last
         estimate, or with sub-pixel refinement the refined ``pts2`` (of the matches with a non-zero
         network weight; the others as the network gave them) and the network's weights times the
-        refinement's gate (the input of the second F head).
+        refinement's gate (the input of the second F head); ``effective_matches`` (float,
+        :func:`effective_matches` of those weights) and ``degenerate`` (bool: fewer than
+        :data:`MIN_EFFECTIVE_MATCHES`, the estimate is not meaningful; also logged).
         """
         from fmat_jax.data.pipeline import transform_points_np
 
         inputs, S1, S2 = self._inputs([img1], [img2])
         out = self.forward(inputs)
+        self._warn_degenerate(out)
         if self.subpix["subpix_radius"] > 0:
-            return self._refined(out, 0, S1[0], S2[0], img1, img2)
-        res = {"F": self._to_original(out["F"][0], S1[0], S2[0])}
-        if "pts1" in out:
-            res["pts1"] = transform_points_np(np.linalg.inv(S1[0]), np.asarray(out["pts1"][0], np.float64))
-            res["pts2"] = transform_points_np(np.linalg.inv(S2[0]), np.asarray(out["pts2"][0], np.float64))
-            res["weights"] = np.asarray(out.get("weights_final", out["weights"])[0], np.float64)
+            res = self._refined(out, 0, S1[0], S2[0], img1, img2)
+        else:
+            res = {"F": self._to_original(out["F"][0], S1[0], S2[0])}
+            if "pts1" in out:
+                res["pts1"] = transform_points_np(np.linalg.inv(S1[0]), np.asarray(out["pts1"][0], np.float64))
+                res["pts2"] = transform_points_np(np.linalg.inv(S2[0]), np.asarray(out["pts2"][0], np.float64))
+                res["weights"] = np.asarray(out.get("weights_final", out["weights"])[0], np.float64)
+        if "weights" in res:
+            res["effective_matches"] = effective_matches(res["weights"])
+            res["degenerate"] = res["effective_matches"] < MIN_EFFECTIVE_MATCHES
         return res
+
+    def _warn_degenerate(self, out: dict) -> None:
+        """Log the pairs of a forward pass whose estimate rests on too few effective matches."""
+        if "weights" not in out:
+            return
+        w = np.asarray(out.get("weights_final", out["weights"]))
+        for i in range(w.shape[0]):
+            n = effective_matches(w[i])
+            if n < MIN_EFFECTIVE_MATCHES:
+                log.warning("pair %d: the F estimate rests on %.1f effective weighted matches (fewer than %g, "
+                            "the eight-point minimum): it is not meaningful", i, n, MIN_EFFECTIVE_MATCHES)
 
     # -- sub-pixel refinement on the images as given (SUBPIX_DEFAULTS) ------------------------
     def _refined_head_fn(self, image1, image2, pts1, pts2, weights, idx, *, width: int, height: int,
@@ -335,10 +376,12 @@ def parse_overrides(text: str, name: str = "overrides") -> dict[str, Any]:
 
 def load_predictor(path: str | Path, which: str = "auto", image_size: Any = None,
                    overrides: dict[str, Any] | None = None) -> Predictor:
-    """Restore a run for inference (no optimizer state needed).
+    """Restore a run, or a model shipped with the package, for inference (no optimizer state needed).
 
     Args:
-      path: a run directory (``runs/<name>``), its ``checkpoints`` dir, or one step dir.
+      path: a shipped model's name (``fmat_jax.pretrained.names()``, e.g. ``"kitti"``: its card's
+        ``inference`` options are the defaults, under ``overrides``), a run directory
+        (``runs/<name>``), its ``checkpoints`` dir, or one step dir.
       which: ``"auto"`` (best if kept, else latest), ``"best"`` or ``"latest"``.
       image_size: run the network at this input ``(H, W)`` (or ``"HxW"``) instead of its training
         size. Only for models whose parameters do not depend on the size (E2E with the ``w8pt``
@@ -351,9 +394,16 @@ def load_predictor(path: str | Path, which: str = "auto", image_size: Any = None
         the test-time sub-pixel refinement of :data:`SUBPIX_DEFAULTS` (e.g. ``{"subpix_radius": 5}``).
     Raises:
       FileNotFoundError: the path does not exist or holds no checkpoint.
-      ValueError: not a checkpoint, its parameters do not fit the model of its config, a bad
-        ``image_size``, or an ``image_size`` that the model's parameters cannot run at.
+      ValueError: not a checkpoint nor a shipped model's name (the message lists the shipped ones),
+        its parameters do not fit the model of its config, a bad ``image_size``, or an
+        ``image_size`` that the model's parameters cannot run at.
     """
+    from fmat_jax import pretrained
+
+    if isinstance(path, str) and pretrained.is_name(path):
+        name = path
+        path = pretrained.path(name)  # ValueError listing the shipped models
+        overrides = {**pretrained.card(name).get("inference", {}), **dict(overrides or {})}
     params, meta = restore_for_inference(path, which=which)
     if "config" not in meta:
         raise ValueError(f"{path}: checkpoint metadata has no 'config'; was it written by fmat_jax.train_lib?")

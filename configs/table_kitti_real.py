@@ -1,0 +1,39 @@
+"""The real KITTI table: the shipped models beside the classical rows on ``kitti_test.jsonl``.
+
+    python eval.py --config configs/table_kitti_real.py --only_checkpoints --out runs/tables/kitti_test
+    python scripts/by_kind.py runs/tables/kitti_test/results.json $FMAT_REALDATA/kitti_test.jsonl --exclude stereo
+
+Native resolution only by default (``--config.eval.resolutions="('native','input')"`` adds the
+model-input table, at about twice the time).
+
+The rows are shipped models (``fmat_jax/pretrained``), so a fresh clone reproduces the table
+without training. Inference settings were chosen on ``kitti_val.jsonl``
+(``--config.eval.split=val``) before the test split was evaluated. The PriorF row is the mean
+geometry of ``kitti_train.jsonl``. Test pairs carry ``kind`` (temporal, cross, stereo);
+``scripts/by_kind.py`` splits the table by it (stereo pairs share one F: report them apart).
+"""
+
+from configs import base
+
+
+def get_config():
+    c = base.get_config("e2e")
+    base.use_real_manifests(c, "kitti")
+    # the "input" resolution of the table (each row runs at its own model input)
+    c.data.image_size = (256, 832)
+    # shipped models by name; their cards' inference options (chosen on val) unless a row overrides them
+    c.eval.checkpoints = (
+        # the network alone: its own stride-8 keypoints and weighted 8-point head, then the card's
+        # setting (stride-4 keypoint grid, consensus head)
+        "e2e_kitti_real=kitti?keypoint_stride=0&consensus_hypotheses=0",
+        "e2e_kitti_real_kp4+cons=kitti",
+        "sift_pointcn_kitti_real=kitti_sift_pointcn?consensus_hypotheses=0",
+        "sift_pointcn_kitti_real+cons=kitti_sift_pointcn",
+        # trained on the synthetic world only: what real training adds
+        "quickstart_synthetic_only=quickstart",
+    )
+    # the test-time sub-pixel refinement row (classical ZNCC matching after the network, ~6 s a pair
+    # here) is a second evaluation, configs/table_kitti_real_sub.py
+    c.eval.resolutions = ("native",)
+    c.eval.num_pictures = 3
+    return c

@@ -1,0 +1,27 @@
+"""The real TUM RGB-D table: the shipped models beside the classical rows on ``tum_test.jsonl``.
+
+    python eval.py --config configs/table_tum_real.py --only_checkpoints --out runs/tables/tum_test
+
+The rows are shipped models (``fmat_jax/pretrained``), so a fresh clone reproduces the table
+without training. Inference settings were chosen on ``tum_val.jsonl`` (``--config.eval.split=val``,
+11 pairs) before the test split was evaluated. The PriorF row is the mean geometry of
+``tum_train.jsonl``.
+"""
+
+from configs import base
+
+
+def get_config():
+    c = base.get_config("e2e")
+    base.use_real_manifests(c, "tum")
+    # the "input" resolution of the table (each row runs at its own model input)
+    c.data.image_size = (240, 320)
+    # shipped models by name; their cards' inference options (chosen on val) unless a row overrides them
+    c.eval.checkpoints = (
+        "e2e_tum_real=tum?keypoint_stride=0&consensus_hypotheses=0",
+        "e2e_tum_real_kp4+cons=tum",
+        "kitti_sift_pointcn=kitti_sift_pointcn",
+        "quickstart_synthetic_only=quickstart",
+    )
+    c.eval.num_pictures = 3
+    return c
