@@ -1,7 +1,7 @@
 """Evaluate a trained run against the classical baselines, a constant prior F and the ground truth.
 
     python eval.py --config configs/quickstart.py
-    python eval.py --config configs/quickstart.py --workdir runs/quickstart --manifest ../shared/realdata/pairs.jsonl
+    python eval.py --config configs/quickstart.py --workdir runs/quickstart --manifest $FMAT_REALDATA/pairs.jsonl
     python eval.py --config configs/e2e_kitti.py --num_pairs 50 --config.eval.resolutions='("native",)'
 
 Writes ``results.md``, ``results.json`` (every pair's metrics) and ``pictures/`` to ``--out``

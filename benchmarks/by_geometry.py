@@ -16,7 +16,7 @@ pairs where the row's M_ED is lower (a failure is never lower). Pairs are matche
 their image names are checked against the manifest (named as eval.py names them,
 ``manifest.pair_label``), so a results file paired with the wrong manifest is refused.
 
-Usage (docs/RESULTS.md §8.15)::
+Usage::
 
     python benchmarks/by_geometry.py --row e2e_w8pt_long_ft2x_cons_kp4 --reference sift_ransac \\
         runs/paper/tum/eval_kp_seed0/results.json=data_cache/tum_indoor_s0_x1/test/pairs.jsonl ...

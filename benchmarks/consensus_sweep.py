@@ -9,7 +9,7 @@ to the native pixels and scores it with ``fmat_jax.evaluation.pair_metrics``. It
 per setting and names the one with the lowest median M_ED (ties: fewer hypotheses). Use the
 ``val`` split: choosing on ``test`` would tune on the numbers being reported.
 
-Usage (the choice of ``scripts/paper.py``'s ``CONSENSUS``, docs/RESULTS.md §8.7)::
+Usage (the choice of ``scripts/paper.py``'s ``CONSENSUS``, on the tum_indoor val split)::
 
     python benchmarks/consensus_sweep.py --run runs/paper/tum/e2e_w8pt_long_ft2x --preset tum_indoor \
         --split val --num_pairs 100

@@ -15,7 +15,7 @@ override ``subpix_min_sv_ratio`` does, when NET is the same network with the sam
 ``consensus_seed`` as ROW without the refinement (its fallback). Entries ``ROW#k=NET#k`` pair each
 seed; ``ROW=NET`` with ``#`` rows pairs them seed by seed.
 
-Usage (docs/RESULTS.md §8.12)::
+Usage::
 
     python benchmarks/degenerate_f.py runs/paper/tum/eval_seeds_val/results.json --lowest 4
     python benchmarks/degenerate_f.py runs/paper/tum/eval_seeds_seed3/results.json \

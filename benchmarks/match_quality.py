@@ -10,12 +10,12 @@ and 3 px, and the median error of those within 1 px. Then the run's F, and MAGSA
 run on the run's F-head input (the matches with a non-zero final weight), beside the same
 estimators on SIFT's matches, with the eval's metrics (``fmat_jax.evaluation.pair_metrics``).
 
-Usage (docs/RESULTS.md §8.12)::
+Usage::
 
     S="consensus_hypotheses=512&consensus_threshold_px=2.0&consensus_top=8&consensus_refine_iters=8"
     S="$S&subpix_radius=7&subpix_search=3&subpix_min_score=0.7&subpix_threshold_px=1.0"
     python benchmarks/match_quality.py --run runs/paper/tum/e2e_w8pt_long_ft2x_cons --overrides "$S" \\
-        --manifest ../shared/realdata/pairs.jsonl
+        --manifest $FMAT_REALDATA/pairs.jsonl
     python benchmarks/match_quality.py --run runs/paper/tum/e2e_w8pt_long_ft2x_cons --overrides "$S" \\
         --preset tum_indoor --split val --num_pairs 100
 """

@@ -8,7 +8,7 @@ for every such row, the range of each target column over the seeds and how many 
 baseline row on it (the targets of ``scripts/paper.py``: lower M_ED median, mean and M_EA, EA
 coverage at least as high, higher recall@.01 and @.05).
 
-Usage (docs/RESULTS.md §8.12)::
+Usage::
 
     P=runs/paper/tum/e2e_w8pt_long_ft2x_cons
     C="consensus_hypotheses=512&consensus_threshold_px=2.0&consensus_top=8&consensus_refine_iters=8"
@@ -37,7 +37,7 @@ def _paper_script():
 
 
 _P = _paper_script()
-TARGET_COLS, _num, _wins = _P.TARGET_COLS, _P._num, _P._wins  # the target columns and rule
+TARGET_COLS, _num, _wins = _P.TARGET_COLS, _P._num, _P._wins  # the target columns and their win rule
 
 _SEEDED = re.compile(r"^(?P<row>.+)#(?P<seed>\d+)$")
 

@@ -11,7 +11,7 @@ tune on the numbers being reported.
 ``--control`` adds the classical rows with the same refinement of their SIFT matches (the first
 setting), to show how much of a gain is the refinement's and how much the network's matches'.
 
-Usage (the choice of ``scripts/paper.py``'s ``SUBPIX``, docs/RESULTS.md §8.10)::
+Usage (the choice of ``scripts/paper.py``'s ``SUBPIX``, on the tum_indoor val split)::
 
     python benchmarks/subpix_sweep.py --run runs/paper/tum/e2e_w8pt_long_ft2x_cons --preset tum_indoor \
         --split val --num_pairs 100

@@ -1,10 +1,10 @@
 """E2E-w8pt on the synthetic `walkaround` preset: object / facade photo pairs, a different camera
-per drive (the synthetic twin of ../shared/realdata). The recipe of `scripts/paper.py walkaround`.
+per drive (the synthetic twin of the real photograph pairs). The recipe of `scripts/paper.py walkaround`.
 
     python train.py --config configs/e2e_w8pt_walkaround.py
-    python eval.py --config configs/e2e_w8pt_walkaround.py --manifest ../shared/realdata/pairs.jsonl
+    python eval.py --config configs/e2e_w8pt_walkaround.py --manifest $FMAT_REALDATA/pairs.jsonl
 
-See docs/RESULTS.md §8.6 for what it does on the real pairs.
+What it does on the real pairs: docs/RESULTS.md, the `walkaround` and real-photograph tables.
 """
 
 from configs import quickstart

@@ -2,7 +2,7 @@
 
 A row of Table 1 is one statistic over a couple of hundred pairs, and two rows differ by the luck
 of those pairs as much as by the methods (the consensus head's draw alone moves the M_ED median by
-8–37 %, docs/RESULTS.md §8.12). This module resamples the pairs with replacement, the **same**
+8–37 %: ``benchmarks/seed_spread.py``). This module resamples the pairs with replacement, the **same**
 resample for both methods (a paired bootstrap: Efron & Tibshirani, *An Introduction to the
 Bootstrap*, 1993, §6 and §16.4), and recomputes every target column exactly as
 :func:`fmat_jax.metrics.aggregate` computes it on the full set (failures left out of the means
@@ -16,7 +16,7 @@ mean separates an angle that is worse from coverage that is better.
 
 The resampling takes the pairs as independent draws. That holds for the synthetic sets (scene and
 motion are drawn per pair; only the calibration jitter is shared by a drive of 20 pairs), not for
-pairs cut from a few real sequences (``../shared/realdata``: 30 pairs of two scenes), where the
+pairs cut from a few real sequences (e.g. the 30 real photograph pairs of two scenes), where the
 intervals come out too narrow.
 
 Post-processing of the per-pair rows that ``eval.py`` writes (``results.json`` →
@@ -32,7 +32,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 # (aggregate key, rule): "lower" = the row wins when its value is lower, "higher" = higher,
-# "higher_eq" = at least as high (the EA-coverage target)
+# "higher_eq" = at least as high (the EA-coverage target)
 COLUMNS = (("M_ED_median", "lower"), ("M_ED", "lower"), ("M_EA", "lower"),
            ("EA_coverage_points", "higher_eq"), ("recall@0.01", "higher"), ("recall@0.05", "higher"))
 _FIELDS = ("M_ED", "M_EA", "n_inliers", "n_points", "NSGD", "failed")

@@ -1,6 +1,6 @@
 """Evaluation metrics for fundamental matrices, pure ``jax.numpy`` and one pair per call.
 
-Definitions follow ``PROTOCOL.md`` (the paper's M_EC, M_ED and M_EA, and FM-Bench's NSGD);
+Definitions follow the paper (M_EC, M_ED, M_EA) and FM-Bench (NSGD, Bian et al. 2019);
 ``jax.vmap`` them over a batch and reduce with :func:`aggregate`. ``x2ᵀ F x1 = 0`` in pixels.
 Every function that takes points accepts an optional ``mask`` ``(N,)`` (1 = real point,
 0 = padding) so that padded, fixed-size point sets jit without Python branching.

@@ -6,10 +6,10 @@
     python scripts/paper.py walkaround      # E2E-w8pt and SIFT+PointCN on walkaround (object photo pairs)
     python scripts/paper.py photos          # SIFT+PointCN on walkaround + tum_indoor mixed
     python scripts/paper.py generalization  # the stereo models on the odometry test set, and the reverse
-    python scripts/paper.py realdata        # every trained model on ../shared/realdata (synthetic training only)
+    python scripts/paper.py realdata        # every trained model on the 30 real photograph pairs (synthetic training only)
     python scripts/paper.py tum_rich        # the tum recipe on tum_indoor_rich (photograph-like textures)
     python scripts/paper.py all             # stereo, odometry, generalization, tum, walkaround, photos, tum_rich, realdata
-    python scripts/paper.py report          # docs/paper/: target checks, tables, figures from the runs
+    python scripts/paper.py report --out DIR   # DIR/README.md (default runs/paper/report): target checks, tables, figures
     python scripts/paper.py odometry tum report   # several, in the order given
     python scripts/paper.py stereo --dry_run   # print the commands, run nothing
     python scripts/paper.py all --train_only   # train (or resume) every table's runs, evaluate nothing
@@ -79,7 +79,7 @@ PRESETS = {
     "walkaround": {"data.preset": "walkaround", "data.image_size": (192, 256)},
     # both 640x480 photo-like worlds mixed (half the pairs of every split from each)
     "photos": {"data.preset": "walkaround+tum_indoor", "data.image_size": (192, 256)},
-    # tum_indoor's cameras, poses and scenes with the photograph-like texture pool (docs/RESULTS.md §8.16)
+    # tum_indoor's cameras, poses and scenes with the photograph-like texture pool
     "tum_rich": {"data.preset": "tum_indoor_rich", "data.image_size": (192, 256)},
 }
 
@@ -114,7 +114,7 @@ FINETUNE = {
     # e2e_w8pt_long_ft2x trained further at 2x with the consensus head in the loop
     "e2e_w8pt_long_ft2x_cons": ("e2e_w8pt_long_ft2x", 2, 2e-4),
     # ... and that run at 2.5x with the head in the loop: tum_indoor's native 480x640, so that no
-    # resize stands between the network's matches and the native-pixel metrics (docs/RESULTS.md §8.8)
+    # resize stands between the network's matches and the native-pixel metrics
     "e2e_w8pt_native_cons": ("e2e_w8pt_long_ft2x_cons", 2.5, 1.5e-4),
     # ... trained further at 2.5x (a second cosine cycle, lower peak; its validation was still falling)
     "e2e_w8pt_native_cons_long": ("e2e_w8pt_native_cons", 2.5, 1e-4),
@@ -123,7 +123,7 @@ FINETUNE = {
     "e2e_w8pt_native_cons_low": ("e2e_w8pt_long_ft2x_cons", 2.5, 5e-5),
 }
 # extra config overrides of some fine-tune rows: the consensus head in the training loop, with
-# 1024 hypotheses (the choice of an earlier prototype of the sweep, docs/RESULTS.md §8.7; the
+# 1024 hypotheses (level with CONSENSUS's 512 in benchmarks/consensus_sweep.py on the tum val split; the
 # eval-only rows use CONSENSUS below)
 FINETUNE_EXTRA = {"e2e_w8pt_long_ft2x_cons": {"model.consensus_hypotheses": 1024, "model.consensus_threshold_px": 2.0,
                                               "model.consensus_top": 8, "model.consensus_refine_iters": 8}}
@@ -145,7 +145,7 @@ def config_of(row: str) -> str:
 # the consensus F head (geometry.consensus_eight_point) on a w8pt run's own matches and weights;
 # settings chosen on the tum_indoor *val* split with e2e_w8pt_long_ft2x: the lowest median M_ED of
 # the 12-point grid of `python benchmarks/consensus_sweep.py --run runs/paper/tum/e2e_w8pt_long_ft2x
-# --preset tum_indoor --split val` (docs/RESULTS.md §8.7)
+# --preset tum_indoor --split val`
 CONSENSUS = {"consensus_hypotheses": 512, "consensus_threshold_px": 2.0, "consensus_top": 8,
              "consensus_refine_iters": 8}
 
@@ -158,32 +158,32 @@ for _row in ("e2e_w8pt", "e2e_w8pt_long", "e2e_w8pt_long_ft2x", "e2e_w8pt_ft3x",
 # test-time sub-pixel refinement of a run's matches on the native images (fmat_jax.subpixel: a 15x15
 # ZNCC patch within +-3 px, two-stage parabola fit; weights gated by ZNCC > 0.7), then the consensus
 # head again on the refined matches. Settings: the lowest median M_ED of a 9-point grid on the
-# tum_indoor *val* split with e2e_w8pt_long_ft2x_cons (docs/RESULTS.md §8.10; re-run through the
-# predictor by benchmarks/subpix_sweep.py in §8.11, same choice); with fewer than 16 gated matches
+# tum_indoor *val* split with e2e_w8pt_long_ft2x_cons (`python benchmarks/subpix_sweep.py --run
+# runs/paper/tum/e2e_w8pt_long_ft2x_cons --preset tum_indoor --split val`); with fewer than 16 gated matches
 # the run's own estimate is kept (predict.SUBPIX_DEFAULTS)
 SUBPIX = {"subpix_radius": 7, "subpix_search": 3, "subpix_min_score": 0.7, "subpix_min_matches": 16,
           "subpix_levels": -1}  # pyramid levels from the resize: 0 for tum at 384x512 or 480x640
 for _row in ("e2e_w8pt_long_ft2x_cons", "e2e_w8pt_native_cons_low"):
     TEST_TIME[f"{_row}+sub"] = (_row, 1, {**CONSENSUS, **SUBPIX})
 # the F head on the refined matches at 1 image pixel instead of the model's 2 px times the resize:
-# the lowest median of a 5-point threshold sweep on the tum val split (session 9, RESULTS §8.11)
+# the lowest median of a 5-point threshold sweep on the tum val split (subpix_sweep.py --settings 7:3:0.7:16:-1:<tau>)
 TEST_TIME["e2e_w8pt_long_ft2x_cons+sub_tau1"] = ("e2e_w8pt_long_ft2x_cons", 1,
                                                  {**CONSENSUS, **SUBPIX, "subpix_threshold_px": 1.0})
 # ... and the fallback under 64 gated matches instead of 16: the lowest val mean of {16, 32, 64} at that
-# threshold, the median unchanged (session 9, after two near-flat test pairs had passed the gate with 17-22)
+# threshold, the median unchanged (--settings 7:3:0.7:<n>:-1:1); for near-flat pairs that pass the gate with 17-22
 TEST_TIME["e2e_w8pt_long_ft2x_cons+sub_tau1_n64"] = ("e2e_w8pt_long_ft2x_cons", 1,
                                                      {**CONSENSUS, **SUBPIX, "subpix_threshold_px": 1.0,
                                                       "subpix_min_matches": 64})
 # ... and, instead, the fallback when the refined F is near rank 1 (geometry.singular_value_ratio
-# under 0.4): the lowest val M_ED mean over three consensus draws of {0.05, ..., 0.6} (session 10,
-# RESULTS §8.12; every true F of the TUM sets and the real pairs is above 0.78)
+# under 0.4): the lowest val M_ED mean over three consensus draws of {0.05, ..., 0.6} (benchmarks/
+# degenerate_f.py --fallback; every true F of the TUM sets and the real pairs is above 0.78)
 TEST_TIME["e2e_w8pt_long_ft2x_cons+sub_tau1_sv"] = ("e2e_w8pt_long_ft2x_cons", 1,
                                                     {**CONSENSUS, **SUBPIX, "subpix_threshold_px": 1.0,
                                                      "subpix_min_sv_ratio": 0.4})
 # the same network on a keypoint grid of every 4th input pixel instead of its stride-8 cell centres
 # (predict.KEYPOINT_DEFAULTS: four times the matches into PointCN and the F head, same parameters),
 # alone with its trained head, and with the row above's refinement; stride 4 against the own grid on
-# the tum val split (session 11, RESULTS §8.13: EA coverage 27% vs 20% alone)
+# the tum val split (eval.py entries ?keypoint_stride=4: EA coverage 27% vs 20% alone)
 KEYPOINTS = {"keypoint_stride": 4}
 TEST_TIME["e2e_w8pt_long_ft2x_cons_kp4"] = ("e2e_w8pt_long_ft2x_cons", 1, KEYPOINTS)
 TEST_TIME["e2e_w8pt_long_ft2x_cons_kp4+sub_tau1_sv"] = ("e2e_w8pt_long_ft2x_cons", 1,
@@ -204,12 +204,12 @@ STEPS = {
     "tum": {"e2e_w8pt": 800, "e2e_w8pt_long": 1600, "e2e_w8pt_long_ft2x": 300, "e2e_w8pt_long_ft2x_cons": 300,
             "e2e_w8pt_native_cons": 200, "e2e_w8pt_native_cons_long": 300, "e2e_w8pt_native_cons_low": 400,
             "e2e": 800, "deepf": 800, "sift_pointcn": 800},
-    # not a table of the paper: the synthetic world closest to ../shared/realdata, for the transfer
+    # not a table of the paper: the synthetic world closest to the real photograph pairs, for the transfer
     "walkaround": {"e2e_w8pt": 1600, "sift_pointcn": 800},
     # not a table of the paper: walkaround + tum_indoor mixed, for the real pairs (fountain + temple)
     "photos": {"sift_pointcn": 800},
     # not a table of the paper: the tum chain's recipe, step for step, on tum_indoor_rich, for the
-    # real pairs (does a photograph-like texture pool move them? docs/RESULTS.md §8.16)
+    # real pairs (does a photograph-like texture pool move them?)
     "tum_rich": {"e2e_w8pt": 800, "e2e_w8pt_long": 1600, "e2e_w8pt_long_ft2x": 300, "e2e_w8pt_long_ft2x_cons": 300},
 }
 
@@ -440,7 +440,7 @@ def best_e2e(methods: dict, subpix: bool = False) -> str | None:
 
 
 def target_lines(results: dict) -> list[str]:
-    """The issue's targets, checked pair by pair of rows on each resolution of one results.json."""
+    """The targets (TARGET_COLS), checked pair by pair of rows on each resolution of one results.json."""
     out = []
     for resolution, res in results["resolutions"].items():
         methods = res["methods"]
@@ -523,7 +523,7 @@ def compact_table(results: dict, resolution: str, rows: list[str] | None = None)
 def per_set_table(results: dict, resolution: str = "native") -> list[str]:
     """M_ED median, M_EA and recall@.05 of every method on each image set of a results.json, as
     markdown lines. The set of a pair is the first path component of its label (``set/img1 | ...``),
-    which is how ../shared/realdata is laid out; [] when there is only one set."""
+    which is how the real-pair manifest is laid out; [] when there is only one set."""
     import numpy as np
 
     methods = results["resolutions"][resolution]["methods"]
@@ -627,17 +627,20 @@ def evaluated_line(results: dict, path: Path) -> str:
 
 
 def report(root: Path = ROOT, out: Path | None = None) -> Path:
-    """Write ``docs/paper/README.md`` (target checks + every results.md) and its figures.
+    """Write ``<out>/README.md`` (target checks + every results.md) and its figures.
 
-    Reads ``<root>/runs/paper/...``; writes to ``out`` (default ``<root>/docs/paper``).
+    Reads ``<root>/runs/paper/...``; writes to ``out`` (default ``<root>/runs/paper/report``).
     """
     import shutil
 
-    out = out or root / "docs" / "paper"
-    for stale in list(out.glob("*.jpg")) + list(out.glob("*.png")) if out.is_dir() else []:
-        stale.unlink()  # generated folder: figures of an earlier report must not linger
+    out = Path(out) if out is not None else root / "runs" / "paper" / "report"
+    title = "# The paper's experiments on the synthetic benchmark (generated)"
+    readme = out / "README.md"
+    if readme.is_file() and readme.read_text().startswith(title):  # a folder this function wrote
+        for stale in [*out.glob("*.jpg"), *out.glob("*.png")]:
+            stale.unlink()  # figures of an earlier report must not linger
     out.mkdir(parents=True, exist_ok=True)
-    lines = ["# The paper's experiments on the synthetic benchmark (generated)", "",
+    lines = [title, "",
              "Written by `python scripts/paper.py report` from the runs of `python scripts/paper.py all`; "
              "see `docs/RESULTS.md` for the discussion. ✓ = the target holds (lower M_ED / M_EA, EA coverage "
              "at least as high, higher recall).", ""]
@@ -703,9 +706,11 @@ def main(argv=None) -> int:
     p.add_argument("--test_seed", type=int, default=None,
                    help="evaluate the named table(s) on the synthetic set of this data.seed (a second test "
                         "set; training is unchanged) into runs/paper/<table>/eval_test_seed<N> (eval_rows_seed<N>)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="report: the folder to write README.md and its figures to (default runs/paper/report)")
     p.add_argument("--train_only", action="store_true",
-                   help="train (or resume) the rows of the named table(s) and evaluate nothing: the runs "
-                        "of a long table spread over several sittings, its evaluation run afterwards")
+                   help="train (or resume) the rows of the named table(s) and evaluate nothing: a long "
+                        "table's runs can be trained over several invocations and evaluated afterwards")
     a = p.parse_args(argv)
     r = Runner(a.dry_run, a.reeval, a.python, a.train_only)
     todo = []
@@ -729,7 +734,7 @@ def main(argv=None) -> int:
                 p.error(str(e))
     for what in todo:
         if what == "report":
-            report()
+            report(out=a.out)
         elif what in STEPS:
             r.table(what, a.rows, a.test_seed)
         else:

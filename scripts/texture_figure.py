@@ -1,7 +1,7 @@
-"""The picture of docs/RESULTS.md §8.16: the same synthetic pairs with the base and the rich
+"""The texture picture of docs/RESULTS.md: the same synthetic pairs with the base and the rich
 texture pool (same cameras, poses and scene layout), and one texture of each rich kind.
 
-    python scripts/texture_figure.py --out docs/figures/s15_textures.jpg
+    python scripts/texture_figure.py --out docs/figures/textures_base_vs_rich.jpg
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ def _label(img: np.ndarray, text: str) -> np.ndarray:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default="docs/figures/s15_textures.jpg")
+    ap.add_argument("--out", default="docs/figures/textures_base_vs_rich.jpg")
     ap.add_argument("--indices", default="0,1,2", help="val pairs of data.seed 0 to show")
     ap.add_argument("--width", type=int, default=320, help="width of each tile (px)")
     a = ap.parse_args(argv)

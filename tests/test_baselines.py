@@ -107,7 +107,7 @@ def scene():
 
 
 def sed(F: np.ndarray, p1: np.ndarray, p2: np.ndarray) -> np.ndarray:
-    """Squared symmetric epipolar distance per point (px²), float64 (PROTOCOL.md M_ED)."""
+    """Squared symmetric epipolar distance per point (px²), float64 (the paper's M_ED)."""
     x1 = np.c_[p1, np.ones(len(p1))]
     x2 = np.c_[p2, np.ones(len(p2))]
     l2 = x1 @ F.T

@@ -139,7 +139,8 @@ def test_target_lines_mark_wins_and_losses(paper):
 
 
 def test_report_from_a_finished_eval(paper, tmp_path):
-    """report() turns a results.json + pictures into docs/paper/README.md with small figures."""
+    """report() turns a results.json + pictures into a README.md with small figures, in runs/paper/report
+    by default or in the folder given, where it removes only the figures of its own earlier report."""
     import cv2
 
     d = tmp_path / "runs" / "paper" / "stereo" / "eval_test"
@@ -179,6 +180,16 @@ def test_report_from_a_finished_eval(paper, tmp_path):
     assert pic is not None and pic.shape[1] == 800
     assert (path.parent / "stereo_val_curves.png").is_file()
     assert "### Evaluation: x" in text and "#### Resolution: native" in text
+    assert path == tmp_path / "runs" / "paper" / "report" / "README.md"
+    # another folder: a figure that is not the report's survives; a rerun replaces the report's own
+    other = tmp_path / "elsewhere"
+    other.mkdir()
+    cv2.imwrite(str(other / "mine.png"), np.zeros((4, 4, 3), np.uint8))
+    assert paper.report(root=tmp_path, out=other) == other / "README.md"
+    assert (other / "mine.png").is_file() and (other / "stereo_pair000_e2e_w8pt_ft2x.jpg").is_file()
+    cv2.imwrite(str(other / "stale.png"), np.zeros((4, 4, 3), np.uint8))
+    paper.report(root=tmp_path, out=other)
+    assert not (other / "stale.png").is_file() and (other / "stereo_pair000_e2e_w8pt_ft2x.jpg").is_file()
     shutil.rmtree(tmp_path / "runs")
 
 
@@ -227,7 +238,7 @@ def test_eval_rows_and_fine_tune_overrides(paper):
 
 
 def test_tum_rich_is_the_tum_recipe_on_the_rich_world(paper):
-    """The texture A/B of docs/RESULTS.md §8.16: every tum_rich run has the same overrides as the
+    """The texture comparison of docs/RESULTS.md: every tum_rich run has the same overrides as the
     tum run of the same name, except the preset and the run it starts from."""
     assert list(paper.STEPS["tum_rich"]) == ["e2e_w8pt", "e2e_w8pt_long", "e2e_w8pt_long_ft2x", "e2e_w8pt_long_ft2x_cons"]
     for row in paper.STEPS["tum_rich"]:

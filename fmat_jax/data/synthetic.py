@@ -254,7 +254,7 @@ PRESETS: dict[str, Preset] = {
 }
 
 
-# The same worlds with photograph-like textures (docs/RESULTS.md §8.16): the same random streams
+# The same worlds with photograph-like textures: the same random streams
 # (seed_name), so every pair has the same cameras and pose as in the base preset; the scene's shapes
 # come from the same stream too, but each surface draws its texture from the larger pool.
 for _base in ("tum_indoor", "walkaround"):

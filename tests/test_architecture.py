@@ -1,0 +1,199 @@
+"""docs/ARCHITECTURE.md against the tree: every module it names exists, every module of the package,
+the command lines, ``scripts/`` and ``benchmarks/`` is named, and each row's "imports from the
+project" column is what the module's code imports (imports inside functions included)."""
+
+from __future__ import annotations
+
+import ast
+import re
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+DOC = Path("docs") / "ARCHITECTURE.md"
+PROJECT_PACKAGES = ("fmat_jax", "configs")
+
+
+def module_rows(text: str, where: str = str(DOC)) -> dict[str, tuple[set[str], int]]:
+    """The rows of every table whose header starts with ``module``: path → (listed imports, line).
+
+    The first cell holds one backticked path (a file, or a folder ending in ``/``); the third lists
+    project modules relative to ``fmat_jax`` (``data.features``, ``configs.base``), comma-separated,
+    or ``–`` for none. Folder rows keep their third cell unparsed (an empty set here).
+
+    Raises:
+      ValueError: a row that does not have that form, or a path named twice (file and line given).
+    """
+    rows: dict[str, tuple[set[str], int]] = {}
+    in_table = False
+    for n, line in enumerate(text.splitlines(), 1):
+        if not line.startswith("|"):
+            in_table = False
+            continue
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if cells[0] == "module":
+            in_table = True
+            continue
+        if not in_table or set(cells[0]) <= set("-: "):
+            continue
+        m = re.fullmatch(r"`([^`]+)`", cells[0])
+        if m is None or len(cells) != 3:
+            raise ValueError(f"{where}:{n}: expected '| `path` | owns | imports |', found {line!r}")
+        path = m.group(1)
+        if path in rows:
+            raise ValueError(f"{where}:{n}: {path} is named twice (first on line {rows[path][1]})")
+        listed: set[str] = set()
+        if not path.endswith("/") and cells[2] not in ("–", "-"):
+            listed = {name.strip().strip("`") for name in cells[2].split(",")}
+        rows[path] = (listed, n)
+    return rows
+
+
+def tree_modules(root: Path) -> set[str]:
+    """Every module the document must name: ``fmat_jax/**/*.py``, ``scripts/*.py``,
+    ``benchmarks/*.py``, ``train.py`` and ``eval.py`` (paths relative to ``root``)."""
+    files = [*root.glob("fmat_jax/**/*.py"), *root.glob("scripts/*.py"), *root.glob("benchmarks/*.py"),
+             root / "train.py", root / "eval.py"]
+    return {p.relative_to(root).as_posix() for p in files if p.is_file()}
+
+
+def _is_module(root: Path, dotted: str) -> bool:
+    p = root.joinpath(*dotted.split("."))
+    return p.with_suffix(".py").is_file() or (p / "__init__.py").is_file()
+
+
+def project_imports(root: Path, relpath: str) -> set[str]:
+    """The project modules a file imports, anywhere in its code, named as the document names them.
+
+    ``from fmat_jax.data import features`` and ``from fmat_jax.data.features import read_gray`` are
+    both ``data.features``; ``from fmat_jax import models`` is ``models`` (the package);
+    ``from configs import base`` is ``configs.base``. Relative imports resolve against the file's
+    package.
+    """
+    path = root / relpath
+    tree = ast.parse(path.read_text(), filename=str(path))
+    package = list(Path(relpath).with_suffix("").parts[:-1])
+    found: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            found |= {a.name for a in node.names if a.name.split(".")[0] in PROJECT_PACKAGES}
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                base = ".".join(package[: len(package) - node.level + 1] + ([base] if base else []))
+            if base.split(".")[0] not in PROJECT_PACKAGES:
+                continue
+            for a in node.names:
+                name = f"{base}.{a.name}"
+                found.add(name if _is_module(root, name) else base)
+    own = ".".join(Path(relpath).with_suffix("").parts).removesuffix(".__init__")
+    found.discard(own)
+    return {name.removeprefix("fmat_jax.") for name in found}
+
+
+def problems(root: Path, doc: Path = DOC) -> list[str]:
+    """What is wrong between ``root / doc`` and the tree under ``root``, one line per problem."""
+    rows = module_rows((root / doc).read_text(), where=str(doc))
+    out = []
+    for path, (_, line) in sorted(rows.items()):
+        target = root / path
+        if not (target.is_dir() if path.endswith("/") else target.is_file()):
+            out.append(f"{doc}:{line}: names {path}, which does not exist")
+    for path in sorted(tree_modules(root) - set(rows)):
+        out.append(f"{doc}: {path} is a module of the tree but is in no table")
+    for path, (listed, line) in sorted(rows.items()):
+        if path.endswith("/") or not (root / path).is_file():
+            continue
+        actual = project_imports(root, path)
+        if listed != actual:
+            extra, missing = sorted(listed - actual), sorted(actual - listed)
+            out.append(f"{doc}:{line}: {path} imports {sorted(actual) or '–'}; the table lists "
+                       f"{sorted(listed) or '–'} (not imported: {extra or '–'}; imported, not listed: {missing or '–'})")
+    return out
+
+
+def test_architecture_names_every_module_and_only_existing_ones():
+    assert problems(ROOT) == []
+
+
+def test_the_tables_cover_the_package_scripts_and_benchmarks():
+    rows = module_rows((ROOT / DOC).read_text())
+    for prefix in ("fmat_jax/", "fmat_jax/data/", "fmat_jax/models/", "scripts/", "benchmarks/"):
+        assert any(p.startswith(prefix) for p in rows), prefix
+    assert {"train.py", "eval.py"} <= set(rows)
+
+
+# ---------------------------------------------------------------------------- the checker itself
+
+
+def _write(root: Path, files: dict[str, str]) -> None:
+    for rel, text in files.items():
+        p = root / rel
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(text)
+
+
+def _doc(*rows: str) -> str:
+    return "\n".join(["# x", "", "| module | owns | imports from the project |", "|---|---|---|", *rows, ""])
+
+
+@pytest.fixture
+def tree(tmp_path):
+    _write(tmp_path, {
+        "fmat_jax/__init__.py": "",
+        "fmat_jax/geometry.py": "import numpy as np\n",
+        "fmat_jax/metrics.py": "from fmat_jax.geometry import skew\n",
+        "fmat_jax/data/__init__.py": "",
+        "fmat_jax/data/pipeline.py": "from . import npgeom\n\ndef f():\n    from fmat_jax import metrics\n",
+        "fmat_jax/data/npgeom.py": "",
+        "configs/__init__.py": "",
+        "configs/base.py": "",
+        "train.py": "from fmat_jax import metrics\nfrom configs import base\n",
+        "eval.py": "",
+    })
+    return tmp_path
+
+
+GOOD = [
+    "| `fmat_jax/__init__.py` | p | – |",
+    "| `fmat_jax/geometry.py` | g | – |",
+    "| `fmat_jax/metrics.py` | m | geometry |",
+    "| `fmat_jax/data/__init__.py` | d | – |",
+    "| `fmat_jax/data/pipeline.py` | p | data.npgeom, metrics |",
+    "| `fmat_jax/data/npgeom.py` | n | – |",
+    "| `train.py` | t | metrics, configs.base |",
+    "| `eval.py` | e | – |",
+]
+
+
+def test_checker_accepts_a_true_document(tree):
+    _write(tree, {"docs/ARCHITECTURE.md": _doc(*GOOD)})
+    assert problems(tree) == []
+
+
+def test_checker_finds_a_named_module_that_does_not_exist(tree):
+    _write(tree, {"docs/ARCHITECTURE.md": _doc(*GOOD, "| `fmat_jax/config_utils.py` | c | – |")})
+    (found,) = problems(tree)
+    assert "fmat_jax/config_utils.py, which does not exist" in found and ":13:" in found
+
+
+def test_checker_finds_a_module_missing_from_the_tables(tree):
+    _write(tree, {"docs/ARCHITECTURE.md": _doc(*GOOD[:-1]), "scripts/paper.py": ""})
+    assert sorted(problems(tree)) == [f"{DOC}: eval.py is a module of the tree but is in no table",
+                                      f"{DOC}: scripts/paper.py is a module of the tree but is in no table"]
+
+
+def test_checker_finds_wrong_import_arrows(tree):
+    rows = [r.replace("| data.npgeom, metrics |", "| geometry |") for r in GOOD]
+    _write(tree, {"docs/ARCHITECTURE.md": _doc(*rows)})
+    (found,) = problems(tree)
+    assert "fmat_jax/data/pipeline.py imports ['data.npgeom', 'metrics']" in found
+    assert "not imported: ['geometry']" in found and "imported, not listed: ['data.npgeom', 'metrics']" in found
+
+
+def test_malformed_rows_are_refused_with_their_line():
+    with pytest.raises(ValueError, match=r"doc.md:6: expected '\| `path` \| owns \| imports \|'"):
+        module_rows(_doc("| `a.py` | x | – |", "| a.py | x | – |"), where="doc.md")
+    with pytest.raises(ValueError, match=r"doc.md:7: a.py is named twice \(first on line 5\)"):
+        module_rows(_doc("| `a.py` | x | – |", "| `b.py` | x | – |", "| `a.py` | y | – |"), where="doc.md")
