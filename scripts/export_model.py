@@ -79,7 +79,8 @@ def card_markdown(name: str, card: dict) -> str:
              f"- **Recipe**: {card['recipe']}",
              f"- **Inference defaults**: `{json.dumps(card.get('inference', {}))}`"
              + (f" ({card['inference_note']})" if card.get("inference_note") else ""),
-             f"- **Checkpoint**: step {card.get('step')}, validation {json.dumps(card.get('val_metrics', {}))}",
+             f"- **Checkpoint**: step {card.get('step')}; validation during training (model-input pixels, the "
+             f"trained head): {json.dumps(card.get('val_metrics', {}))}",
              "", "Trained and exported with:", "", "```bash", *card["commands"], "```", ""]
     for test_set, r in card.get("results", {}).items():
         lines += [f"## Measured on `{test_set}` ({r.get('pairs')} pairs; {r.get('written_utc')}, {r.get('machine')})",

@@ -237,7 +237,7 @@ class TestLoadExample:
     def test_shapes_and_dtypes(self, record):
         ex = pipeline.load_example(record, image_size=(32, 48), num_points=40, num_query=8, index=7)
         expect = {"image1": (32, 48), "image2": (32, 48), "F": (3, 3), "points1": (40, 2), "points2": (40, 2),
-                  "points_mask": (40,), "query1": (8, 2), "query2": (8, 2), "query_visible": (8,), "query_mask": (8,),
+                  "points_mask": (40,), "query1": (8, 2), "query2": (8, 2), "query_visible": (8,), "query_mask": (8,), "query_known": (8,),
                   "K1": (3, 3), "K2": (3, 3), "R": (3, 3), "t": (3,), "has_pose": (), "size1": (2,), "size2": (2,),
                   "index": ()}
         assert {k: v.shape for k, v in ex.items()} == expect
@@ -595,7 +595,7 @@ class TestSources:
     def test_unknown_source(self):
         from fmat_jax.data.sources import load_splits
 
-        with pytest.raises(ValueError, match=r"expected one of \['synthetic', 'manifest', 'kitti_raw', 'fmbench'\], got 'kity'"):
+        with pytest.raises(ValueError, match=r"expected one of \['synthetic', 'manifest', 'kitti_raw', 'fmbench', 'kitti_odometry', 'tum_rgbd'\], got 'kity'"):
             load_splits({"source": "kity"})
         with pytest.raises(ValueError, match="data.root"):
             load_splits({"source": "kitti_raw"})
