@@ -148,6 +148,8 @@ def main(argv: list[str] | None = None) -> int:
             shutil.rmtree(target, ignore_errors=True)
             tmp.rename(target)
     except (ValueError, FileNotFoundError) as e:
+        if args.run:  # nothing half-written stays inside the package
+            shutil.rmtree(pretrained.ROOT / f".{name}.tmp", ignore_errors=True)
         print(f"export_model: error: {e}", file=sys.stderr)
         return 2
     print(f"{target}: {card['size_bytes'] / 1e6:.2f} MB, step {card.get('step')}; cards: {', '.join(pretrained.names())}")
