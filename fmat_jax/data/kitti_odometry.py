@@ -195,6 +195,14 @@ def rotation_angle_deg(R: np.ndarray) -> float:
     return math.degrees(math.acos(min(1.0, max(-1.0, c))))
 
 
+def pose_in_range(base: float, rot: float, min_baseline: float, max_baseline: float | None,
+                  min_rotation_deg: float, max_rotation_deg: float | None) -> bool:
+    """Whether a relative pose of baseline ``base`` = ``|t|`` and rotation ``rot`` (degrees,
+    :func:`rotation_angle_deg`) passes the loaders' filters (``None``: no upper limit)."""
+    return not (base < min_baseline or (max_baseline is not None and base > max_baseline)
+                or rot < min_rotation_deg or (max_rotation_deg is not None and rot > max_rotation_deg))
+
+
 def _image_files(folder: Path) -> dict[int, Path]:
     pat = re.compile(r"^(\d{6})\.png$")
     out = {}
@@ -297,8 +305,7 @@ def kitti_odometry_pairs(
         else:
             R, t = relative_pose(poses[i], poses[j], b1, b2)
         base, rot = float(np.linalg.norm(t)), rotation_angle_deg(R)
-        if (base < min_baseline or (max_baseline is not None and base > max_baseline)
-                or rot < min_rotation_deg or (max_rotation_deg is not None and rot > max_rotation_deg)):
+        if not pose_in_range(base, rot, min_baseline, max_baseline, min_rotation_deg, max_rotation_deg):
             dropped += 1
             continue
         out.append(

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from fmat_jax.data.kitti import fundamental_from_pose_np
-from fmat_jax.data.kitti_odometry import rotation_angle_deg
+from fmat_jax.data.kitti_odometry import pose_in_range, rotation_angle_deg
 from fmat_jax.data.manifest import PairRecord, atomic_write_bytes
 
 __all__ = [
@@ -315,8 +315,7 @@ def tum_rgbd_pairs(
             T = np.linalg.solve(poses[j], poses[i])  # camera i -> camera j: X_j = T_wj⁻¹ T_wi X_i
             R, t = T[:3, :3].copy(), T[:3, 3].copy()
             base, rot = float(np.linalg.norm(t)), rotation_angle_deg(R)
-            if (base < min_baseline or (max_baseline is not None and base > max_baseline)
-                    or rot < min_rotation_deg or (max_rotation_deg is not None and rot > max_rotation_deg)):
+            if not pose_in_range(base, rot, min_baseline, max_baseline, min_rotation_deg, max_rotation_deg):
                 dropped += 1
                 continue
             out.append(
