@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import platform
 import statistics
@@ -30,14 +29,8 @@ import numpy as np
 
 from fmat_jax import baselines
 from fmat_jax.data.features import read_gray, to_uint8_gray
-
-
-def _sed(F: np.ndarray, p1: np.ndarray, p2: np.ndarray) -> np.ndarray:
-    x1 = np.c_[p1, np.ones(len(p1))]
-    x2 = np.c_[p2, np.ones(len(p2))]
-    l2, l1 = x1 @ F.T, x2 @ F
-    r = np.sum(x2 * l2, 1)
-    return r**2 * (1 / (l2[:, 0] ** 2 + l2[:, 1] ** 2) + 1 / (l1[:, 0] ** 2 + l1[:, 1] ** 2))
+from fmat_jax.data.npgeom import symmetric_epipolar_sq
+from fmat_jax.io import atomic_write_json
 
 
 def _parse_sizes(text: str) -> list[tuple[int, int]]:
@@ -94,7 +87,8 @@ def main(argv: list[str] | None = None) -> int:
             if rectified and last.ok:
                 proxy = np.abs(last.pts1[:, 1] - last.pts2[:, 1]) <= 1.0
                 if proxy.any():
-                    row["proxy_med_sed_px2"] = float(np.median(_sed(last.F, last.pts1[proxy], last.pts2[proxy])))
+                    d = symmetric_epipolar_sq(last.F, last.pts1[proxy], last.pts2[proxy])
+                    row["proxy_med_sed_px2"] = float(np.median(d))
             rows.append(row)
             print(f"{method:12s} {w:5d}x{h:<5d} ok={last.ok!s:5s} matches={last.num_matches:5d} "
                   f"inliers={last.num_inliers:5d} total={row['time_ms_median']:8.1f} ms "
@@ -105,10 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         report = {"machine": platform.platform(), "processor": platform.processor(),
                   "cpu_count": os.cpu_count(), "cv2": cv2.__version__, "threads": args.threads,
                   "repeats": args.repeats, "config": dataclasses.asdict(cfg), "rows": rows}
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.out.with_name(f".{args.out.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(report, indent=2))
-        os.replace(tmp, args.out)
+        atomic_write_json(args.out, report, indent=2)
     return 0
 
 

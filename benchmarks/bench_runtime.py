@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import json
 import os
 import platform
 import statistics
@@ -43,6 +42,7 @@ import jax  # noqa: E402
 
 from fmat_jax import baselines  # noqa: E402
 from fmat_jax.data.synthetic import render_pair  # noqa: E402
+from fmat_jax.io import atomic_write_json  # noqa: E402
 from fmat_jax.predict import Predictor, load_predictor, preprocess_image  # noqa: E402
 
 RATIO_TARGET = 0.25  # predictor (batch 1) / SIFT+RANSAC
@@ -192,10 +192,7 @@ def main(argv: list[str] | None = None) -> int:
                   "model": predictor.name, "input_size_wh": [predictor.image_size[1], predictor.image_size[0]],
                   "pairs": "synthetic kitti_stereo (render_pair seed 0, test textures)", "num_pairs": args.num_pairs,
                   "repeats": args.repeats, "rows": rows, "ratios": ratios, "skipped": skipped}
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.out.with_name(f".{args.out.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(report, indent=2))
-        os.replace(tmp, args.out)
+        atomic_write_json(args.out, report, indent=2)
         print(f"wrote {args.out}")
     return 0
 

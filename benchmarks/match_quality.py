@@ -32,7 +32,7 @@ import numpy as np
 
 from fmat_jax import baselines
 from fmat_jax import evaluation as E
-from fmat_jax.data.gt_matches import symmetric_epipolar_sq
+from fmat_jax.data.npgeom import symmetric_epipolar_sq, transform_points_np
 from fmat_jax.predict import load_predictor, parse_overrides
 
 MATCH_SETS = ("network, all", "network, weight > 0", "network, F-head input", "SIFT ratio test")
@@ -92,7 +92,6 @@ def main(argv: list[str] | None = None) -> int:
           flush=True)
 
     from fmat_jax.data.features import sift_matches
-    from fmat_jax.data.pipeline import transform_points_np
 
     stats: dict[str, list[dict]] = {k: [] for k in MATCH_SETS}
     rows: dict[str, list[dict]] = {k: [] for k in ESTIMATES}

@@ -71,9 +71,15 @@ if str(ROOT) not in sys.path:  # configs/ is a top-level folder
     sys.path.insert(0, str(ROOT))
 
 from fmat_jax.data import synthetic  # noqa: E402
-from fmat_jax.data.gt_matches import symmetric_epipolar_sq  # noqa: E402
 from fmat_jax.data.manifest import PairRecord, load_matches, read_manifest  # noqa: E402
-from fmat_jax.data.npgeom import rescale_fundamental_np, resize_matrix_np, transform_points_np  # noqa: E402
+from fmat_jax.data.npgeom import (  # noqa: E402
+    enforce_rank2_np,
+    normalize_maxabs_np,
+    rescale_fundamental_np,
+    resize_matrix_np,
+    symmetric_epipolar_sq,
+    transform_points_np,
+)
 from fmat_jax.data.render import split_seed  # noqa: E402
 
 REALDATA = ROOT.parent / "shared" / "realdata"
@@ -202,8 +208,7 @@ def to_unit(size: Sequence[int]) -> np.ndarray:
 
 def head_F(pair: Pair) -> np.ndarray:
     """``F_n = T2⁻ᵀ F T1⁻¹`` (the head's coordinates), max-abs normalized."""
-    Fn = np.linalg.inv(to_unit(pair.size2)).T @ pair.F @ np.linalg.inv(to_unit(pair.size1))
-    return Fn / np.abs(Fn).max()
+    return normalize_maxabs_np(np.linalg.inv(to_unit(pair.size2)).T @ pair.F @ np.linalg.inv(to_unit(pair.size1)))
 
 
 def pixel_F(pair: Pair, Fn: np.ndarray) -> np.ndarray:
@@ -374,8 +379,7 @@ def refine_med(pair: Pair, layer: Layer, Fn: np.ndarray, m: np.ndarray, bound: f
         x = sol if cost(sol) < cost(x) else x
     except (ValueError, np.linalg.LinAlgError):
         pass
-    F = layer.build(x)
-    return F / np.abs(F).max()
+    return normalize_maxabs_np(layer.build(x))
 
 
 @functools.lru_cache(maxsize=None)
@@ -400,9 +404,7 @@ def prior_head_F(pairs: Sequence[Pair]) -> np.ndarray:
     for _ in range(2):
         signs = np.where(np.einsum("kij,ij->k", Fs, ref) < 0, -1.0, 1.0)
         ref = np.mean(signs[:, None, None] * Fs, axis=0)
-    U, s, Vt = np.linalg.svd(ref)
-    F = U @ np.diag([s[0], s[1], 0.0]) @ Vt
-    return F / np.abs(F).max()
+    return normalize_maxabs_np(enforce_rank2_np(ref))
 
 
 def prior_pivot(prior_n: np.ndarray) -> int:
@@ -569,8 +571,7 @@ def descent(pairs: Sequence[Pair], prior_n: np.ndarray, parametrization: str, st
     for p in pairs:
         size_in = _input_size(p.size1)
         S1, S2 = resize_matrix_np(p.size1, size_in), resize_matrix_np(p.size2, size_in)
-        F_in = rescale_fundamental_np(p.F, S1, S2)
-        F_in = F_in / np.abs(F_in).max()
+        F_in = normalize_maxabs_np(rescale_fundamental_np(p.F, S1, S2))
         T = to_unit(size_in)
         if start == "default":
             th = np.asarray(layers.FC_INIT_PARAMS_BY_PARAMETRIZATION[parametrization], np.float64)

@@ -66,6 +66,8 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from fmat_jax.io import to_jsonable
+
 __all__ = [
     "CheckpointError",
     "CheckpointStore",
@@ -384,26 +386,6 @@ def _check_against_saved(target: PyTree, saved: PyTree, where: str) -> None:
         raise ValueError(f"{where}: the restore target differs from the checkpoint: " + "; ".join(mismatches))
 
 
-def _to_json(value: Any, where: str) -> Any:
-    """Convert metrics / metadata to JSON types (numpy and jax scalars and arrays included).
-
-    Non-finite floats stay floats (written as NaN / Infinity, which Python's json reads back).
-    """
-    if value is None or isinstance(value, (bool, int, float, str)):
-        return value
-    if isinstance(value, Mapping):
-        return {str(k): _to_json(v, f"{where}.{k}") for k, v in value.items()}
-    if hasattr(value, "to_dict") and callable(value.to_dict):  # ml_collections.ConfigDict
-        return _to_json(value.to_dict(), where)
-    if isinstance(value, (list, tuple)):
-        return [_to_json(v, f"{where}[{i}]") for i, v in enumerate(value)]
-    if isinstance(value, (np.ndarray, np.generic, jax.Array)):
-        return np.asarray(value).tolist()
-    if isinstance(value, os.PathLike):
-        return os.fspath(value)
-    raise ValueError(f"{where}: expected a JSON-serializable value, found {type(value).__name__}")
-
-
 def _metric_value(metrics: Mapping[str, Any] | None, name: str) -> float | None:
     """The finite value of metric ``name``, or None when absent or not finite."""
     if not metrics or name not in metrics or metrics[name] is None:
@@ -616,13 +598,14 @@ class CheckpointStore:
         if self.read_only:
             raise ValueError(f"CheckpointStore {self.directory} was opened read_only; cannot save")
         params, rest = _split_state(state, f"CheckpointStore.save(step={step}) state")
-        meta: dict[str, Any] = {"step": int(step), "metrics": _to_json(dict(metrics or {}), "metrics")}
+        metrics_json = to_jsonable(dict(metrics or {}), nonfinite="keep", strict=True, where="metrics")
+        meta: dict[str, Any] = {"step": int(step), "metrics": metrics_json}
         for key, value in (metadata or {}).items():
             if key in _RESERVED_METADATA_KEYS:
                 raise ValueError(
                     f"CheckpointStore.save metadata: key {key!r} is reserved ({_RESERVED_METADATA_KEYS})"
                 )
-            meta[str(key)] = _to_json(value, f"metadata.{key}")
+            meta[str(key)] = to_jsonable(value, nonfinite="keep", strict=True, where=f"metadata.{key}")
         value = _metric_value(metrics, self.best_metric)  # validated before anything is written
         # read back and compared by every restore (a damaged file never restores silently)
         meta[_CHECKSUMS] = {_PARAMS: params_checksum(params), _REST: params_checksum(rest) if rest else None}
@@ -1024,7 +1007,7 @@ def export_inference_checkpoint(
     for key, value in (extra_metadata or {}).items():
         if key in ("step", "metrics", _CHECKSUMS):
             raise ValueError(f"export_inference_checkpoint extra_metadata: key {key!r} is reserved")
-        meta[str(key)] = _to_json(value, f"extra_metadata.{key}")
+        meta[str(key)] = to_jsonable(value, nonfinite="keep", strict=True, where=f"extra_metadata.{key}")
     checksum = params_checksum(params)
     meta[_CHECKSUMS] = {_PARAMS: checksum}
 

@@ -186,7 +186,7 @@ def _done_keys(out: Path) -> tuple[set[tuple[str, str]], list[str]]:
 
 
 def _cmd_pairs(args: argparse.Namespace, predictor) -> int:
-    from fmat_jax.data.manifest import atomic_write_bytes
+    from fmat_jax.io import atomic_write_bytes
 
     pairs = read_pair_list(args.pairs)
     if not args.out:

@@ -66,18 +66,27 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import cv2
 import jax
 import ml_collections
 import numpy as np
 
 from fmat_jax import baselines, compare
 from fmat_jax import metrics as M
-from fmat_jax.data.features import sift_matches, to_float_gray
-from fmat_jax.data.gt_matches import ensure_gt_matches, symmetric_epipolar_sq
+from fmat_jax.data.features import resize_gray, sift_matches
+from fmat_jax.data.gt_matches import ensure_gt_matches
 from fmat_jax.data.manifest import PairRecord, load_matches, pair_label, read_manifest
-from fmat_jax.data.pipeline import load_native, rescale_fundamental_np, resize_matrix_np, transform_points_np
+from fmat_jax.data.npgeom import (
+    enforce_rank2_np,
+    normalize_maxabs_np,
+    rescale_fundamental_np,
+    resize_matrix_np,
+    skew_np,
+    symmetric_epipolar_sq,
+    transform_points_np,
+)
+from fmat_jax.data.pipeline import load_native
 from fmat_jax.data.sources import SPLITS, load_splits
+from fmat_jax.io import atomic_write_json, atomic_write_text, to_jsonable
 from fmat_jax.predict import Predictor, load_predictor, parse_overrides
 
 __all__ = [
@@ -188,29 +197,16 @@ class EvalPair:
         return all(v is not None for v in (self.K1, self.K2, self.R, self.t))
 
 
-def _maxabs(F: np.ndarray) -> np.ndarray:
-    F = np.asarray(F, np.float64)
-    m = np.max(np.abs(F))
-    return F / m if m > 0 and np.isfinite(m) else F
-
-
 def native_pair(record: PairRecord, index: int, num_points: int) -> EvalPair:
     """The pair as stored (:func:`fmat_jax.data.pipeline.load_native`), first ``num_points`` GT points."""
     d = load_native(record)
     n = int(num_points)
     return EvalPair(
         index=int(index), label=pair_label(record.image1, record.image2), image1=d["image1"], image2=d["image2"],
-        F=_maxabs(d["F"]), points1=d["points1"][:n], points2=d["points2"][:n], K1=d["K1"], K2=d["K2"], R=d["R"], t=d["t"],
+        F=normalize_maxabs_np(d["F"]), points1=d["points1"][:n], points2=d["points2"][:n],
+        K1=d["K1"], K2=d["K2"], R=d["R"], t=d["t"],
         size1=tuple(d["size1"]), size2=tuple(d["size2"]),
     )
-
-
-def _resize_gray(img: np.ndarray, W: int, H: int) -> np.ndarray:
-    """As the training pipeline resizes: float32 gray in [0, 1], ``cv2.INTER_AREA``."""
-    f = to_float_gray(img)
-    if f.shape != (H, W):
-        f = cv2.resize(f, (W, H), interpolation=cv2.INTER_AREA)
-    return np.ascontiguousarray(f, np.float32)
 
 
 def input_pair(pair: EvalPair, image_size: Sequence[int]) -> EvalPair:
@@ -220,8 +216,8 @@ def input_pair(pair: EvalPair, image_size: Sequence[int]) -> EvalPair:
     S2 = resize_matrix_np(pair.size2, (W, H))
     return EvalPair(
         index=pair.index, label=pair.label,
-        image1=_resize_gray(pair.image1, W, H), image2=_resize_gray(pair.image2, W, H),
-        F=_maxabs(rescale_fundamental_np(pair.F, S1, S2)),
+        image1=resize_gray(pair.image1, W, H), image2=resize_gray(pair.image2, W, H),
+        F=normalize_maxabs_np(rescale_fundamental_np(pair.F, S1, S2)),
         points1=transform_points_np(S1, pair.points1), points2=transform_points_np(S2, pair.points2),
         K1=S1 @ pair.K1 if pair.K1 is not None else None, K2=S2 @ pair.K2 if pair.K2 is not None else None,
         R=pair.R, t=pair.t, size1=(W, H), size2=(W, H),
@@ -331,15 +327,6 @@ def chordal_mean_rotation(Rs: Sequence[np.ndarray]) -> np.ndarray:
     return U @ D @ Vt
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
-def _rank2(F: np.ndarray) -> np.ndarray:
-    U, s, Vt = np.linalg.svd(F)
-    return U @ np.diag([s[0], s[1], 0.0]) @ Vt
-
-
 @dataclasses.dataclass(frozen=True)
 class PriorF:
     """The constant F of the mean training geometry, in the pixel frame of the first train pair.
@@ -382,7 +369,7 @@ class PriorF:
 def _prior_at(F: np.ndarray, f1: Sequence[int], f2: Sequence[int], s1: Sequence[int], s2: Sequence[int]) -> np.ndarray:
     if tuple(f1) == tuple(s1) and tuple(f2) == tuple(s2):
         return F.copy()
-    return _maxabs(rescale_fundamental_np(F, resize_matrix_np(f1, s1), resize_matrix_np(f2, s2)))
+    return normalize_maxabs_np(rescale_fundamental_np(F, resize_matrix_np(f1, s1), resize_matrix_np(f2, s2)))
 
 
 def _prior_candidates(train: Sequence[PairRecord]) -> tuple[dict[str, np.ndarray | None], tuple, tuple, int]:
@@ -392,7 +379,7 @@ def _prior_candidates(train: Sequence[PairRecord]) -> tuple[dict[str, np.ndarray
     for r in train:
         S1 = resize_matrix_np(_image_size(r.image1), ref1)
         S2 = resize_matrix_np(_image_size(r.image2), ref2)
-        Fs.append(_maxabs(rescale_fundamental_np(r.F, S1, S2)))
+        Fs.append(normalize_maxabs_np(rescale_fundamental_np(r.F, S1, S2)))
         if r.has_pose and np.linalg.norm(r.t) > 0:
             Ks1.append(S1 @ r.K1)
             Ks2.append(S2 @ r.K2)
@@ -405,14 +392,14 @@ def _prior_candidates(train: Sequence[PairRecord]) -> tuple[dict[str, np.ndarray
         tm = np.mean(ts, axis=0)
         if np.linalg.norm(tm) > 1e-12:
             tm = tm / np.linalg.norm(tm)
-            cands["mean_pose"] = _maxabs(np.linalg.inv(K2m).T @ _skew(tm) @ Rm @ np.linalg.inv(K1m))
+            cands["mean_pose"] = normalize_maxabs_np(np.linalg.inv(K2m).T @ skew_np(tm) @ Rm @ np.linalg.inv(K1m))
     # F and -F are the same geometry: align every sign to a reference, twice (first F, then the mean)
     Fs = np.asarray(Fs)
     ref = Fs[0]
     for _ in range(2):
         signs = np.where(np.einsum("kij,ij->k", Fs, ref) < 0, -1.0, 1.0)
         ref = np.mean(signs[:, None, None] * Fs, axis=0)
-    cands["mean_F"] = _maxabs(_rank2(ref))
+    cands["mean_F"] = normalize_maxabs_np(enforce_rank2_np(ref))
     return cands, ref1, ref2, len(Rs)
 
 
@@ -499,7 +486,7 @@ def _checked(F: Any, reason: str, t_ms: float) -> Estimate:
     F = np.asarray(F, np.float64)
     if F.shape != (3, 3) or not np.all(np.isfinite(F)) or not np.any(F):
         return Estimate(None, True, "non-finite or zero F", t_ms)
-    return Estimate(_maxabs(F), False, reason, t_ms)
+    return Estimate(normalize_maxabs_np(F), False, reason, t_ms)
 
 
 class _Method:
@@ -894,37 +881,6 @@ def format_tables(results: Mapping[str, Any]) -> str:
 # ----------------------------------------------------------------------------- outputs
 
 
-def _jsonable(v: Any, nonfinite: bool = False) -> Any:
-    """Plain JSON types; NaN and ±inf become null (a failed pair's pose error is flagged by
-    ``failed``), or stay floats with ``nonfinite`` (for ``json``'s own NaN / Infinity)."""
-    if isinstance(v, Mapping):
-        return {str(k): _jsonable(x, nonfinite) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x, nonfinite) for x in v]
-    if isinstance(v, np.ndarray):
-        return _jsonable(v.tolist(), nonfinite)
-    if isinstance(v, (np.bool_, bool)):
-        return bool(v)
-    if isinstance(v, (np.integer, int)):
-        return int(v)
-    if isinstance(v, (np.floating, float)):
-        return float(v) if nonfinite or math.isfinite(float(v)) else None
-    if isinstance(v, Path):
-        return str(v)
-    return v
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.+-]", "_", name)
 
@@ -949,7 +905,7 @@ def throughput_batch_size(predictor: Predictor, available: int, max_batch: int, 
 
 def _plain(v: Any) -> Any:
     """JSON types for ``partial.jsonl``, keeping NaN and ±inf (``json`` writes and reads them back)."""
-    return _jsonable(v, nonfinite=True)
+    return to_jsonable(v, nonfinite="keep")
 
 
 def evaluation_fingerprint(records: Sequence[PairRecord], method_names: Sequence[str],
@@ -1142,7 +1098,7 @@ def evaluate(
         note(f"Resumed: {len(done)} of {len(records)} pairs from {partial} (an interrupted run of this evaluation).")
     keep = [json.dumps({"fingerprint": fingerprint, "num_pairs": len(records)})]
     keep += [json.dumps({"index": i, **_plain(d)}) for i, d in sorted((done or {}).items())]
-    _atomic_write_text(partial, "".join(line + "\n" for line in keep))  # without a cut-short last line
+    atomic_write_text(partial, "".join(line + "\n" for line in keep))  # without a cut-short last line
     with partial.open("a", encoding="utf-8") as log_file:  # closed (every line flushed) on an interruption too
         warm = set()
         for i, record in enumerate(tqdm(records, desc=f"eval {data_name}", unit="pair", disable=not progress,
@@ -1254,10 +1210,10 @@ def evaluate(
                                path=out_dir / f"recall_{resolution}.png")
         results["resolutions"][resolution] = res
 
-    results = _jsonable(results)
+    results = to_jsonable(results)  # NaN, ±inf -> null (a failed pair's pose error is flagged by ``failed``)
     text = format_tables(results)
-    _atomic_write_text(out_dir / "results.md", text)
-    _atomic_write_text(out_dir / "results.json", json.dumps(results, indent=1, allow_nan=False))
+    atomic_write_text(out_dir / "results.md", text)
+    atomic_write_json(out_dir / "results.json", results, indent=1, allow_nan=False)
     partial.unlink(missing_ok=True)  # every pair is in results.json now
     results["out_dir"] = str(out_dir)
     if verbose:

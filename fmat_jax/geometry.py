@@ -503,7 +503,7 @@ def weighted_eight_point(
 def sampson_residual(F: jax.Array, pts1: jax.Array, pts2: jax.Array) -> jax.Array:
     """Sampson distance (first-order geometric error, H&Z eq. 11.9), not squared.
 
-    :func:`fmat_jax.metrics.sampson_distance` is its square (with F max-abs normalized first).
+    :func:`fmat_jax.metrics.sampson_distance_sq` is its square (with F max-abs normalized first).
 
     Args:
       F: ``(3, 3)``; pts1, pts2: ``(N, 2)`` in the coordinates of ``F``.

@@ -31,7 +31,7 @@ __all__ = [
     "epipolar_constraint",
     "symmetric_epipolar_distance_per_point",
     "symmetric_epipolar_distance",
-    "sampson_distance",
+    "sampson_distance_sq",
     "inlier_epipolar_angle",
     "nsgd",
     "recall",
@@ -106,10 +106,11 @@ def symmetric_epipolar_distance(F: jax.Array, pts1: jax.Array, pts2: jax.Array, 
     return _masked_mean(symmetric_epipolar_distance_per_point(F, pts1, pts2), mask)
 
 
-def sampson_distance(F: jax.Array, pts1: jax.Array, pts2: jax.Array) -> jax.Array:
+def sampson_distance_sq(F: jax.Array, pts1: jax.Array, pts2: jax.Array) -> jax.Array:
     """Squared Sampson distance per point, px² (H&Z eq. 11.9).
 
-    ``r² / (l2₀² + l2₁² + l1₀² + l1₁²)``, the first-order geometric error. Returns ``(N,)``.
+    ``r² / (l2₀² + l2₁² + l1₀² + l1₁²)``, the first-order geometric error; the square of
+    :func:`fmat_jax.geometry.sampson_residual` (with F max-abs normalized first). Returns ``(N,)``.
     """
     F, pts1, pts2, _ = _points(F, pts1, pts2, None)
     Fn = normalize_maxabs(F)

@@ -26,6 +26,7 @@ import numpy as np
 
 from fmat_jax.checkpoint import restore_for_inference
 from fmat_jax import geometry, subpixel
+from fmat_jax.data.npgeom import normalize_maxabs_np, resize_matrix_np, transform_points_np
 from fmat_jax.models import build_model, layers
 from fmat_jax.models.e2e import CELL
 
@@ -111,16 +112,12 @@ def _gray(img: Any, name: str) -> np.ndarray:
 
 def preprocess_image(img: Any, image_size: Sequence[int], name: str = "image") -> tuple[np.ndarray, np.ndarray]:
     """Gray float32 ``(H, W)`` at the model input and the ``(3, 3)`` pixel map ``S`` (original → input)."""
-    import cv2
-
-    from fmat_jax.data.pipeline import resize_matrix_np
+    from fmat_jax.data.features import resize_gray
 
     H, W = (int(v) for v in image_size)
     f = _gray(img, name)
     size = (f.shape[1], f.shape[0])
-    if f.shape != (H, W):
-        f = cv2.resize(f, (W, H), interpolation=cv2.INTER_AREA)
-    return np.ascontiguousarray(f, np.float32), resize_matrix_np(size, (W, H))
+    return resize_gray(f, W, H), resize_matrix_np(size, (W, H))
 
 
 class Predictor:
@@ -194,7 +191,6 @@ class Predictor:
 
     def _sift_inputs(self, imgs1, imgs2, S1, S2):
         from fmat_jax.data.features import sift_matches, to_uint8_gray
-        from fmat_jax.data.pipeline import transform_points_np
 
         M = self.num_sift
         out = {k: np.zeros((len(S1), M, 2), np.float32) for k in ("sift1", "sift2")}
@@ -209,9 +205,7 @@ class Predictor:
 
     @staticmethod
     def _to_original(F: np.ndarray, S1: np.ndarray, S2: np.ndarray) -> np.ndarray:
-        F = S2.T @ np.asarray(F, np.float64) @ S1
-        m = np.max(np.abs(F))
-        return F / m if m > 0 and np.isfinite(m) else F
+        return normalize_maxabs_np(S2.T @ np.asarray(F, np.float64) @ S1)
 
     def predict(self, img1: Any, img2: Any) -> np.ndarray:
         """F ``(3, 3)`` float64 in the pixels of ``img1`` / ``img2``, max-abs normalized."""
@@ -241,8 +235,6 @@ class Predictor:
         :func:`effective_matches` of those weights) and ``degenerate`` (bool: fewer than
         :data:`MIN_EFFECTIVE_MATCHES`, the estimate is not meaningful; also logged).
         """
-        from fmat_jax.data.pipeline import transform_points_np
-
         inputs, S1, S2 = self._inputs([img1], [img2])
         out = self.forward(inputs)
         self._warn_degenerate(out)
@@ -294,8 +286,6 @@ class Predictor:
         matches with a non-zero weight are refined (the others keep the network's position); with
         fewer than ``subpix_min_matches`` gated matches, or a refined F whose singular-value ratio
         is under ``subpix_min_sv_ratio``: the unrefined result (as without refinement)."""
-        from fmat_jax.data.pipeline import transform_points_np
-
         g1, g2 = _gray(img1, f"img1[{i}]"), _gray(img2, f"img2[{i}]")
         p1 = transform_points_np(np.linalg.inv(S1), np.asarray(out["pts1"][i], np.float64))
         p2 = transform_points_np(np.linalg.inv(S2), np.asarray(out["pts2"][i], np.float64))
@@ -322,9 +312,7 @@ class Predictor:
         if fallback:  # too few pass, or the refined F is near rank 1: the network's own estimate
             return {"F": self._to_original(out["F"][i], S1, S2), "pts1": p1, "pts2": p2,
                     "weights": np.asarray(out.get("weights_final", out["weights"])[i], np.float64)}
-        F = np.asarray(F, np.float64)
-        m = np.max(np.abs(F))
-        return {"F": F / m if m > 0 and np.isfinite(m) else F, "pts1": p1, "pts2": np.asarray(p2r, np.float64),
+        return {"F": normalize_maxabs_np(F), "pts1": p1, "pts2": np.asarray(p2r, np.float64),
                 "weights": np.asarray(w, np.float64)}
 
 

@@ -5,8 +5,8 @@ Everything renders off-screen with matplotlib's Agg canvas (``matplotlib.figure.
 a user has chosen, and no figure is left registered in pyplot's global state.
 
 Every drawing function returns the picture as an ``(H, W, 3)`` uint8 RGB array and, when ``path``
-is given, also writes it as a PNG atomically (a temporary file in the same folder, then
-``os.replace``), creating the folder if needed.
+is given, also writes it as a PNG atomically (:func:`fmat_jax.io.atomic_write_bytes`), creating
+the folder if needed.
 
 Conventions (``docs/ARCHITECTURE.md``): ``x2ᵀ F x1 = 0``; the epipolar line of a point ``x1`` of
 image 1 is ``l2 = F x1`` (drawn in image 2) and that of ``x2`` is ``l1 = Fᵀ x2`` (drawn in
@@ -16,6 +16,7 @@ image 1); pixel centres are integers, so an image of size ``(W, H)`` covers
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
@@ -27,6 +28,8 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
+
+from fmat_jax.io import atomic_write_bytes
 
 __all__ = [
     "line_endpoints",
@@ -230,15 +233,9 @@ def _render(fig: Figure, path: str | os.PathLike[str] | None) -> np.ndarray:
     canvas.draw()
     rgb = np.asarray(canvas.buffer_rgba())[..., :3].copy()
     if path is not None:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        try:
-            fig.savefig(tmp, format="png", dpi=fig.dpi)
-            os.replace(tmp, path)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=fig.dpi)
+        atomic_write_bytes(path, buf.getvalue())
     return rgb
 
 

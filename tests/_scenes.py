@@ -5,6 +5,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from _reference import fundamental_from_pose, maxabs
+
 
 def random_camera_pair(rng: np.random.Generator, forward: bool = False):
     """Two cameras looking at a cloud of points 4–12 units in front of camera 1.
@@ -38,9 +40,7 @@ def project_scene(rng: np.random.Generator, K1, K2, R, t, n: int = 60, noise: fl
 
 def np_fundamental(K1, K2, R, t) -> np.ndarray:
     """Independent float64 reference ``F = K2⁻ᵀ [t]ₓ R K1⁻¹``, max-abs normalized."""
-    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-    F = np.linalg.inv(K2).T @ tx @ R @ np.linalg.inv(K1)
-    return F / np.abs(F).max()
+    return maxabs(fundamental_from_pose(K1, K2, R, t))
 
 
 def same_up_to_scale(A: np.ndarray, B: np.ndarray) -> float:

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import skimage.data
 
+from _reference import fundamental_from_pose, symmetric_epipolar_sq
 from fmat_jax import baselines
 from fmat_jax.baselines import METHODS, ClassicalConfig, estimate, estimate_from_matches
 
@@ -34,10 +35,6 @@ def _rot(axis: str, deg: float) -> np.ndarray:
     if axis == "y":
         return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
 
 
 def _planes() -> list[dict]:
@@ -95,7 +92,7 @@ def scene():
     planes = _planes()
     img1, X1, hit1 = _render(K, np.eye(3), np.zeros(3), planes)
     img2, _, _ = _render(K, R, t, planes)
-    F = np.linalg.inv(K).T @ _skew(t) @ R @ np.linalg.inv(K)
+    F = fundamental_from_pose(K, K, R, t)
     F /= np.abs(F).max()
     ys, xs = np.mgrid[5:H:12, 5:W:12]
     m = hit1[ys, xs]
@@ -104,16 +101,6 @@ def scene():
     p2 = x2[:, :2] / x2[:, 2:]
     keep = (x2[:, 2] > 0) & (p2[:, 0] >= 0) & (p2[:, 0] <= W - 1) & (p2[:, 1] >= 0) & (p2[:, 1] <= H - 1)
     return dict(img1=img1, img2=img2, F=F, pts1=p1[keep], pts2=p2[keep])
-
-
-def sed(F: np.ndarray, p1: np.ndarray, p2: np.ndarray) -> np.ndarray:
-    """Squared symmetric epipolar distance per point (px²), float64 (the paper's M_ED)."""
-    x1 = np.c_[p1, np.ones(len(p1))]
-    x2 = np.c_[p2, np.ones(len(p2))]
-    l2 = x1 @ F.T
-    l1 = x2 @ F
-    r = np.sum(x2 * l2, 1)
-    return r**2 * (1 / (l2[:, 0] ** 2 + l2[:, 1] ** 2) + 1 / (l1[:, 0] ** 2 + l1[:, 1] ** 2))
 
 
 @pytest.fixture(scope="module")
@@ -126,7 +113,7 @@ def sift_results(scene):
 
 def test_scene_is_exact(scene):
     assert len(scene["pts1"]) > 200
-    assert sed(scene["F"], scene["pts1"], scene["pts2"]).max() < 1e-12
+    assert symmetric_epipolar_sq(scene["F"], scene["pts1"], scene["pts2"]).max() < 1e-12
 
 
 def test_methods_listed():
@@ -151,25 +138,25 @@ def test_result_fields(sift_results, method):
 @pytest.mark.parametrize("method", ROBUST)
 def test_robust_methods_recover_F(scene, sift_results, method):
     r = sift_results[method]
-    d = sed(r.F, scene["pts1"], scene["pts2"])
+    d = symmetric_epipolar_sq(r.F, scene["pts1"], scene["pts2"])
     assert np.median(d) < 0.1 and np.mean(d) < 1.0, (np.median(d), np.mean(d))
     assert r.num_inliers < r.num_matches  # the ratio-test matches hold some outliers
     # The transposed F (image roles swapped) must not fit: checks the x2ᵀ F x1 convention.
-    assert np.median(sed(r.F.T, scene["pts1"], scene["pts2"])) > 10.0
+    assert np.median(symmetric_epipolar_sq(r.F.T, scene["pts1"], scene["pts2"])) > 10.0
 
 
 def test_eight_point_uses_all_matches_and_is_hurt_by_outliers(scene, sift_results):
     r8 = sift_results["sift_8point"]
     assert r8.inlier_mask.all() and r8.num_inliers == r8.num_matches
-    d8 = np.mean(sed(r8.F, scene["pts1"], scene["pts2"]))
-    d_ransac = np.mean(sed(sift_results["sift_ransac"].F, scene["pts1"], scene["pts2"]))
+    d8 = np.mean(symmetric_epipolar_sq(r8.F, scene["pts1"], scene["pts2"]))
+    d_ransac = np.mean(symmetric_epipolar_sq(sift_results["sift_ransac"].F, scene["pts1"], scene["pts2"]))
     assert d8 > 10 * d_ransac
 
 
 def test_eight_point_exact_on_clean_matches(scene):
     r = estimate_from_matches("sift_8point", scene["pts1"], scene["pts2"])
     assert r.ok and r.time_ms_features == 0.0
-    assert sed(r.F, scene["pts1"], scene["pts2"]).max() < 1e-8
+    assert symmetric_epipolar_sq(r.F, scene["pts1"], scene["pts2"]).max() < 1e-8
     np.testing.assert_allclose(r.F * np.sign(np.sum(r.F * scene["F"])), scene["F"], atol=1e-6)
 
 
@@ -217,7 +204,7 @@ def test_robust_estimators_reject_outliers(scene, method):
     is_out = np.r_[np.zeros(len(p1), bool), np.ones(n_out, bool)]
     r = estimate_from_matches(method, q1, q2, ClassicalConfig(ransac_threshold=1.0))
     assert r.ok, r.reason
-    assert np.mean(sed(r.F, scene["pts1"], scene["pts2"])) < 0.5
+    assert np.mean(symmetric_epipolar_sq(r.F, scene["pts1"], scene["pts2"])) < 0.5
     assert np.mean(~r.inlier_mask[is_out]) > 0.9  # outliers rejected
     assert np.mean(r.inlier_mask[~is_out]) > 0.9  # inliers kept
 
@@ -230,7 +217,7 @@ def test_eight_point_does_not_reject_outliers(scene):
     q2 = np.concatenate([scene["pts2"], rng.uniform([0, 0], [W - 1, H - 1], (n_out, 2))])
     r = estimate_from_matches("8point", q1, q2)
     assert r.ok and r.inlier_mask.all()
-    assert np.mean(sed(r.F, scene["pts1"], scene["pts2"])) > 50.0
+    assert np.mean(symmetric_epipolar_sq(r.F, scene["pts1"], scene["pts2"])) > 50.0
 
 
 def test_stacked_solutions_take_the_first():

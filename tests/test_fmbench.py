@@ -8,14 +8,11 @@ import cv2
 import numpy as np
 import pytest
 
+from _reference import fundamental_from_pose, maxabs
 from fmat_jax.data.fmbench import read_fmbench
-from fmat_jax.data.gt_matches import symmetric_epipolar_sq
+from fmat_jax.data.npgeom import symmetric_epipolar_sq
 
 K = np.array([[517.3, 0.0, 318.6], [0.0, 516.5, 255.3], [0.0, 0.0, 1.0]])  # TUM freiburg1
-
-
-def _skew(v):
-    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
 
 
 def _pose(seed: int):
@@ -27,8 +24,7 @@ def _pose(seed: int):
 
 
 def _F(R, t):
-    F = np.linalg.inv(K).T @ _skew(t) @ R @ np.linalg.inv(K)
-    return F / np.abs(F).max()
+    return maxabs(fundamental_from_pose(K, K, R, t))
 
 
 def _write_dataset(root: Path, pairs: list[tuple[str, int, int, np.ndarray]]) -> Path:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from fmat_jax.data import kitti
-from fmat_jax.data.gt_matches import symmetric_epipolar_sq
+from fmat_jax.data.npgeom import fundamental_from_pose_np, symmetric_epipolar_sq
 
 DATE = "2011_09_26"
 
@@ -220,7 +220,7 @@ class TestStereo:
         X = np.c_[rng.uniform(-10, 10, 50), rng.uniform(-2, 2, 50), rng.uniform(4, 60, 50)]
         x1, x2 = _project(_P_rect(cams[0]), X), _project(_P_rect(cams[1]), X)
         assert _max_sed(r.F, x1, x2) < 1e-12
-        Fp = kitti.fundamental_from_pose_np(r.K1, r.K2, r.R, r.t)
+        Fp = fundamental_from_pose_np(r.K1, r.K2, r.R, r.t, normalize="frobenius")
         assert min(np.abs(Fp - r.F).max(), np.abs(Fp + r.F).max()) < 1e-9
 
     def test_matches_geometry_module(self, kitti_root):

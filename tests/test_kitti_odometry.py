@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from fmat_jax.data import kitti_odometry as ko
-from fmat_jax.data.gt_matches import symmetric_epipolar_sq
+from fmat_jax.data.npgeom import symmetric_epipolar_sq
 
 # calib.txt of sequences 00-02 as KITTI ships it (P0, P1 as in the shipped file; P2, P3, Tr
 # reproduced from memory: plausible values of the right structure, P2/P3 with the non-zero second

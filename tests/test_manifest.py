@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
+from _reference import skew
 from fmat_jax.data import manifest
 from fmat_jax.data.manifest import PairRecord, load_matches, read_manifest, write_manifest
 
@@ -19,10 +20,6 @@ REALDATA_CANDIDATES = [
 ]
 
 F0 = [[0.0, -1e-3, 0.2], [1e-3, 0.0, -0.5], [-0.2, 0.5, 0.0]]  # [e]x: a rank-2 F (pure translation)
-
-
-def _skew(v) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def _png(path: Path, h: int = 6, w: int = 8, seed: int = 0) -> Path:
@@ -78,7 +75,7 @@ class TestRoundTrip:
     def test_write_then_read(self, pair_dir, tmp_path):
         K = np.array([[500.0, 0, 320.1], [0, 501.0, 240.2], [0, 0, 1]])
         t = np.array([0.1, 0.2, 1 / 3])
-        F = 123.4 * np.linalg.inv(K).T @ _skew(t) @ np.linalg.inv(K)  # the pose's F (R = I), any scale
+        F = 123.4 * np.linalg.inv(K).T @ skew(t) @ np.linalg.inv(K)  # the pose's F (R = I), any scale
         recs = [
             PairRecord(image1=pair_dir / "img/a.png", image2=pair_dir / "img/b.png", F=F, K1=K, K2=K,
                        R=np.eye(3), t=[0.1, 0.2, 1 / 3], matches=pair_dir / "img/m.npz",
@@ -225,7 +222,7 @@ def _pose_line(**kw) -> dict:
     c, s = np.cos(0.1), np.sin(0.1)
     R = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
     t = np.array([0.5, 0.1, 0.05])
-    F = np.linalg.inv(K2).T @ _skew(t) @ R @ np.linalg.inv(K1)
+    F = np.linalg.inv(K2).T @ skew(t) @ R @ np.linalg.inv(K1)
     obj = {"K1": K1.tolist(), "K2": K2.tolist(), "R": R.tolist(), "t": t.tolist(), "F": (F / np.abs(F).max()).tolist()}
     obj.update(kw)
     return _line(**obj)
@@ -266,7 +263,7 @@ class TestGeometryChecks:
                           [0, rng.uniform(100, 3000), rng.uniform(0, 2000)], [0, 0, 1]])
             R, _ = np.linalg.qr(rng.normal(size=(3, 3)))
             R *= np.sign(np.linalg.det(R))
-            F = np.linalg.inv(K).T @ _skew(rng.normal(size=3)) @ R @ np.linalg.inv(K)
+            F = np.linalg.inv(K).T @ skew(rng.normal(size=3)) @ R @ np.linalg.inv(K)
             assert manifest.f_rank2_residual(F) < 1e-12
             assert manifest.f_rank2_residual(F + 1e-3 * np.linalg.norm(F) * rng.normal(size=(3, 3))) > 1e-5
             # the same geometry with the images resized by a (pixel coordinates times a)

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
+from _reference import symmetric_epipolar_sq
 from _scenes import np_fundamental, project_scene, random_camera_pair
 from fmat_jax import geometry as g
 from fmat_jax import metrics as m
@@ -30,15 +31,6 @@ def _cases():
     return json.loads(VECTORS.read_text())["cases"]
 
 
-def _np_sym_dist(F, p1, p2):
-    x1 = np.c_[p1, np.ones(len(p1))]
-    x2 = np.c_[p2, np.ones(len(p2))]
-    l2 = x1 @ F.T
-    l1 = x2 @ F
-    r = np.sum(x2 * l2, 1)
-    return r**2 * (1 / (l2[:, 0] ** 2 + l2[:, 1] ** 2) + 1 / (l1[:, 0] ** 2 + l1[:, 1] ** 2))
-
-
 def _noisy_pair(seed, noise=0.5, n=40):
     rng = np.random.default_rng(seed)
     K1, K2, R, t = random_camera_pair(rng)
@@ -53,7 +45,7 @@ class TestProtocolVectors:
             e = c["expected"]
             np.testing.assert_allclose(float(m.epipolar_constraint(Fe, p1, p2)), e["M_EC"], rtol=1e-9)
             np.testing.assert_allclose(float(m.symmetric_epipolar_distance(Fe, p1, p2)), e["M_ED"], rtol=1e-9)
-            np.testing.assert_allclose(np.asarray(m.sampson_distance(Fe, p1, p2)), e["sampson"], rtol=1e-7)
+            np.testing.assert_allclose(np.asarray(m.sampson_distance_sq(Fe, p1, p2)), e["sampson"], rtol=1e-7)
             angle, n = m.inlier_epipolar_angle(Fe, Fg, p1, p2)
             assert int(n) == e["EA_inliers"]
             if e["M_EA_deg"] is None:
@@ -72,14 +64,14 @@ class TestProtocolVectors:
 class TestDistances:
     def test_against_numpy(self):
         F, p1, p2, _ = _noisy_pair(0)
-        ref = _np_sym_dist(F, p1, p2)
+        ref = symmetric_epipolar_sq(F, p1, p2)
         np.testing.assert_allclose(np.asarray(m.symmetric_epipolar_distance_per_point(F, p1, p2)), ref, rtol=1e-10)
         np.testing.assert_allclose(float(m.symmetric_epipolar_distance(F, p1, p2)), ref.mean(), rtol=1e-10)
         x1, x2 = np.c_[p1, np.ones(40)], np.c_[p2, np.ones(40)]
         r = np.sum(x2 * (x1 @ F.T), 1)
         l2, l1 = x1 @ F.T, x2 @ F
         samp = r**2 / (l2[:, 0] ** 2 + l2[:, 1] ** 2 + l1[:, 0] ** 2 + l1[:, 1] ** 2)
-        np.testing.assert_allclose(np.asarray(m.sampson_distance(F, p1, p2)), samp, rtol=1e-10)
+        np.testing.assert_allclose(np.asarray(m.sampson_distance_sq(F, p1, p2)), samp, rtol=1e-10)
         np.testing.assert_allclose(float(m.epipolar_constraint(F, p1, p2)), np.abs(r).mean() / 1.0, rtol=1e-10)
 
     def test_hand_computed(self):
@@ -89,7 +81,7 @@ class TestDistances:
         p2 = np.array([[3.0, 23.0], [9.0, 7.0]])  # first is 3 px off its row
         d = np.asarray(m.symmetric_epipolar_distance_per_point(F, p1, p2))
         np.testing.assert_allclose(d, [18.0, 0.0], atol=1e-12)  # 3² in each image
-        np.testing.assert_allclose(np.asarray(m.sampson_distance(F, p1, p2)), [4.5, 0.0], atol=1e-12)
+        np.testing.assert_allclose(np.asarray(m.sampson_distance_sq(F, p1, p2)), [4.5, 0.0], atol=1e-12)
         np.testing.assert_allclose(float(m.epipolar_constraint(F, p1, p2)), 1.5, atol=1e-12)
 
     def test_scale_and_sign_invariance(self):
@@ -146,7 +138,7 @@ class TestDistances:
                     modes=("fwd", "rev"), atol=1e-4, rtol=1e-4, eps=1e-9)
         check_grads(lambda q: m.symmetric_epipolar_distance(F, P1[0], q), (jnp.asarray(P2[0]),), order=1,
                     modes=("fwd", "rev"), atol=1e-4, rtol=1e-4)
-        check_grads(lambda q: m.sampson_distance(F, P1[0], q), (jnp.asarray(P2[0]),), order=1,
+        check_grads(lambda q: m.sampson_distance_sq(F, P1[0], q), (jnp.asarray(P2[0]),), order=1,
                     modes=("fwd", "rev"), atol=1e-4, rtol=1e-4)
         gr = jax.grad(lambda F_: m.inlier_epipolar_angle(F_, F, P1[0], P2[0], threshold=10.0)[0])(F * 1.001 + 1e-6)
         assert np.all(np.isfinite(np.asarray(gr)))

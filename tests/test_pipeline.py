@@ -10,10 +10,12 @@ import cv2
 import numpy as np
 import pytest
 
+from _reference import skew
 from fmat_jax.data import gt_matches as gtm
 from fmat_jax.data import pipeline
 from fmat_jax.data.features import read_gray, sift_matches, to_uint8_gray
 from fmat_jax.data.manifest import PairRecord, load_matches, read_manifest, write_manifest
+from fmat_jax.data.npgeom import rescale_fundamental_np, resize_matrix_np, symmetric_epipolar_sq
 
 REALDATA = [Path(__file__).resolve().parents[1].parent / "shared" / "realdata" / "pairs.jsonl",
             Path("/work/shared/realdata/pairs.jsonl")]
@@ -33,10 +35,6 @@ def texture(h: int, w: int, seed: int) -> np.ndarray:
 def _apply_h(H, p):
     q = np.c_[p, np.ones(len(p))] @ H.T
     return q[:, :2] / q[:, 2:]
-
-
-def _skew(v):
-    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]], float)
 
 
 A = np.deg2rad(6.0)
@@ -113,7 +111,7 @@ def homography_record(tmp_path):
     img1, img2 = homography_pair(outliers=True)
     cv2.imwrite(str(tmp_path / "h1.png"), img1)
     cv2.imwrite(str(tmp_path / "h2.png"), img2)
-    F = _skew([1000.0, 50.0, 1.0]) @ HOMOG  # any F = [e']x H is compatible with the homography
+    F = skew([1000.0, 50.0, 1.0]) @ HOMOG  # any F = [e']x H is compatible with the homography
     return PairRecord(image1=tmp_path / "h1.png", image2=tmp_path / "h2.png", F=F, extra={"k": 1})
 
 
@@ -124,9 +122,9 @@ class TestGtMatches:
         in_patch = (p2[:, 0] < 80) & (p2[:, 1] > 115)
         assert in_patch.sum() >= 5  # the fixture does produce outliers
         m = gtm.gt_matches_for_pair(rec, threshold=0.1, num=1000)
-        d = gtm.symmetric_epipolar_sq(rec.F, m["points1"].astype(float), m["points2"].astype(float))
+        d = symmetric_epipolar_sq(rec.F, m["points1"].astype(float), m["points2"].astype(float))
         assert len(d) > 40 and np.all(d < 0.1 + 1e-4)
-        assert int(m["num_consistent"]) == len(d) == int(np.sum(gtm.symmetric_epipolar_sq(rec.F, p1, p2) < 0.1))
+        assert int(m["num_consistent"]) == len(d) == int(np.sum(symmetric_epipolar_sq(rec.F, p1, p2) < 0.1))
         assert not np.any((m["points2"][:, 0] < 80) & (m["points2"][:, 1] > 115))
         # with the right homography the kept points are true correspondences
         assert np.median(np.linalg.norm(_apply_h(HOMOG, m["points1"].astype(float)) - m["points2"], axis=1)) < 0.3
@@ -190,7 +188,7 @@ class TestGtMatches:
         (out,) = gtm.ensure_gt_matches([rec], tmp_path, progress=False)
         m = load_matches(out)
         assert m["points1"].shape == (40, 2) and int(m["num_consistent"]) >= 40
-        assert np.all(gtm.symmetric_epipolar_sq(rec.F, m["points1"], m["points2"]) < 0.1 + 1e-3)
+        assert np.all(symmetric_epipolar_sq(rec.F, m["points1"], m["points2"]) < 0.1 + 1e-3)
 
 
 # ----------------------------------------------------------------------------- examples
@@ -223,7 +221,7 @@ def _make_record(d: Path, name: str, n: int = 30, nq: int = 0, seed: int = 0, co
         _, _, q1, q2 = _scene(nq, seed + 100)
         arrays.update(query1=q1, query2=q2, query_visible=(np.arange(nq) % 3 != 0).astype(np.float32))
     np.savez(d / f"{name}.npz", **arrays)
-    F = np.linalg.inv(K2).T @ _skew(t) @ R @ np.linalg.inv(K1)
+    F = np.linalg.inv(K2).T @ skew(t) @ R @ np.linalg.inv(K1)
     return PairRecord(image1=d / f"{name}_1.png", image2=d / f"{name}_2.png", F=F, K1=K1, K2=K2, R=R, t=t,
                       matches=d / f"{name}.npz")
 
@@ -249,26 +247,26 @@ class TestLoadExample:
     def test_rescaled_geometry_is_consistent(self, record):
         ex = pipeline.load_example(record, image_size=(32, 48), num_points=30)
         m = ex["points_mask"] > 0
-        d = gtm.symmetric_epipolar_sq(ex["F"].astype(float), ex["points1"][m].astype(float), ex["points2"][m].astype(float))
+        d = symmetric_epipolar_sq(ex["F"].astype(float), ex["points1"][m].astype(float), ex["points2"][m].astype(float))
         assert m.sum() == 30 and d.max() < 1e-6
         # the stored F in native pixels would be far off in the resized frame
-        assert gtm.symmetric_epipolar_sq(record.F, ex["points1"][m], ex["points2"][m]).max() > 1.0
+        assert symmetric_epipolar_sq(record.F, ex["points1"][m], ex["points2"][m]).max() > 1.0
         # explicit pixel map: x' = (x + 0.5) W'/W - 0.5
         native = load_matches(record)
         np.testing.assert_allclose(ex["points1"][0], (native["points1"][0] + 0.5) * [48 / 64, 32 / 48] - 0.5, rtol=1e-6)
         np.testing.assert_allclose(ex["points2"][0], (native["points2"][0] + 0.5) * [48 / 80, 32 / 60] - 0.5, rtol=1e-6)
         # rescaled K, R, t give the same F
-        Fk = np.linalg.inv(ex["K2"].astype(float)).T @ _skew(ex["t"]) @ ex["R"] @ np.linalg.inv(ex["K1"].astype(float))
+        Fk = np.linalg.inv(ex["K2"].astype(float)).T @ skew(ex["t"]) @ ex["R"] @ np.linalg.inv(ex["K1"].astype(float))
         Fk /= np.abs(Fk).max()
         assert min(np.abs(Fk - ex["F"]).max(), np.abs(Fk + ex["F"]).max()) < 1e-5
 
     def test_matches_geometry_module(self):
         geometry = pytest.importorskip("fmat_jax.geometry")
         F = np.random.default_rng(0).normal(size=(3, 3))
-        S1 = pipeline.resize_matrix_np((1242, 375), (416, 128))
-        S2 = pipeline.resize_matrix_np((640, 480), (416, 128))
+        S1 = resize_matrix_np((1242, 375), (416, 128))
+        S2 = resize_matrix_np((640, 480), (416, 128))
         np.testing.assert_allclose(S1, np.asarray(geometry.resize_matrix((1242, 375), (416, 128))), rtol=1e-6)
-        np.testing.assert_allclose(pipeline.rescale_fundamental_np(F, S1, S2),
+        np.testing.assert_allclose(rescale_fundamental_np(F, S1, S2),
                                    np.asarray(geometry.rescale_fundamental(F, S1, S2)), rtol=1e-4, atol=1e-6)
 
     def test_images_resized_with_inter_area(self, record):
@@ -303,10 +301,10 @@ class TestLoadExample:
         img1, img2 = homography_pair()
         cv2.imwrite(str(tmp_path / "a.png"), img1)
         cv2.imwrite(str(tmp_path / "b.png"), img2)
-        rec = PairRecord(image1=tmp_path / "a.png", image2=tmp_path / "b.png", F=_skew([1000.0, 50.0, 1.0]) @ HOMOG)
+        rec = PairRecord(image1=tmp_path / "a.png", image2=tmp_path / "b.png", F=skew([1000.0, 50.0, 1.0]) @ HOMOG)
         ex = pipeline.load_example(rec, (90, 120), num_points=4, sift_matches=True, num_sift=64)
         assert ex["sift1"].shape == (64, 2) and ex["sift_mask"].sum() == 64
-        S = pipeline.resize_matrix_np((240, 180), (120, 90))
+        S = resize_matrix_np((240, 180), (120, 90))
         Hs = S @ HOMOG @ np.linalg.inv(S)
         err = np.linalg.norm(_apply_h(Hs, ex["sift1"].astype(float)) - ex["sift2"], axis=1)
         assert np.median(err) < 0.3
@@ -317,7 +315,7 @@ class TestLoadExample:
         assert nat["image1"].shape == (48, 64) and nat["image1"].dtype == np.uint8 and nat["image2"].shape == (60, 80)
         np.testing.assert_array_equal(nat["F"], record.F)
         assert nat["points1"].shape == (30, 2) and nat["points1"].dtype == np.float64 and nat["size2"] == (80, 60)
-        assert gtm.symmetric_epipolar_sq(nat["F"], nat["points1"], nat["points2"]).max() < 1e-6
+        assert symmetric_epipolar_sq(nat["F"], nat["points1"], nat["points2"]).max() < 1e-6
 
     def test_errors(self, record, tmp_path):
         with pytest.raises(ValueError, match=r"different sizes .*p_1.png is \(64, 48\), .*p_2.png is \(80, 60\)"):
@@ -484,7 +482,7 @@ class TestRollCamera2:
 
     @staticmethod
     def _sym(F, a, b):
-        return gtm.symmetric_epipolar_sq(np.asarray(F, float), np.asarray(a, float), np.asarray(b, float))
+        return symmetric_epipolar_sq(np.asarray(F, float), np.asarray(a, float), np.asarray(b, float))
 
     @pytest.mark.parametrize("angle", [-25.0, 7.5, 90.0])
     def test_exact_geometry(self, record, angle):
@@ -494,7 +492,7 @@ class TestRollCamera2:
         assert self._sym(r["F"], r["points1"], r["points2"]).max() < 1e-8  # the points satisfy the new F
         assert np.abs(r["F"]).max() == pytest.approx(1.0)
         # the new pose gives the new F (K1, K2 unchanged); R' = Rz R is still a rotation
-        Fk = np.linalg.inv(r["K2"]).T @ _skew(r["t"]) @ r["R"] @ np.linalg.inv(r["K1"])
+        Fk = np.linalg.inv(r["K2"]).T @ skew(r["t"]) @ r["R"] @ np.linalg.inv(r["K1"])
         Fk /= np.abs(Fk).max()
         assert min(np.abs(Fk - r["F"]).max(), np.abs(Fk + r["F"]).max()) < 1e-9
         np.testing.assert_allclose(r["R"] @ r["R"].T, np.eye(3), atol=1e-12)
@@ -613,7 +611,7 @@ class TestSources:
         ex = pipeline.load_example(s["train"][0], (32, 96), num_points=16, num_query=8)
         m = ex["points_mask"] > 0
         assert m.sum() > 0
-        d = gtm.symmetric_epipolar_sq(ex["F"].astype(float), ex["points1"][m].astype(float), ex["points2"][m].astype(float))
+        d = symmetric_epipolar_sq(ex["F"].astype(float), ex["points1"][m].astype(float), ex["points2"][m].astype(float))
         assert np.median(d) < 1e-3
 
     def test_mixed_synthetic_presets(self, tmp_path):

@@ -9,10 +9,10 @@ import pytest
 
 from fmat_jax import train_lib
 from fmat_jax.checkpoint import CheckpointStore, restore_for_inference
-from fmat_jax.data.gt_matches import symmetric_epipolar_sq
+from fmat_jax.data.npgeom import fundamental_from_pose_np, symmetric_epipolar_sq, transform_points_np
 from fmat_jax.data.pipeline import load_native
 from fmat_jax.data.sources import load_splits
-from fmat_jax.data.synthetic import fundamental_from_pose_np, pair_geometry
+from fmat_jax.data.synthetic import pair_geometry
 from fmat_jax.models import build_model
 from fmat_jax.predict import Predictor, load_predictor, preprocess_image
 from conftest import make_tiny_config
@@ -112,8 +112,8 @@ def _gt_pair(scale1, scale2, n=60, seed=0):
     x2 = (X1 @ R.T + t) @ K2.T
     p2 = x2[:, :2] / x2[:, 2:]
     ok = (x2[:, 2] > 0) & (p2[:, 0] >= 0) & (p2[:, 0] <= W2 - 1) & (p2[:, 1] >= 0) & (p2[:, 1] <= H2 - 1)
-    F = fundamental_from_pose_np(K1, K2, R, t)
-    return uv[ok][:n], p2[ok][:n], F / np.abs(F).max(), (W1, H1), (W2, H2)
+    F = fundamental_from_pose_np(K1, K2, R, t, normalize="maxabs")
+    return uv[ok][:n], p2[ok][:n], F, (W1, H1), (W2, H2)
 
 
 def _image(size, kind, seed):
@@ -339,7 +339,6 @@ def test_subpix_refines_the_matches_in_the_original_pixels(trained_run, test_pai
     refined, and the result must equal refining all of them. ``levels``: ``subpix_levels`` (-1:
     from the resize, :func:`fmat_jax.subpixel.pyramid_levels`)."""
     from fmat_jax import subpixel
-    from fmat_jax.data.pipeline import transform_points_np
     from fmat_jax.models import layers
 
     workdir, _ = trained_run
@@ -434,7 +433,6 @@ def test_subpix_min_sv_ratio_falls_back_on_near_rank_1_estimates(trained_run, te
     F = I, so the two paths differ); the ratio is spied on (F and the image sizes it gets), then
     stubbed."""
     from fmat_jax import predict as P
-    from fmat_jax.data.pipeline import transform_points_np
 
     workdir, _ = trained_run
     img1, img2 = test_pair["image1"], test_pair["image2"]
@@ -519,7 +517,6 @@ def test_keypoint_grid_at_stride_8_is_the_models_own_keypoints(trained_run, pred
 def test_keypoint_stride_runs_the_network_on_a_denser_grid(trained_run, reference_apply, test_pair):
     """``keypoint_stride=4``: the network's outputs are the in-memory model's with that grid as
     ``query1`` (four times the matches), mapped back to the original pixels; refinement runs on them."""
-    from fmat_jax.data.pipeline import transform_points_np
     from fmat_jax.predict import keypoint_grid
 
     workdir, c = trained_run

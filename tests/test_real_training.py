@@ -15,9 +15,11 @@ from fmat_jax import losses
 from fmat_jax.data import gt_matches as gtm
 from fmat_jax.data import pipeline, sources
 from fmat_jax.data.manifest import PairRecord, load_matches, write_manifest
+from fmat_jax.data.npgeom import resize_matrix_np, symmetric_epipolar_sq
 
 sys.path.insert(0, str(ROOT / "tests"))
-from test_pipeline import HOMOG, _apply_h, _skew, homography_pair  # noqa: E402
+from _reference import skew  # noqa: E402
+from test_pipeline import HOMOG, _apply_h, homography_pair  # noqa: E402
 
 
 @pytest.fixture
@@ -25,7 +27,7 @@ def real_record(tmp_path):
     img1, img2 = homography_pair(outliers=True)
     cv2.imwrite(str(tmp_path / "h1.png"), img1)
     cv2.imwrite(str(tmp_path / "h2.png"), img2)
-    F = _skew([1000.0, 50.0, 1.0]) @ HOMOG
+    F = skew([1000.0, 50.0, 1.0]) @ HOMOG
     return PairRecord(image1=tmp_path / "h1.png", image2=tmp_path / "h2.png", F=F)
 
 
@@ -34,7 +36,7 @@ class TestSparseTargets:
         m = gtm.gt_matches_for_pair(real_record, num=10, num_query=40, query_threshold=1.0)
         q1, q2 = m["query1"].astype(float), m["query2"].astype(float)
         assert q1.shape == (40, 2) and m["query_visible"].shape == (40,) and bool(m["query_sparse"])
-        assert np.all(gtm.symmetric_epipolar_sq(real_record.F, q1, q2) < 1.0)
+        assert np.all(symmetric_epipolar_sq(real_record.F, q1, q2) < 1.0)
         # they are true correspondences (the pair is a homography)
         assert np.median(np.linalg.norm(_apply_h(HOMOG, q1) - q2, axis=1)) < 0.5
         # the metric points are unchanged by asking for queries
@@ -59,7 +61,7 @@ class TestSparseTargets:
         assert np.all((filler >= 0) & (filler <= [127, 95]))
         assert len(np.unique(filler[:, 0])) == len(filler)  # drawn, not repeated
         # known targets are the verified matches mapped to the model input
-        S1 = pipeline.resize_matrix_np((240, 180), (128, 96))
+        S1 = resize_matrix_np((240, 180), (128, 96))
         S2 = S1
         H_in = S2 @ HOMOG @ np.linalg.inv(S1)
         kq1, kq2 = ex["query1"][known == 1].astype(float), ex["query2"][known == 1].astype(float)

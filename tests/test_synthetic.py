@@ -16,23 +16,15 @@ import cv2
 import numpy as np
 import pytest
 
+from _reference import symmetric_epipolar_sq
 from fmat_jax.data import render as R_
 from fmat_jax.data import synthetic as S
 from fmat_jax.data import textures as T
 from fmat_jax.data.manifest import load_matches, read_manifest
+from fmat_jax.data.npgeom import resize_matrix_np
 
 PRESET_NAMES = sorted(S.PRESETS)
 SMALL = 0.25
-
-
-def _sed(F: np.ndarray, p1: np.ndarray, p2: np.ndarray) -> np.ndarray:
-    """Squared symmetric epipolar distance per point (px²), float64."""
-    x1 = np.c_[p1, np.ones(len(p1))]
-    x2 = np.c_[p2, np.ones(len(p2))]
-    l2 = x1 @ F.T
-    l1 = x2 @ F
-    r = np.sum(x2 * l2, axis=1)
-    return r**2 * (1.0 / (l2[:, 0] ** 2 + l2[:, 1] ** 2) + 1.0 / (l1[:, 0] ** 2 + l1[:, 1] ** 2))
 
 
 def _bilinear(img: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -89,7 +81,7 @@ class TestRenderPair:
     @pytest.mark.parametrize("name", PRESET_NAMES)
     def test_gt_correspondences_are_exact(self, pairs, name):
         p = pairs[name]
-        sed = _sed(p["F"], p["points1"], p["points2"])
+        sed = symmetric_epipolar_sq(p["F"], p["points1"], p["points2"])
         assert sed.max() < 1e-6, sed.max()
         # points2 = projection of the depth1-backprojected points1
         X1 = p["depth1"][:, None] * (np.c_[p["points1"], np.ones(len(p["points1"]))] @ np.linalg.inv(p["K1"]).T)
@@ -101,7 +93,7 @@ class TestRenderPair:
         assert np.median(np.abs(zmap / p["depth1"] - 1)) < 0.01
         # visible queries are exact correspondences too
         v = p["query_visible"]
-        assert _sed(p["F"], p["query1"][v], p["query2"][v]).max() < 1e-6
+        assert symmetric_epipolar_sq(p["F"], p["query1"][v], p["query2"][v]).max() < 1e-6
 
     @pytest.mark.parametrize("name", PRESET_NAMES)
     def test_images_agree_with_gt(self, pairs, name):
@@ -213,7 +205,7 @@ class TestRenderPair:
         pre = S.PRESETS["tum_indoor"]
         full = S.pair_geometry(pre, 4, 1, image_scale=1.0)
         half = S.pair_geometry(pre, 4, 1, image_scale=0.5)
-        Sm = S.resize_matrix_np(pre.size, half["size"])
+        Sm = resize_matrix_np(pre.size, half["size"])
         np.testing.assert_allclose(half["K1"], Sm @ full["K1"], atol=1e-12)
         F = np.linalg.inv(Sm).T @ full["F"] @ np.linalg.inv(Sm)
         np.testing.assert_allclose(F / np.abs(F).max(), half["F"], atol=1e-12)
@@ -396,7 +388,7 @@ class TestRichTextures:
         b = S.render_pair(rich, 4, 2, "val", image_scale=0.2, max_points=50, num_queries=50)
         assert b["preset"] == f"{name}_rich"
         assert not np.array_equal(a["image1"], b["image1"])  # different textures on the surfaces
-        assert _sed(b["F"], b["points1"], b["points2"]).max() < 1e-6
+        assert symmetric_epipolar_sq(b["F"], b["points1"], b["points2"]).max() < 1e-6
 
 
 class TestRenderSet:

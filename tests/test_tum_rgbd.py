@@ -12,7 +12,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from fmat_jax.data import tum_rgbd as tum
-from fmat_jax.data.gt_matches import symmetric_epipolar_sq
+from fmat_jax.data.npgeom import symmetric_epipolar_sq
 
 RGB_HEADER = "# color images\n# file: 'rgbd_dataset_freiburg1_xyz.bag'\n# timestamp filename\n"
 GT_HEADER = "# ground truth trajectory\n# file: 'rgbd_dataset_freiburg1_xyz.bag'\n# timestamp tx ty tz qx qy qz qw\n"

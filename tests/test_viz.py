@@ -10,6 +10,7 @@ import matplotlib.image
 import numpy as np
 import pytest
 
+from _reference import fundamental_from_pose, maxabs
 from fmat_jax import viz
 from fmat_jax.viz import (
     draw_epipolar_pair,
@@ -26,10 +27,6 @@ W, H = 96, 64
 F_RECT = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 
 
-def _skew(v):
-    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-
-
 def _general_pair(n=30, seed=0):
     """A general F (rotation + translation) and n exact correspondences inside a W x H image."""
     rng = np.random.default_rng(seed)
@@ -42,8 +39,7 @@ def _general_pair(n=30, seed=0):
     X = np.c_[p1, np.ones(n)] @ np.linalg.inv(K).T * depth[:, None]
     x2 = (X @ R.T + t) @ K.T
     p2 = x2[:, :2] / x2[:, 2:]
-    F = np.linalg.inv(K).T @ _skew(t) @ R @ np.linalg.inv(K)
-    return F / np.abs(F).max(), p1, p2
+    return maxabs(fundamental_from_pose(K, K, R, t)), p1, p2
 
 
 def _on_border(p, w, h, tol=1e-9):

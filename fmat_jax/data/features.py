@@ -14,7 +14,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-__all__ = ["read_gray", "to_uint8_gray", "to_float_gray", "detect_sift", "match_descriptors", "sift_matches"]
+__all__ = [
+    "read_gray",
+    "to_uint8_gray",
+    "to_float_gray",
+    "resize_gray",
+    "detect_sift",
+    "match_descriptors",
+    "sift_matches",
+]
 
 
 def read_gray(path: str | os.PathLike[str]) -> np.ndarray:
@@ -86,6 +94,15 @@ def to_float_gray(img: np.ndarray) -> np.ndarray:
     if img.dtype == np.uint16:
         return img.astype(np.float32) / np.float32(65535.0)
     return img.astype(np.float32)
+
+
+def resize_gray(img: np.ndarray, W: int, H: int) -> np.ndarray:
+    """A gray image as the model sees it: float32 ``(H, W)`` in ``[0, 1]`` (:func:`to_float_gray`),
+    resized with ``cv2.INTER_AREA`` when its size differs (the training pipeline's resize)."""
+    f = to_float_gray(img)
+    if f.shape != (H, W):
+        f = cv2.resize(f, (W, H), interpolation=cv2.INTER_AREA)
+    return np.ascontiguousarray(f, np.float32)
 
 
 def detect_sift(img: np.ndarray, max_features: int = 4000) -> tuple[np.ndarray, np.ndarray]:

@@ -30,35 +30,16 @@ from pathlib import Path
 import numpy as np
 
 from fmat_jax.data.features import read_gray, sift_matches
-from fmat_jax.data.manifest import PairRecord, atomic_write_bytes, load_matches
+from fmat_jax.data.manifest import PairRecord, load_matches
+from fmat_jax.data.npgeom import normalize_maxabs_np, symmetric_epipolar_sq
+from fmat_jax.io import atomic_write_bytes
 
-__all__ = ["symmetric_epipolar_sq", "gt_matches_for_pair", "ensure_gt_matches", "cache_path"]
+__all__ = ["gt_matches_for_pair", "ensure_gt_matches", "cache_path"]
 
 log = logging.getLogger(__name__)
 
 #: bump when the procedure changes so stale caches are not reused
 _VERSION = 1
-
-
-def symmetric_epipolar_sq(F: np.ndarray, pts1: np.ndarray, pts2: np.ndarray) -> np.ndarray:
-    """Squared symmetric epipolar distance per point, px² (float64; ``metrics`` M_ED per point).
-
-    ``r² (1/(l2₀² + l2₁²) + 1/(l1₀² + l1₁²))`` with ``r = x2ᵀ F x1``, ``l2 = F x1``,
-    ``l1 = Fᵀ x2`` (H&Z eq. 11.10).
-
-    Args:
-      F: ``(3, 3)``; pts1, pts2: ``(N, 2)``.
-    Returns:
-      ``(N,)``.
-    """
-    F = np.asarray(F, np.float64)
-    x1 = np.concatenate([np.asarray(pts1, np.float64), np.ones((len(pts1), 1))], axis=1)
-    x2 = np.concatenate([np.asarray(pts2, np.float64), np.ones((len(pts2), 1))], axis=1)
-    l2 = x1 @ F.T
-    l1 = x2 @ F
-    r = np.sum(x2 * l2, axis=1)
-    tiny = 1e-300
-    return r**2 * (1.0 / np.maximum(l2[:, 0] ** 2 + l2[:, 1] ** 2, tiny) + 1.0 / np.maximum(l1[:, 0] ** 2 + l1[:, 1] ** 2, tiny))
 
 
 def _pair_key(record: PairRecord, threshold: float, num: int, seed: int, ratio: float, max_features: int,
@@ -70,7 +51,7 @@ def _pair_key(record: PairRecord, threshold: float, num: int, seed: int, ratio: 
         "image1": str(record.image1.resolve()),
         "image2": str(record.image2.resolve()),
         "size_mtime": [st1.st_size, st1.st_mtime_ns, st2.st_size, st2.st_mtime_ns],
-        "F": [float(x) for x in (record.F / np.max(np.abs(record.F))).ravel()],
+        "F": [float(x) for x in normalize_maxabs_np(record.F).ravel()],
         "threshold": float(threshold),
         "num": int(num),
         "seed": int(seed),

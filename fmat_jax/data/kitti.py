@@ -35,8 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from fmat_jax.data.manifest import PairRecord
-from fmat_jax.data.npgeom import fundamental_from_pose_np as _fundamental_from_pose_raw
-from fmat_jax.data.npgeom import fundamental_from_projections_np
+from fmat_jax.data.npgeom import fundamental_from_pose_np, fundamental_from_projections_np
 
 __all__ = [
     "read_calib_file",
@@ -44,8 +43,6 @@ __all__ = [
     "read_rigid_transform",
     "read_imu_to_velo",
     "read_velo_to_cam",
-    "fundamental_from_projections_np",
-    "fundamental_from_pose_np",
     "stereo_fundamental",
     "rectified_camera",
     "unrectified_fundamental",
@@ -156,13 +153,6 @@ def read_velo_to_cam(path: str | os.PathLike[str]) -> np.ndarray:
     return read_rigid_transform(path)
 
 
-def fundamental_from_pose_np(K1: np.ndarray, K2: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """``F = K2⁻ᵀ [t]ₓ R K1⁻¹`` (float64, unit Frobenius norm), ``X_cam2 = R X_cam1 + t``."""
-    F = _fundamental_from_pose_raw(K1, K2, R, t)
-    n = np.linalg.norm(F)
-    return F / n if n > 0 else F
-
-
 def rectified_camera(calib: dict, cam: int) -> tuple[np.ndarray, np.ndarray]:
     """``(K (3, 3), b (3,))`` of rectified camera ``cam``: ``P_rect = K [I | b]``, ``X_cam = X_rect00 + b``."""
     P = np.asarray(calib[f"P_rect_{cam:02d}"], np.float64).reshape(3, 4)
@@ -190,7 +180,7 @@ def unrectified_fundamental(calib: dict, cam_i: int, cam_j: int) -> np.ndarray:
     R = Rj @ Ri.T
     t = Tj - R @ Ti
     Ki, Kj = (np.asarray(calib[f"K_{c:02d}"]).reshape(3, 3) for c in (cam_i, cam_j))
-    return fundamental_from_pose_np(Ki, Kj, R, t)
+    return fundamental_from_pose_np(Ki, Kj, R, t, normalize="frobenius")
 
 
 def _rotx(a: float) -> np.ndarray:
@@ -404,7 +394,7 @@ def kitti_temporal_pairs(
             PairRecord(
                 image1=files[k].resolve(),
                 image2=files[k + step].resolve(),
-                F=fundamental_from_pose_np(K, K, R, t),
+                F=fundamental_from_pose_np(K, K, R, t, normalize="frobenius"),
                 K1=K,
                 K2=K,
                 R=R,

@@ -39,8 +39,8 @@ from pathlib import Path
 
 import numpy as np
 
-from fmat_jax.data.kitti import fundamental_from_pose_np
 from fmat_jax.data.manifest import PairRecord
+from fmat_jax.data.npgeom import fundamental_from_pose_np
 
 __all__ = [
     "MODES",
@@ -312,7 +312,7 @@ def kitti_odometry_pairs(
             PairRecord(
                 image1=files[c1][i].resolve(),
                 image2=files[c2][j].resolve(),
-                F=fundamental_from_pose_np(K1, K2, R, t),
+                F=fundamental_from_pose_np(K1, K2, R, t, normalize="frobenius"),
                 K1=K1,
                 K2=K2,
                 R=R,

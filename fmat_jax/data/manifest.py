@@ -10,21 +10,22 @@ kept in :attr:`PairRecord.extra`.
 Reading validates every line and names the manifest, the line number and the field in every
 error, including the geometry (:func:`check_geometry`: K invertible with positive focal lengths,
 R a rotation, F of rank 2 and, when K1, K2, R and t are all given, the F of that pose); writing
-is atomic (temporary file, then ``os.replace``).
+is atomic (:func:`fmat_jax.io.atomic_write_bytes`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
-import tempfile
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from fmat_jax.data.npgeom import skew_np
+from fmat_jax.io import atomic_write_bytes, to_jsonable
 
 __all__ = [
     "PairRecord",
@@ -33,7 +34,6 @@ __all__ = [
     "read_manifest",
     "write_manifest",
     "load_matches",
-    "atomic_write_bytes",
 ]
 
 #: keys of a manifest line with a meaning of their own; all others go to ``PairRecord.extra``
@@ -117,10 +117,6 @@ class PairRecord:
         return all(getattr(self, k) is not None for k in ("K1", "K2", "R", "t"))
 
 
-def _skew(t: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
-
-
 def f_rank2_residual(F: np.ndarray) -> float:
     """How far ``F`` is from rank 2, independently of the pixel unit: ``max_s σ3/σ1`` of
     ``D F D`` with ``D = diag(s, s, 1)`` over ``s`` in ``[1e-3, 1e5]`` (6 per decade).
@@ -147,7 +143,7 @@ def f_pose_distance(F: np.ndarray, K1: np.ndarray, K2: np.ndarray, R: np.ndarray
     line direction in normalized camera coordinates. ``t`` must be non-zero.
     """
     E_f = np.asarray(K2, np.float64).T @ np.asarray(F, np.float64) @ np.asarray(K1, np.float64)
-    E_p = _skew(np.asarray(t, np.float64).reshape(3)) @ np.asarray(R, np.float64)
+    E_p = skew_np(t) @ np.asarray(R, np.float64)
     a, b = E_f / np.linalg.norm(E_f), E_p / np.linalg.norm(E_p)
     return float(min(np.linalg.norm(a - b), np.linalg.norm(a + b)))
 
@@ -280,45 +276,6 @@ def read_manifest(
     return records
 
 
-def _jsonable(value: Any, where: str) -> Any:
-    """Convert numpy scalars/arrays inside ``value`` to plain JSON types."""
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, Path):
-        return str(value)
-    if isinstance(value, Mapping):
-        return {str(k): _jsonable(v, where) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v, where) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        raise ValueError(f"{where}: non-finite float {value} cannot be written as JSON")
-    if value is None or isinstance(value, (str, int, float, bool)):
-        return value
-    raise ValueError(f"{where}: value of type {type(value).__name__} is not JSON-serializable: {value!r}")
-
-
-def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically: a temporary file in the same folder, then ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes owner-only files; data files are for everyone to read
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-
-
 def write_manifest(path: str | os.PathLike[str], records: Iterable[PairRecord]) -> Path:
     """Write ``records`` as a ``pairs.jsonl`` manifest, atomically.
 
@@ -348,7 +305,7 @@ def write_manifest(path: str | os.PathLike[str], records: Iterable[PairRecord]) 
                 obj[k] = v.tolist()
         if rec.matches is not None:
             obj["matches"] = rel(rec.matches)
-        obj.update(_jsonable(rec.extra, where))
+        obj.update(to_jsonable(rec.extra, nonfinite="raise", strict=True, where=f"{where} extra"))
         lines.append(json.dumps(obj, allow_nan=False))
     atomic_write_bytes(path, ("\n".join(lines) + ("\n" if lines else "")).encode("utf-8"))
     return path

@@ -38,14 +38,11 @@ from typing import Any
 import cv2
 import numpy as np
 
-from fmat_jax.data.features import read_gray, sift_matches as _sift_matches, to_float_gray, to_uint8_gray
+from fmat_jax.data.features import read_gray, resize_gray, sift_matches as _sift_matches, to_uint8_gray
 from fmat_jax.data.manifest import PairRecord, load_matches
-from fmat_jax.data.npgeom import rescale_fundamental_np, resize_matrix_np, transform_points_np
+from fmat_jax.data.npgeom import normalize_maxabs_np, rescale_fundamental_np, resize_matrix_np, transform_points_np
 
 __all__ = [
-    "resize_matrix_np",
-    "rescale_fundamental_np",
-    "transform_points_np",
     "prepare_pair",
     "finalize_example",
     "roll_camera2",
@@ -75,13 +72,6 @@ def _check_image_size(image_size: Sequence[int]) -> tuple[int, int]:
 
 def _size_wh(img: np.ndarray) -> tuple[int, int]:
     return int(img.shape[1]), int(img.shape[0])
-
-
-def _resize(img: np.ndarray, W: int, H: int) -> np.ndarray:
-    f = to_float_gray(img)
-    if f.shape != (H, W):
-        f = cv2.resize(f, (W, H), interpolation=cv2.INTER_AREA)
-    return np.ascontiguousarray(f, dtype=np.float32)
 
 
 def prepare_pair(
@@ -117,11 +107,10 @@ def prepare_pair(
         )
     S1 = resize_matrix_np(size1, (W, H))
     S2 = resize_matrix_np(size2, (W, H))
-    F = rescale_fundamental_np(record.F, S1, S2)
-    F = F / np.max(np.abs(F))
+    F = normalize_maxabs_np(rescale_fundamental_np(record.F, S1, S2))
     out: dict[str, Any] = {
-        "image1": _resize(raw1, W, H),
-        "image2": _resize(raw2, W, H),
+        "image1": resize_gray(raw1, W, H),
+        "image2": resize_gray(raw2, W, H),
         "F": F,
         "size1": np.array(size1, np.float32),
         "size2": np.array(size2, np.float32),
@@ -188,8 +177,7 @@ def roll_camera2(prepared: Mapping[str, Any], angle_deg: float) -> dict[str, Any
         Hm = c @ Rz @ np.linalg.inv(c)
     out["image2"] = cv2.warpPerspective(img, Hm, (Ww, Hh), flags=cv2.INTER_LINEAR,
                                         borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
-    F = np.linalg.inv(Hm).T @ np.asarray(prepared["F"], np.float64)
-    out["F"] = F / np.max(np.abs(F))
+    out["F"] = normalize_maxabs_np(np.linalg.inv(Hm).T @ np.asarray(prepared["F"], np.float64))
     if K2 is not None and prepared.get("R") is not None and prepared.get("t") is not None:
         out["R"] = Rz @ np.asarray(prepared["R"], np.float64)
         out["t"] = Rz @ np.asarray(prepared["t"], np.float64).reshape(3)

@@ -42,7 +42,8 @@ import cv2
 import numpy as np
 
 from fmat_jax.data import synthetic
-from fmat_jax.data.manifest import PairRecord, atomic_write_bytes, write_manifest
+from fmat_jax.data.manifest import PairRecord, write_manifest
+from fmat_jax.io import atomic_write_bytes, atomic_write_json
 
 __all__ = [
     "RENDER_FORMAT_VERSION",
@@ -338,7 +339,7 @@ def render_set(
         )
     write_manifest(manifest, records)
     marker = dict(params, version=RENDER_FORMAT_VERSION)
-    atomic_write_bytes(out_dir / _MARKER, (json.dumps(marker, sort_keys=True) + "\n").encode("utf-8"))
+    atomic_write_json(out_dir / _MARKER, marker, sort_keys=True, newline=True)
     return manifest
 
 

@@ -61,8 +61,6 @@ __all__ = [
     "pair_geometry",
     "describe_preset",
     "f_variation",
-    "fundamental_from_pose_np",
-    "resize_matrix_np",
 ]
 
 #: relative depth tolerance of the occlusion test (a surface closer than ``z2 * (1 - rtol)`` hides
@@ -443,8 +441,7 @@ def pair_geometry(preset: str | Preset, seed: int, index: int, image_scale: floa
     S = resize_matrix_np(p.size, size)
     K1 = S @ calib["K1"]
     K2 = S @ calib["K2"]
-    F = fundamental_from_pose_np(K1, K2, R, t)
-    F = F / np.abs(F).max()
+    F = fundamental_from_pose_np(K1, K2, R, t, normalize="maxabs")
     return {"K1": K1, "K2": K2, "R": R, "t": t, "F": F, "size": size, "drive": drive}
 
 

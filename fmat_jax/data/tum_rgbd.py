@@ -34,9 +34,10 @@ from pathlib import Path
 
 import numpy as np
 
-from fmat_jax.data.kitti import fundamental_from_pose_np
 from fmat_jax.data.kitti_odometry import pose_in_range, rotation_angle_deg
-from fmat_jax.data.manifest import PairRecord, atomic_write_bytes
+from fmat_jax.data.manifest import PairRecord
+from fmat_jax.data.npgeom import fundamental_from_pose_np
+from fmat_jax.io import atomic_write_bytes
 
 __all__ = [
     "TUM_CAMERAS",
@@ -322,7 +323,7 @@ def tum_rgbd_pairs(
                 PairRecord(
                     image1=image(i),
                     image2=image(j),
-                    F=fundamental_from_pose_np(K, K, R, t),
+                    F=fundamental_from_pose_np(K, K, R, t, normalize="frobenius"),
                     K1=K,
                     K2=K,
                     R=R,

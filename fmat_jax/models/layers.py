@@ -548,7 +548,8 @@ def fc_head_to_pixels(params: jax.Array, width: int, height: int, parametrizatio
 
 
 def sampson_distance(F: jax.Array, pts1: jax.Array, pts2: jax.Array) -> jax.Array:
-    """Sampson distance (H&Z eq. 11.9), not squared: :func:`fmat_jax.geometry.sampson_residual`.
+    """Sampson distance (H&Z eq. 11.9), not squared: :func:`fmat_jax.geometry.sampson_residual`
+    (:func:`fmat_jax.metrics.sampson_distance_sq` is the squared metric, px²).
 
     Args:
       F: ``(3, 3)``; pts1, pts2: ``(N, 2)`` in the coordinates of ``F``.
