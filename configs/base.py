@@ -132,9 +132,13 @@ def get_config(model: str = "e2e") -> ml_collections.ConfigDict:
     # is better, except val/recall@* and val/EA_coverage_*: higher); all train counts and cadences
     # are >= 1, checked with the model before anything is written (train_lib.check_config)
     t.best_metric = "val/M_ED_median"
-    # start from the parameters of another run (fine-tuning, e.g. at a larger data.image_size);
-    # used only when the workdir has no checkpoint yet ("" = random init from seed)
+    # start from the parameters of another run or a shipped model's name (fine-tuning, e.g. at a larger
+    # data.image_size); used only when the workdir has no checkpoint yet ("" = random init from seed)
     t.init_from = ""
+    # top-level parameter modules that train (e.g. ("fc_head",): the fc head on a frozen matcher and
+    # PointCN); the others get no gradient, no update and no weight decay. () = all. With init_from,
+    # these may be missing from that run (they start from their initialization)
+    t.trainable = ()
     # multi-host: call jax.distributed.initialize() (auto-detected on Cloud TPU, SLURM, Open MPI;
     # elsewhere set JAX_COORDINATOR_ADDRESS=host:port and the two fields below on every host)
     t.distributed = False

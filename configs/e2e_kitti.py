@@ -1,17 +1,41 @@
-"""The paper's network on synthetic KITTI-like stereo: FC head + rank-2 reconstruction, paper loss only.
+"""The paper's network on synthetic KITTI-like stereo: the fc head + rank-2 reconstruction, the paper's loss.
 
     python train.py --config configs/e2e_kitti.py
+    python eval.py --config configs/table_kitti_stereo_fc.py --only_checkpoints --out runs/tables/kitti_stereo_fc
 
-Paper-faithful: loss = 0.1 L1 + 0.01 L2 + 0.001 l_e; no auxiliary terms. Swap in real data with
---config.data.source=kitti_raw --config.data.root=... (see configs/base.py).
+The recipe that learns (docs/RESULTS.md, "The paper's fc head"), trained in stages: the matcher and
+PointCN are the shipped ``quickstart`` model's (E2E trained with the weighted 8-point head and the
+matcher losses on the same preset), frozen (``train.trainable``); the fc head (``[m, m', w]`` of
+the grid cells flattened → 512 → 256 → 8) is trained on them with the paper's loss only
+(0.1 L1 + 0.01 L2 + 0.001 l_e). Its reconstruction layer is the paper's ``[f1, f2, α f1 + β f2]``
+with the dependent column moved to the first (``pivot1``: a near-rectified stereo F, whose
+epipole is far along x, needs ``|α|`` in the hundreds in the paper's own layer), started at the
+training set's prior F (``python scripts/prior_f.py --config configs/e2e_kitti.py``).
+
+The paper's literal layer, from its default start: ``--config.model.fc_parametrization=paper
+--config.model.fc_init_F="()"``; fully end to end from a random initialization, as the paper
+trains it: add ``--config.train.init_from="" --config.train.trainable="()"``.
 """
 
 from configs import base
+
+# the prior F of the kitti_stereo training split (mean pose, chosen on val) at the 416x128 model input
+KITTI_STEREO_PRIOR_F = (-4.44617855e-10, 1.88508484e-06, -0.00038156213, -1.24175559e-06, -1.10899556e-06,
+                        1.0, 0.000487356731, -0.999836627, -0.0973135349)
 
 
 def get_config():
     c = base.get_config("e2e")
     c.data.preset = "kitti_stereo"
+    # the quickstart's render of the preset (its matcher was trained on these pairs)
+    c.data.num_train, c.data.num_val, c.data.num_test = 800, 100, 200
     c.model.head = "fc"
-    c.train.num_steps = 6000
+    c.model.fc_parametrization = "pivot1"
+    c.model.fc_init_F = KITTI_STEREO_PRIOR_F
+    c.train.init_from = "quickstart"
+    c.train.trainable = ("fc_head",)
+    c.train.num_steps = 1500
+    c.train.eval_every = 250
+    c.train.checkpoint_every = 250
+    c.train.num_val_pairs = 100
     return c

@@ -32,7 +32,7 @@ import os
 import socket
 import sys
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -58,6 +58,7 @@ __all__ = [
     "model_inputs",
     "create_train_state",
     "make_train_step",
+    "trainable_modules",
     "make_eval_step",
     "batch_iterator",
     "train_and_evaluate",
@@ -76,7 +77,8 @@ RESUMABLE_FIELDS = (
 )
 
 # fields added after runs were made, with the value that means "as before" (resume still works)
-ADDED_FIELDS = {"train.init_from": "", "model.fc_parametrization": "paper", "model.fc_init_F": []}
+ADDED_FIELDS = {"train.init_from": "", "model.fc_parametrization": "paper", "model.fc_init_F": [],
+                "train.trainable": [], "model.fc_input": "paper"}
 
 Batch = Mapping[str, Any]
 
@@ -220,8 +222,13 @@ def make_mesh(devices: list[Any] | None = None) -> Mesh:
     return Mesh(np.asarray(devices), ("data",))
 
 
-def make_optimizer(optim: ml_collections.ConfigDict, num_steps: int) -> optax.GradientTransformation:
-    """AdamW with linear warmup + cosine decay and global-norm clipping; non-finite updates skipped."""
+def make_optimizer(optim: ml_collections.ConfigDict, num_steps: int,
+                   trainable: Sequence[str] = ()) -> optax.GradientTransformation:
+    """AdamW with linear warmup + cosine decay and global-norm clipping; non-finite updates skipped.
+
+    ``trainable``: top-level parameter modules that train (``train.trainable``); the others get a
+    zero update (no step, no weight decay). Empty: all of them.
+    """
     warmup = int(min(optim.warmup_steps, max(num_steps - 1, 0)))
     schedule = optax.warmup_cosine_decay_schedule(
         init_value=0.0,
@@ -234,6 +241,13 @@ def make_optimizer(optim: ml_collections.ConfigDict, num_steps: int) -> optax.Gr
         optax.clip_by_global_norm(optim.clip_norm),
         optax.adamw(schedule, weight_decay=optim.weight_decay),
     )
+    if trainable:
+        keep = frozenset(trainable)
+        tx = optax.multi_transform(
+            {"train": tx, "frozen": optax.set_to_zero()},
+            lambda params: {k: jax.tree.map(lambda _: "train" if k in keep else "frozen", v)
+                            for k, v in params.items()},
+        )
     # a step whose gradient is not finite is skipped (its loss still stops the run if non-finite)
     return optax.apply_if_finite(tx, max_consecutive_errors=1_000_000)
 
@@ -264,20 +278,34 @@ def create_train_state(config: ml_collections.ConfigDict, model: Any, tx: optax.
     return {"params": params, "opt_state": tx.init(params), "step": jnp.zeros((), jnp.int32)}
 
 
-def init_params_from(path: str | os.PathLike, like: Any) -> Any:
+def init_params_from(path: str | os.PathLike, like: Any, fresh: Sequence[str] = ()) -> Any:
     """The parameters of the run at ``path`` (best if kept, else latest), checked against ``like``.
+
+    ``path`` may also name a shipped model (``fmat_jax.pretrained.names()``, e.g. ``"quickstart"``).
 
     For fine-tuning (``train.init_from``): e.g. a size-free E2E-w8pt trained at 128x416, continued
     at 256x832. The optimizer state starts fresh.
+
+    ``fresh``: top-level modules that may be missing from the run at ``path`` (the trainable ones,
+    ``train.trainable``): those keep their value in ``like`` (staged training: e.g. an fc head on
+    the matcher and PointCN of a w8pt run, whose head has no parameters). Every other module
+    must be there with the same shapes; a module the run has and this model does not is refused.
 
     Raises:
       FileNotFoundError / ValueError: no checkpoint at ``path``, or parameters of another model
         (the first differing paths and shapes are named).
     """
+    from fmat_jax import pretrained
     from fmat_jax.checkpoint import restore_for_inference
     from fmat_jax.models import param_shape_differences
 
+    if isinstance(path, str) and pretrained.is_name(path):
+        path = pretrained.path(path)  # a shipped model (ValueError listing them if unknown)
     params, _ = restore_for_inference(path)
+    params = dict(params)
+    for k in fresh:
+        if k in like and k not in params:
+            params[k] = like[k]
     diff = param_shape_differences(like, params)
     if diff:
         raise ValueError(f"train.init_from={path}: its parameters do not fit this config's model; first "
@@ -285,20 +313,35 @@ def init_params_from(path: str | os.PathLike, like: Any) -> Any:
     return jax.tree.map(lambda new, old: np.asarray(new, dtype=old.dtype), params, like)
 
 
+def trainable_modules(config: ml_collections.ConfigDict) -> tuple[str, ...]:
+    """``train.trainable`` as a tuple of top-level parameter module names (``()``: all train)."""
+    return tuple(str(v) for v in (config.train.get("trainable") or ()))
+
+
 def make_train_step(model: Any, tx: optax.GradientTransformation, config: ml_collections.ConfigDict) -> Callable:
-    """``train_step(state, batch) -> (state, terms)``: one optimizer step on the batch mean loss."""
+    """``train_step(state, batch) -> (state, terms)``: one optimizer step on the batch mean loss.
+
+    With ``train.trainable`` set, the gradient is taken with respect to those modules only (the
+    frozen ones enter the loss as constants, so their backward pass is not computed) and is zero
+    for the others; ``tx`` (:func:`make_optimizer` with the same list) leaves them unchanged.
+    """
     loss_cfg = dict(config.loss)
     num_steps = int(config.train.num_steps)
     name = config.model.name
+    keep = frozenset(trainable_modules(config))
 
     def train_step(state, batch):
         progress = state["step"].astype(jnp.float32) / max(num_steps, 1)
+        params_all = state["params"]
+        frozen = {k: jax.lax.stop_gradient(v) for k, v in params_all.items() if keep and k not in keep}
 
-        def loss_fn(params):
-            out = model.apply({"params": params}, model_inputs(batch, name, train=True))
+        def loss_fn(train_params):
+            out = model.apply({"params": {**frozen, **train_params}}, model_inputs(batch, name, train=True))
             return batch_loss(out, batch, loss_cfg, progress)
 
-        (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["params"])
+        train_params = {k: v for k, v in params_all.items() if k not in frozen}
+        (loss, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(train_params)
+        grads = {k: (grads[k] if k in grads else jax.tree.map(jnp.zeros_like, v)) for k, v in params_all.items()}
         updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
         params = optax.apply_updates(state["params"], updates)
         finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(params)]))
@@ -449,12 +492,17 @@ def check_config(config: ml_collections.ConfigDict, num_devices: int | None = No
         model = build_model(config.model)
         inputs = dummy_inputs(model, tuple(int(v) for v in size), num_sift=int(config.data.num_sift),
                               num_queries=_num_query(config) or None)
-        jax.eval_shape(model.init, jax.random.PRNGKey(0), inputs)
+        shapes = jax.eval_shape(model.init, jax.random.PRNGKey(0), inputs)
     except (ValueError, TypeError) as err:
         raise ValueError(
             f"config: model.name={config.model.get('name')!r} cannot train at data.image_size={tuple(size)} "
             f"with data.num_query={_num_query(config)}: {err}"
         ) from None
+    modules = sorted(shapes["params"])
+    unknown = [m for m in trainable_modules(config) if m not in modules]
+    if unknown:
+        raise ValueError(f"config: train.trainable: {unknown} are not parameter modules of model.name="
+                         f"{config.model.get('name')!r}; expected some of {modules} (or () to train all)")
 
 
 # -------------------------------------------------------------------------------------------
@@ -605,7 +653,7 @@ def _train(config: ml_collections.ConfigDict, workdir: Path, splits: Mapping[str
     """The training loop of :func:`train_and_evaluate` (config checked, workdir locked, store open)."""
     model = build_model(config.model)
     num_steps = int(config.train.num_steps)
-    tx = make_optimizer(config.optim, num_steps)
+    tx = make_optimizer(config.optim, num_steps, trainable_modules(config))
     mesh = make_mesh()
     repl = NamedSharding(mesh, P())
     data_sharding = NamedSharding(mesh, P("data"))
@@ -623,7 +671,8 @@ def _train(config: ml_collections.ConfigDict, workdir: Path, splits: Mapping[str
                     if k.startswith("val/") and isinstance(v, (int, float)) and not isinstance(v, bool)}
         log.info("resumed from step %d in %s", start, workdir)
     elif str(config.train.get("init_from", "") or ""):
-        state = {**state, "params": jax.device_put(init_params_from(config.train.init_from, state["params"]), repl)}
+        params = init_params_from(config.train.init_from, state["params"], trainable_modules(config))
+        state = {**state, "params": jax.device_put(params, repl)}
         log.info("initialized the parameters from %s", config.train.init_from)
     start = int(start or 0)
     metrics_path = workdir / "metrics.jsonl"

@@ -242,9 +242,19 @@ def input_size(table: str, factor: float = 1) -> tuple[int, int]:
     return size
 
 
+# the paper's fc-head rows of these tables are its literal recipe on every preset: the paper's
+# reconstruction layer from its default start, trained end to end from a random initialization
+# (configs/e2e_kitti.py's own default is the staged, column-pivoted recipe on kitti_stereo)
+PAPER_LITERAL = {"model.fc_parametrization": "paper", "model.fc_init_F": (), "train.init_from": "",
+                 "train.trainable": ()}
+LITERAL_ROWS = ("e2e", "e2e_no_le", "deepf", "deepf_le")
+
+
 def train_overrides(table: str, row: str) -> dict:
     steps = STEPS[table][row]
     out = {**PRESETS[table], **DATA, "train.num_steps": steps, **_cadence(steps), "train.progress": False}
+    if row in LITERAL_ROWS:
+        out.update(PAPER_LITERAL)
     if row in FINETUNE:
         src, factor, lr = FINETUNE[row]
         if src not in STEPS[table] or list(STEPS[table]).index(src) > list(STEPS[table]).index(row):

@@ -723,3 +723,42 @@ def test_w8pt_head_fields_declared_once():
     F0 = _jit(model0.apply)({"params": params}, _inputs("sift_pointcn"))["F"]
     F1 = _jit(model1.apply)({"params": params}, _inputs("sift_pointcn"))["F"]
     assert not np.allclose(np.asarray(F0), np.asarray(F1), atol=1e-6)
+
+
+def test_prior_residuals_against_numpy():
+    """fc_input='prior_residual': signed point-line distances in pixels under F0, float64 reference."""
+    from fmat_jax.models import e2e
+
+    rng = np.random.default_rng(3)
+    F0 = F_FORWARD.astype(np.float64)
+    p1 = rng.random((2, 30, 2)) * [W - 1, H - 1]
+    p2 = p1 + rng.normal(0, 2, p1.shape)
+    p2[:, :5] += 40.0  # a few gross outliers: beyond the clip
+    got = np.asarray(e2e.prior_residuals(tuple(F0.ravel()), jnp.asarray(p1, jnp.float32), jnp.asarray(p2, jnp.float32)))
+    Fn = F0 / np.abs(F0).max()
+    x1 = np.concatenate([p1, np.ones_like(p1[..., :1])], -1)
+    x2 = np.concatenate([p2, np.ones_like(p2[..., :1])], -1)
+    line = np.einsum("ij,bnj->bni", Fn, x1)
+    want = np.clip(np.sum(x2 * line, -1) / np.linalg.norm(line[..., :2], axis=-1), -10, 10)
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
+    assert np.any(np.abs(want) == 10) and np.any(np.abs(want) < 10)  # both sides of the clip exercised
+    # scale and sign of F0 do not change the distances' magnitudes
+    neg = np.asarray(e2e.prior_residuals(tuple((-3.0 * F0).ravel()), jnp.asarray(p1, jnp.float32), jnp.asarray(p2, jnp.float32)))
+    np.testing.assert_allclose(np.abs(neg), np.abs(got), rtol=1e-4, atol=1e-4)
+
+
+def test_fc_input_prior_residual_widens_the_flatten_and_needs_a_prior():
+    def params(**kw):
+        model = models.build_model(models.tiny_model_config("e2e", head="fc", **kw))
+        return jax.eval_shape(model.init, _key(), models.dummy_inputs(model, (H, W)))["params"]
+
+    plain = params(fc_init_F=tuple(F_FORWARD.ravel()))
+    res = params(fc_init_F=tuple(F_FORWARD.ravel()), fc_input="prior_residual")
+    n = (H // 8) * (W // 8)
+    first = sorted(k for k in plain["fc_head"] if k != "params_out")[0]
+    assert plain["fc_head"][first]["kernel"].shape[0] == 5 * n
+    assert res["fc_head"][first]["kernel"].shape[0] == 6 * n
+    with pytest.raises(ValueError, match=r"model.fc_input='prior_residual' needs model.fc_init_F"):
+        params(fc_input="prior_residual")
+    with pytest.raises(ValueError, match=r"model.fc_input: expected one of"):
+        params(fc_init_F=tuple(F_FORWARD.ravel()), fc_input="residual")

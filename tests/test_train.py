@@ -357,3 +357,59 @@ def test_roll_augmentation_reaches_training_batches_only(tiny_config):
     del c.data["augment_roll_deg"]  # a run saved before the field existed
     with train_lib.batch_iterator(splits["train"][:4], c, train=True, batch_size=4) as it:
         assert it.roll_deg == 0.0
+
+
+def test_trainable_modules_freeze_the_others(tiny_config):
+    """train.trainable: only the listed modules move; the frozen ones get no update and no decay."""
+    c = tiny_config
+    c.model = tiny_model_config("e2e", head="fc")
+    c.data.num_query = 0
+    c.loss.match_ce = c.loss.match_l1 = 0.0
+    c.train.trainable = ("fc_head",)
+    c.optim.warmup_steps = 0
+    c.optim.weight_decay = 0.1
+    batch = _fixed_batch(c)
+    model = build_model(c.model)
+    tx = train_lib.make_optimizer(c.optim, c.train.num_steps, train_lib.trainable_modules(c))
+    state0 = train_lib.create_train_state(c, model, tx)
+    before = jax.device_get(state0["params"])
+    step = jax.jit(train_lib.make_train_step(model, tx, c))
+    state, terms = step(state0, batch)
+    state, terms = step(state, batch)
+    after = jax.device_get(state["params"])
+    assert set(before) > {"fc_head"}
+    for k in before:
+        same = [np.array_equal(a, b) for a, b in zip(jax.tree.leaves(before[k]), jax.tree.leaves(after[k]))]
+        if k == "fc_head":
+            assert not all(same), "the trainable head did not move"
+        else:
+            assert all(same), f"frozen module {k} moved"
+    assert np.isfinite(float(terms["loss"]))
+
+
+def test_trainable_names_checked_and_init_from_fills_the_trainable_head(tmp_path, tiny_config):
+    """An fc head trained on the matcher and PointCN of a w8pt run (staged training)."""
+    c = tiny_config
+    c.train.num_steps = 1
+    c.train.eval_every = c.train.checkpoint_every = 1
+    w8pt = tmp_path / "w8pt"
+    train_lib.train_and_evaluate(c, w8pt)
+    src, _ = restore_for_inference(w8pt)
+    fc = copy.deepcopy(c)
+    fc.model.head = "fc"
+    fc.data.num_query = 0
+    fc.train.init_from = str(w8pt)
+    bad = copy.deepcopy(fc)
+    bad.train.trainable = ("fc_haed",)
+    with pytest.raises(ValueError, match=r"train.trainable: \['fc_haed'\].*fc_head"):
+        train_lib.check_config(bad)
+    # without the head among the trainable modules, the w8pt run does not fit an fc model
+    with pytest.raises(ValueError, match="init_from.*do not fit"):
+        train_lib.train_and_evaluate(fc, tmp_path / "refused")
+    fc.train.trainable = ("fc_head",)
+    train_lib.train_and_evaluate(fc, tmp_path / "fc")
+    got, _ = restore_for_inference(tmp_path / "fc")
+    assert "fc_head" in got and "fc_head" not in src
+    for k in src:
+        for a, b in zip(jax.tree.leaves(src[k]), jax.tree.leaves(got[k])):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

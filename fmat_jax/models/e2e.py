@@ -49,6 +49,9 @@ and the design below is our choice.
      stereo only as a limit); ``fc_parametrization`` selects another layer
      (:func:`~fmat_jax.geometry.reconstruct_fc`: the dependent column moved, rows, or the
      complete ``U diag(1, s, 0) Vᵀ``); ``benchmarks/paper_head_expressiveness.py`` measures it.
+     ``fc_input = "prior_residual"`` adds one number per cell to the flatten: ``w ·`` the match's
+     signed distance from its epipolar line under ``fc_init_F`` (:func:`prior_residuals`, divided
+     by its ±10 px clip), in which a correction to that F is linear.
    * ``"w8pt"`` — the weighted 8-point problem the paper says its FC layers approximate:
      :func:`~fmat_jax.models.layers.weighted_eight_point_head` (``geometry.weighted_eight_point``
      plus ``reweight_iters`` rounds of Sampson-residual reweighting with scale
@@ -88,6 +91,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import ml_collections
+import numpy as np
 
 from fmat_jax.models import layers
 
@@ -141,6 +145,9 @@ def default_config() -> ml_collections.ConfigDict:
     c.fc_parametrization = "paper"
     # fc head start: () = layers.FC_INIT_PARAMS_BY_PARAMETRIZATION, or 9 numbers: row-major F in model-input pixels (a prior)
     c.fc_init_F = ()
+    # fc head input per grid cell: "paper" ([m, m', w]) or "prior_residual" (also w·r/10: the match's
+    # distance in pixels from its epipolar line under fc_init_F, clipped to ±10; needs fc_init_F)
+    c.fc_input = "paper"
     # the w8pt head's fields (layers.W8PT_HEAD_FIELDS: reweighting, rank-2, consensus head; unused by fc)
     layers.add_w8pt_head_config(c)
     return c
@@ -165,6 +172,7 @@ class E2E(layers.W8ptHeadFields):
     fc_hidden: Sequence[int] = (512, 256)
     fc_parametrization: str = "paper"
     fc_init_F: Sequence[float] = ()
+    fc_input: str = "paper"
     # (and the w8pt head's fields, layers.W8PT_HEAD_FIELDS, from layers.W8ptHeadFields)
 
     def _check_fields(self) -> None:
@@ -176,6 +184,11 @@ class E2E(layers.W8ptHeadFields):
         layers.check_fc_parametrization(self.fc_parametrization)
         if len(self.fc_init_F) not in (0, 9):
             raise ValueError(f"model.fc_init_F: expected () or 9 numbers (row-major F), got {len(self.fc_init_F)} numbers")
+        if self.fc_input not in FC_INPUTS:
+            raise ValueError(f"model.fc_input: expected one of {FC_INPUTS}, got {self.fc_input!r}")
+        if self.fc_input == "prior_residual" and not self.fc_init_F:
+            raise ValueError("model.fc_input='prior_residual' needs model.fc_init_F (the F the residuals are "
+                             "taken under, e.g. the training prior: scripts/prior_f.py)")
         if self.refine_window < 1 or self.refine_window % 2 == 0:
             raise ValueError(f"model.refine_window: expected an odd number >= 1, got {self.refine_window}")
 
@@ -240,7 +253,11 @@ class E2E(layers.W8ptHeadFields):
 
         # 3. F head
         if self.head == "fc":
-            fc_in = jnp.concatenate([p1n, p2n, weights[..., None]], axis=-1).reshape(b, -1)
+            cols = [p1n, p2n, weights[..., None]]
+            if self.fc_input == "prior_residual":
+                r = prior_residuals(self.fc_init_F, pts1, pts2) / RESIDUAL_CLIP_PX  # in [-1, 1] as the rest
+                cols.append(weights[..., None] * r[..., None])
+            fc_in = jnp.concatenate(cols, axis=-1).reshape(b, -1)
             init = layers.fc_init_params(self.fc_init_F, self.fc_parametrization, w, h) if self.fc_init_F else None
             head = layers.FCHead(tuple(self.fc_hidden), self.fc_parametrization, init, name="fc_head")
             F = layers.fc_head_to_pixels(head(fc_in), w, h, self.fc_parametrization)
@@ -260,6 +277,27 @@ class E2E(layers.W8ptHeadFields):
             "cell_xy": grid,
             "cell_pos": cell_pos,
         }
+
+
+FC_INPUTS = ("paper", "prior_residual")
+# |residual| cap (pixels) of the prior_residual fc input: an outlier's residual says nothing more
+RESIDUAL_CLIP_PX = 10.0
+
+
+def prior_residuals(F0: Sequence[float], pts1: jax.Array, pts2: jax.Array) -> jax.Array:
+    """``x2ᵀ F0 x1 / ‖(F0 x1)₁,₂‖`` per match, clipped to ±:data:`RESIDUAL_CLIP_PX`: the signed distance in
+    pixels of ``x2`` from its epipolar line under the fixed ``F0`` (9 numbers, model-input pixels).
+
+    For ``F = F0 + ΔF`` near ``F0`` these residuals are linear in ``ΔF`` (Hartley & Zisserman
+    11.1: each is one row of the 8-point system times ``ΔF``), which is what lets a fully connected
+    layer read a correction to the prior from them. ``pts1``, ``pts2``: ``(B, N, 2)``; returns ``(B, N)``.
+    """
+    F = jnp.asarray(np.asarray(F0, np.float64).reshape(3, 3) / np.abs(np.asarray(F0, np.float64)).max(), jnp.float32)
+    x1 = jnp.concatenate([pts1, jnp.ones_like(pts1[..., :1])], axis=-1)
+    x2 = jnp.concatenate([pts2, jnp.ones_like(pts2[..., :1])], axis=-1)
+    line = jnp.einsum("ij,bnj->bni", F, x1)
+    r = jnp.sum(x2 * line, axis=-1) / jnp.sqrt(jnp.sum(line[..., :2] ** 2, axis=-1) + 1e-12)
+    return jnp.clip(r, -RESIDUAL_CLIP_PX, RESIDUAL_CLIP_PX)
 
 
 def _const(value):
