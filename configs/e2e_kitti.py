@@ -3,7 +3,8 @@
     python train.py --config configs/e2e_kitti.py
     python eval.py --config configs/table_kitti_stereo_fc.py --only_checkpoints --out runs/tables/kitti_stereo_fc
 
-The recipe that learns (docs/RESULTS.md, "The paper's fc head"), trained in stages: the matcher and
+Trained in stages (docs/RESULTS.md, "The paper's fc head": it reaches the training prior F and beats
+SIFT + 8-point, where end to end from scratch it stays far worse than the prior): the matcher and
 PointCN are the shipped ``quickstart`` model's (E2E trained with the weighted 8-point head and the
 matcher losses on the same preset), frozen (``train.trainable``); the fc head (``[m, m', w]`` of
 the grid cells flattened → 512 → 256 → 8) is trained on them with the paper's loss only

@@ -238,7 +238,7 @@ def test_eval_rows_and_fine_tune_overrides(paper):
 
 
 def test_tum_rich_is_the_tum_recipe_on_the_rich_world(paper):
-    """The texture comparison of docs/RESULTS.md: every tum_rich run has the same overrides as the
+    """The texture comparison of docs/NOTES.md: every tum_rich run has the same overrides as the
     tum run of the same name, except the preset and the run it starts from."""
     assert list(paper.STEPS["tum_rich"]) == ["e2e_w8pt", "e2e_w8pt_long", "e2e_w8pt_long_ft2x", "e2e_w8pt_long_ft2x_cons"]
     for row in paper.STEPS["tum_rich"]:
