@@ -388,7 +388,7 @@ def test_trainable_modules_freeze_the_others(tiny_config):
 
 
 def test_trainable_names_checked_and_init_from_fills_the_trainable_head(tmp_path, tiny_config):
-    """An fc head trained on the matcher and PointCN of a w8pt run (staged training)."""
+    """An fc head started on the matcher and PointCN of a w8pt run (staged training)."""
     c = tiny_config
     c.train.num_steps = 1
     c.train.eval_every = c.train.checkpoint_every = 1
@@ -403,13 +403,22 @@ def test_trainable_names_checked_and_init_from_fills_the_trainable_head(tmp_path
     bad.train.trainable = ("fc_haed",)
     with pytest.raises(ValueError, match=r"train.trainable: \['fc_haed'\].*fc_head"):
         train_lib.check_config(bad)
+    model = build_model(fc.model)
+    like = jax.device_get(train_lib.init_params(model, jax.random.PRNGKey(1), tuple(fc.data.image_size)))
     # without the head among the trainable modules, the w8pt run does not fit an fc model
     with pytest.raises(ValueError, match="init_from.*do not fit"):
-        train_lib.train_and_evaluate(fc, tmp_path / "refused")
+        train_lib.init_params_from(str(w8pt), like)
     fc.train.trainable = ("fc_head",)
-    train_lib.train_and_evaluate(fc, tmp_path / "fc")
-    got, _ = restore_for_inference(tmp_path / "fc")
+    train_lib.check_config(fc)
+    got = train_lib.init_params_from(str(w8pt), like, train_lib.trainable_modules(fc))
     assert "fc_head" in got and "fc_head" not in src
-    for k in src:
+    for k in src:  # the matcher and PointCN are the w8pt run's
         for a, b in zip(jax.tree.leaves(src[k]), jax.tree.leaves(got[k])):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for a, b in zip(jax.tree.leaves(like["fc_head"]), jax.tree.leaves(got["fc_head"])):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))  # the head keeps its initialization
+    # a shipped model's name is accepted as init_from, an unknown one is refused naming the shipped ones
+    with pytest.raises(ValueError, match="unknown pretrained model 'no_such_model'"):
+        train_lib.init_params_from("no_such_model", like)
+    with pytest.raises(ValueError, match=r"init_from=.*pretrained/quickstart.*do not fit"):
+        train_lib.init_params_from("quickstart", like)  # found and read: a full-size model, not this tiny one
