@@ -37,7 +37,7 @@ def _paper_script():
 
 
 _P = _paper_script()
-TARGET_COLS, _num, _wins = _P.TARGET_COLS, _P._num, _P._wins  # the target columns and their win rule
+TARGET_COLS, _num, _wins = _P.TARGET_COLS, _P.format_number, _P.wins  # the target columns and their win rule
 
 _SEEDED = re.compile(r"^(?P<row>.+)#(?P<seed>\d+)$")
 

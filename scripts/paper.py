@@ -24,33 +24,9 @@ any row can be re-run by hand. Runs live in ``runs/paper/<table>/<row>``; an int
 continues where it stopped when the same command is run again (train.py resumes from the last
 checkpoint; a finished run is not trained again, and an evaluation is redone when it lacks a row
 of the table, or with ``--reeval``).
-Budgets are the ``STEPS`` below: hours of 2-core CPU in all (see docs/RESULTS.md for the times).
-
-Row names follow the config names, which is how ``eval.py`` builds the ablation tables
-(``e2e`` vs ``e2e_no_le``, ``deepf`` vs ``deepf_le``):
-
-===================  =========================================================================
-e2e                  the paper's E2E: fc head + rank-2 reconstruction, paper loss (configs/e2e_kitti.py)
-e2e_no_le            the same without the epipolar term l_e (configs/e2e_no_le.py)
-e2e_w8pt             E2E with the weighted 8-point head and auxiliary matcher losses (configs/quickstart.py)
-deepf                DeepF, F-entry loss only (configs/deepf.py)
-deepf_le             DeepF + l_e (configs/deepf_le.py)
-sift_pointcn         SIFT matches + PointCN + weighted 8-point (configs/sift_pointcn.py)
-e2e_w8pt_ft2x        e2e_w8pt fine-tuned at twice its input size (train.init_from; size-free model)
-e2e_w8pt_ft2x_long   e2e_w8pt_ft2x trained further at 2x (a second cosine cycle)
-e2e_w8pt_ft3x        e2e_w8pt_ft2x fine-tuned at three times the input size
-e2e_w8pt_long        e2e_w8pt trained further at its own size (a second cosine cycle)
-e2e_w8pt_long_ft2x   e2e_w8pt_long fine-tuned at twice its input size
-e2e_w8pt_long_ft2x_cons  e2e_w8pt_long_ft2x trained further at 2x with the consensus head in the loop
-e2e_w8pt_native_cons e2e_w8pt_long_ft2x_cons fine-tuned at tum_indoor's native 480x640 (2.5x), head in the loop
-e2e_w8pt_native_cons_long  e2e_w8pt_native_cons trained further at 2.5x (a second cycle, lower peak)
-e2e_w8pt_native_cons_low   e2e_w8pt_native_cons's start and size at a third of its peak lr, twice the steps
-e2e_w8pt@2x          e2e_w8pt evaluated at twice its input size, without retraining (eval-only row)
-<row>+cons           a trained w8pt or sift_pointcn row evaluated with the consensus F head
-                     (CONSENSUS below) on its own matches and weights, without retraining (eval-only)
-<row>_kp4            a trained E2E-w8pt row run on a stride-4 keypoint grid (KEYPOINTS below; eval-only)
-<row>+sub...         the network followed by the test-time sub-pixel refinement (SUBPIX below; eval-only)
-===================  =========================================================================
+The experiments are configs: ``configs/paper/<table>.py`` holds a table's world, rows and
+training steps (hours of 2-core CPU in all; see docs/RESULTS.md for the times) and its
+``get_config(row)``; ``configs/paper/__init__.py`` explains the row names.
 """
 
 from __future__ import annotations
@@ -65,159 +41,15 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # configs/ is a top-level folder, not part of the package
+    sys.path.insert(0, str(ROOT))
 REALDATA = ROOT.parent / "shared" / "realdata" / "pairs.jsonl"
 
-# the synthetic sets: 800 train / 100 val / 200 test pairs (test: the paper's 200)
-DATA = {"data.num_train": 800, "data.num_val": 100, "data.num_test": 200}
+from configs import paper as paper_configs  # noqa: E402
+from configs.paper.common import run_dir  # noqa: E402
 
-PRESETS = {
-    "stereo": {"data.preset": "kitti_stereo"},
-    "odometry": {"data.preset": "kitti_odometry"},
-    # 640x480 images: a 4:3 input of about the same pixel count as KITTI's 416x128
-    "tum": {"data.preset": "tum_indoor", "data.image_size": (192, 256)},
-    # photographer walking around an object (the photo-collection case of the real pairs), 640x480
-    "walkaround": {"data.preset": "walkaround", "data.image_size": (192, 256)},
-    # both 640x480 photo-like worlds mixed (half the pairs of every split from each)
-    "photos": {"data.preset": "walkaround+tum_indoor", "data.image_size": (192, 256)},
-    # tum_indoor's cameras, poses and scenes with the photograph-like texture pool
-    "tum_rich": {"data.preset": "tum_indoor_rich", "data.image_size": (192, 256)},
-}
-
-CONFIGS = {
-    "e2e": "configs/e2e_kitti.py",
-    "e2e_no_le": "configs/e2e_no_le.py",
-    "e2e_w8pt": "configs/quickstart.py",
-    "deepf": "configs/deepf.py",
-    "deepf_le": "configs/deepf_le.py",
-    "sift_pointcn": "configs/sift_pointcn.py",
-}
-
-# rows that continue another row of the same table (train.init_from; the config is the source's):
-# row -> (source row, input size as a multiple of the table's, learning rate). The F terms are on
-# from the first step (the matcher is trained already), with a short warmup. Scaling the input only
-# works for a size-free model (E2E-w8pt: same parameters at any size).
-FINETUNE = {
-    # e2e_w8pt at twice its input size
-    "e2e_w8pt_ft2x": ("e2e_w8pt", 2, 3e-4),
-    # ... and that run trained further at 2x (a second cosine cycle, lower peak)
-    "e2e_w8pt_ft2x_long": ("e2e_w8pt_ft2x", 2, 2e-4),
-    # e2e_w8pt_ft2x at three times the table's input size
-    "e2e_w8pt_ft3x": ("e2e_w8pt_ft2x", 3, 2e-4),
-    # ... and that run trained further at 3x (a second cosine cycle, lower peak)
-    "e2e_w8pt_ft3x_long": ("e2e_w8pt_ft3x", 3, 1.5e-4),
-    # ... and a third cosine cycle at 3x (lower peak again)
-    "e2e_w8pt_ft3x_long2": ("e2e_w8pt_ft3x_long", 3, 1e-4),
-    # e2e_w8pt trained further at its own size (a second cosine cycle)
-    "e2e_w8pt_long": ("e2e_w8pt", 1, 5e-4),
-    # e2e_w8pt_long at twice its input size
-    "e2e_w8pt_long_ft2x": ("e2e_w8pt_long", 2, 3e-4),
-    # e2e_w8pt_long_ft2x trained further at 2x with the consensus head in the loop
-    "e2e_w8pt_long_ft2x_cons": ("e2e_w8pt_long_ft2x", 2, 2e-4),
-    # ... and that run at 2.5x with the head in the loop: tum_indoor's native 480x640, so that no
-    # resize stands between the network's matches and the native-pixel metrics
-    "e2e_w8pt_native_cons": ("e2e_w8pt_long_ft2x_cons", 2.5, 1.5e-4),
-    # ... trained further at 2.5x (a second cosine cycle, lower peak; its validation was still falling)
-    "e2e_w8pt_native_cons_long": ("e2e_w8pt_native_cons", 2.5, 1e-4),
-    # the same start as e2e_w8pt_native_cons at a third of its peak, over twice the steps: the 1.5e-4
-    # peak set that row back (its validation rose from 13.9 to 33.5 px² before it fell again)
-    "e2e_w8pt_native_cons_low": ("e2e_w8pt_long_ft2x_cons", 2.5, 5e-5),
-}
-# extra config overrides of some fine-tune rows: the consensus head in the training loop, with
-# 1024 hypotheses (level with CONSENSUS's 512 in benchmarks/consensus_sweep.py on the tum val split; the
-# eval-only rows use CONSENSUS below)
-FINETUNE_EXTRA = {"e2e_w8pt_long_ft2x_cons": {"model.consensus_hypotheses": 1024, "model.consensus_threshold_px": 2.0,
-                                              "model.consensus_top": 8, "model.consensus_refine_iters": 8}}
-FINETUNE_FIXED = {"loss.f_loss_start": 0.0, "optim.warmup_steps": 20}
-
-
-def lineage(row: str) -> list[str]:
-    """A row and the chain of fine-tune sources it starts from: ``[row, source, source's source, ...]``."""
-    chain = [row]
-    while chain[-1] in FINETUNE:
-        chain.append(FINETUNE[chain[-1]][0])
-    return chain
-
-
-def config_of(row: str) -> str:
-    """The config file of a row (a fine-tune row uses its source's, recursively)."""
-    return CONFIGS[lineage(row)[-1]]
-
-# the consensus F head (geometry.consensus_eight_point) on a w8pt run's own matches and weights;
-# settings chosen on the tum_indoor *val* split with e2e_w8pt_long_ft2x: the lowest median M_ED of
-# the 12-point grid of `python benchmarks/consensus_sweep.py --run runs/paper/tum/e2e_w8pt_long_ft2x
-# --preset tum_indoor --split val`
-CONSENSUS = {"consensus_hypotheses": 512, "consensus_threshold_px": 2.0, "consensus_top": 8,
-             "consensus_refine_iters": 8}
-
-# eval-only rows: a trained size-free run evaluated at another input size and/or with other
-# values of its parameter-free head fields (no retraining): name -> (source row, size factor, head)
-TEST_TIME = {"e2e_w8pt@2x": ("e2e_w8pt", 2, {})}
-# (sift_pointcn too: the SIFT + learned-outlier-rejection baseline gets the same head, for a fair row)
-for _row in ("e2e_w8pt", "e2e_w8pt_long", "e2e_w8pt_long_ft2x", "e2e_w8pt_ft3x", "e2e_w8pt_ft3x_long2", "sift_pointcn"):
-    TEST_TIME[f"{_row}+cons"] = (_row, 1, CONSENSUS)
-# test-time sub-pixel refinement of a run's matches on the native images (fmat_jax.subpixel: a 15x15
-# ZNCC patch within +-3 px, two-stage parabola fit; weights gated by ZNCC > 0.7), then the consensus
-# head again on the refined matches. Settings: the lowest median M_ED of a 9-point grid on the
-# tum_indoor *val* split with e2e_w8pt_long_ft2x_cons (`python benchmarks/subpix_sweep.py --run
-# runs/paper/tum/e2e_w8pt_long_ft2x_cons --preset tum_indoor --split val`); with fewer than 16 gated matches
-# the run's own estimate is kept (predict.SUBPIX_DEFAULTS)
-SUBPIX = {"subpix_radius": 7, "subpix_search": 3, "subpix_min_score": 0.7, "subpix_min_matches": 16,
-          "subpix_levels": -1}  # pyramid levels from the resize: 0 for tum at 384x512 or 480x640
-for _row in ("e2e_w8pt_long_ft2x_cons", "e2e_w8pt_native_cons_low"):
-    TEST_TIME[f"{_row}+sub"] = (_row, 1, {**CONSENSUS, **SUBPIX})
-# the F head on the refined matches at 1 image pixel instead of the model's 2 px times the resize:
-# the lowest median of a 5-point threshold sweep on the tum val split (subpix_sweep.py --settings 7:3:0.7:16:-1:<tau>)
-TEST_TIME["e2e_w8pt_long_ft2x_cons+sub_tau1"] = ("e2e_w8pt_long_ft2x_cons", 1,
-                                                 {**CONSENSUS, **SUBPIX, "subpix_threshold_px": 1.0})
-# ... and the fallback under 64 gated matches instead of 16: the lowest val mean of {16, 32, 64} at that
-# threshold, the median unchanged (--settings 7:3:0.7:<n>:-1:1); for near-flat pairs that pass the gate with 17-22
-TEST_TIME["e2e_w8pt_long_ft2x_cons+sub_tau1_n64"] = ("e2e_w8pt_long_ft2x_cons", 1,
-                                                     {**CONSENSUS, **SUBPIX, "subpix_threshold_px": 1.0,
-                                                      "subpix_min_matches": 64})
-# ... and, instead, the fallback when the refined F is near rank 1 (geometry.singular_value_ratio
-# under 0.4): the lowest val M_ED mean over three consensus draws of {0.05, ..., 0.6} (benchmarks/
-# degenerate_f.py --fallback; every true F of the TUM sets and the real pairs is above 0.78)
-TEST_TIME["e2e_w8pt_long_ft2x_cons+sub_tau1_sv"] = ("e2e_w8pt_long_ft2x_cons", 1,
-                                                    {**CONSENSUS, **SUBPIX, "subpix_threshold_px": 1.0,
-                                                     "subpix_min_sv_ratio": 0.4})
-# the same network on a keypoint grid of every 4th input pixel instead of its stride-8 cell centres
-# (predict.KEYPOINT_DEFAULTS: four times the matches into PointCN and the F head, same parameters),
-# alone with its trained head, and with the row above's refinement; stride 4 against the own grid on
-# the tum val split (eval.py entries ?keypoint_stride=4: EA coverage 27% vs 20% alone)
-KEYPOINTS = {"keypoint_stride": 4}
-TEST_TIME["e2e_w8pt_long_ft2x_cons_kp4"] = ("e2e_w8pt_long_ft2x_cons", 1, KEYPOINTS)
-TEST_TIME["e2e_w8pt_long_ft2x_cons_kp4+sub_tau1_sv"] = ("e2e_w8pt_long_ft2x_cons", 1,
-                                                        {**TEST_TIME["e2e_w8pt_long_ft2x_cons+sub_tau1_sv"][2],
-                                                         **KEYPOINTS})
-# the native-size fine-tune trains with the eval-time head (CONSENSUS), not the K=1024 of its source
-for _row in ("e2e_w8pt_native_cons", "e2e_w8pt_native_cons_long", "e2e_w8pt_native_cons_low"):
-    FINETUNE_EXTRA[_row] = {f"model.{k}": v for k, v in CONSENSUS.items()}
-
-# rows per table and their training steps (batch 8). 800 steps = 8 epochs of 800 pairs; the
-# weighted-8-point E2E gets more on the varying-F presets, where it is still improving at 800.
-STEPS = {
-    "stereo": {"e2e_w8pt": 800, "e2e_w8pt_ft2x": 300, "e2e_w8pt_ft2x_long": 400, "e2e_w8pt_ft3x": 250,
-               "e2e": 800, "e2e_no_le": 800, "deepf": 800, "deepf_le": 800, "sift_pointcn": 800},
-    "odometry": {"e2e_w8pt": 2800, "e2e_w8pt_ft2x": 300, "e2e_w8pt_ft3x": 150,
-                 "e2e_w8pt_ft3x_long": 250, "e2e_w8pt_ft3x_long2": 250, "e2e": 800, "deepf": 800,
-                 "sift_pointcn": 800},
-    "tum": {"e2e_w8pt": 800, "e2e_w8pt_long": 1600, "e2e_w8pt_long_ft2x": 300, "e2e_w8pt_long_ft2x_cons": 300,
-            "e2e_w8pt_native_cons": 200, "e2e_w8pt_native_cons_long": 300, "e2e_w8pt_native_cons_low": 400,
-            "e2e": 800, "deepf": 800, "sift_pointcn": 800},
-    # not a table of the paper: the synthetic world closest to the real photograph pairs, for the transfer
-    "walkaround": {"e2e_w8pt": 1600, "sift_pointcn": 800},
-    # not a table of the paper: walkaround + tum_indoor mixed, for the real pairs (fountain + temple)
-    "photos": {"sift_pointcn": 800},
-    # not a table of the paper: the tum chain's recipe, step for step, on tum_indoor_rich, for the
-    # real pairs (does a photograph-like texture pool move them?)
-    "tum_rich": {"e2e_w8pt": 800, "e2e_w8pt_long": 1600, "e2e_w8pt_long_ft2x": 300, "e2e_w8pt_long_ft2x_cons": 300},
-}
-
-
-def _cadence(steps: int) -> dict:
-    every = max(100, steps // 4 // 100 * 100)
-    return {"train.eval_every": every, "train.checkpoint_every": every}
-
+# the tables' worlds, rows and steps: configs/paper/<table>.py
+TABLES = paper_configs.tables()
 
 def _fmt(value) -> str:
     if isinstance(value, tuple):
@@ -227,79 +59,6 @@ def _fmt(value) -> str:
 
 def _flags(overrides: dict) -> list[str]:
     return [f"--config.{k}={_fmt(v)}" for k, v in overrides.items()]
-
-
-def run_dir(table: str, row: str) -> Path:
-    return Path("runs") / "paper" / table / row
-
-
-def input_size(table: str, factor: float = 1) -> tuple[int, int]:
-    """A table's model input ``(H, W)`` times ``factor`` (both sides must stay multiples of 8)."""
-    h, w = PRESETS[table].get("data.image_size", (128, 416))
-    size = (round(h * factor), round(w * factor))
-    if any(v % 8 or v != side * factor for v, side in zip(size, (h, w))):
-        raise ValueError(f"input_size({table!r}, {factor}): {h}x{w} times {factor} is not a whole multiple of 8")
-    return size
-
-
-# the paper's fc-head rows of these tables are its literal recipe on every preset: the paper's
-# reconstruction layer from its default start, trained end to end from a random initialization
-# (configs/e2e_kitti.py's own default is the staged, column-pivoted recipe on kitti_stereo)
-PAPER_LITERAL = {"model.fc_parametrization": "paper", "model.fc_init_F": (), "train.init_from": "",
-                 "train.trainable": ()}
-LITERAL_ROWS = ("e2e", "e2e_no_le", "deepf", "deepf_le")
-
-
-def train_overrides(table: str, row: str) -> dict:
-    steps = STEPS[table][row]
-    out = {**PRESETS[table], **DATA, "train.num_steps": steps, **_cadence(steps), "train.progress": False}
-    if row in LITERAL_ROWS:
-        out.update(PAPER_LITERAL)
-    if row in FINETUNE:
-        src, factor, lr = FINETUNE[row]
-        if src not in STEPS[table] or list(STEPS[table]).index(src) > list(STEPS[table]).index(row):
-            raise ValueError(f"STEPS[{table!r}]: fine-tune row {row!r} needs its source {src!r} listed before it")
-        out["data.image_size"] = input_size(table, factor)
-        out.update({"train.init_from": str(run_dir(table, src)), "optim.learning_rate": lr, **FINETUNE_FIXED,
-                    **FINETUNE_EXTRA.get(row, {})})
-    return out
-
-
-def source_row(name: str) -> str:
-    """The trained row behind an eval row (itself, or a test-time row's source)."""
-    return TEST_TIME[name][0] if name in TEST_TIME else name
-
-
-def eval_rows(table: str) -> list[tuple[str, str]]:
-    """``(name, checkpoint entry)`` of every learned row of a table (test-time rows after their run)."""
-    rows = []
-    for row in STEPS[table]:
-        rows.append((row, str(run_dir(table, row))))
-        for name, (src, factor, head) in TEST_TIME.items():
-            if src == row:
-                entry = str(run_dir(table, row))
-                if factor != 1:
-                    h, w = input_size(table, factor)
-                    entry += f"@{h}x{w}"
-                if head:
-                    entry += "?" + "&".join(f"{k}={v}" for k, v in head.items())
-                rows.append((name, entry))
-    return rows
-
-
-def rows_needed(table: str, names: list[str]) -> list[str]:
-    """The trained rows behind eval rows ``names`` of a table, with every fine-tune source they
-    start from, in ``STEPS`` order (what ``--rows`` trains)."""
-    known = dict(eval_rows(table))
-    bad = [n for n in names if n not in known]
-    if bad:
-        raise ValueError(f"--rows: {bad} not rows of table {table!r}; its rows: {', '.join(known)}")
-    need = {row for name in names for row in lineage(source_row(name))}
-    return [r for r in STEPS[table] if r in need]
-
-
-def data_overrides(table: str) -> dict:
-    return {**PRESETS[table], **DATA}
 
 
 def trained_steps(workdir: Path) -> int | None:
@@ -325,6 +84,9 @@ def evaluated_rows(results_json: Path) -> set[str]:
 
 
 class Runner:
+    """Runs (or, ``dry_run``, prints) the ``train.py`` / ``eval.py`` commands of the tables; ``log``
+    keeps each command's time."""
+
     def __init__(self, dry_run: bool, reeval: bool, python: str, train_only: bool = False):
         self.dry_run, self.reeval, self.python, self.train_only = dry_run, reeval, python, train_only
         self.log = []
@@ -340,11 +102,12 @@ class Runner:
 
     def train(self, table: str, row: str) -> Path:
         wd = run_dir(table, row)
-        if _done(ROOT / wd, STEPS[table][row]):
-            print(f"[paper] {wd}: trained to {STEPS[table][row]} steps already", flush=True)
+        steps = TABLES[table].steps[row]
+        if _done(ROOT / wd, steps):
+            print(f"[paper] {wd}: trained to {steps} steps already", flush=True)
             return wd
-        self.sh([self.python, "train.py", f"--config={config_of(row)}", f"--workdir={wd}",
-                 *_flags(train_overrides(table, row))])
+        self.sh([self.python, "train.py", f"--config={TABLES[table].config_of(row)}", f"--workdir={wd}",
+                 *_flags(TABLES[table].train_overrides(row))])
         return wd
 
     def evaluate(self, config: str, out: Path, checkpoints: list[tuple[str, Path]], overrides: dict,
@@ -374,34 +137,34 @@ class Runner:
         and the runs they start from, evaluated beside the classical rows into ``eval_rows``.
         ``test_seed``: evaluate on the synthetic set of that ``data.seed`` instead (a second test
         set; training stays on the table's seed 0), into ``eval_test_seed<N>`` / ``eval_rows_seed<N>``."""
-        rows = list(STEPS[table]) if names is None else rows_needed(table, names)
+        rows = list(TABLES[table].steps) if names is None else TABLES[table].rows_needed(names)
         for row in rows:
             self.train(table, row)
         if self.train_only:
             print(f"[paper] {table}: --train_only, not evaluated", flush=True)
             return
-        checkpoints = eval_rows(table)
+        checkpoints = TABLES[table].eval_rows()
         if names is not None:
             checkpoints = [(n, dict(checkpoints)[n]) for n in names]
         out = ("eval_test" if names is None else "eval_rows") + ("" if test_seed is None else f"_seed{test_seed}")
-        data = data_overrides(table) | ({} if test_seed is None else {"data.seed": test_seed})
+        data = TABLES[table].data_overrides() | ({} if test_seed is None else {"data.seed": test_seed})
         self.evaluate("configs/quickstart.py", Path("runs/paper") / table / out, checkpoints, data)
 
     def generalization(self) -> None:
         for src, dst in (("stereo", "odometry"), ("odometry", "stereo")):
-            rows = [r for r in STEPS[src] if trained_steps(ROOT / run_dir(src, r)) is not None]
+            rows = [r for r in TABLES[src].steps if trained_steps(ROOT / run_dir(src, r)) is not None]
             # the target table's classical rows are the same pairs: not recomputed here
             self.evaluate("configs/quickstart.py", Path("runs/paper/generalization") / f"{src}_to_{dst}",
-                          [(r, run_dir(src, r)) for r in rows], data_overrides(dst), classical=False)
+                          [(r, run_dir(src, r)) for r in rows], TABLES[dst].data_overrides(), classical=False)
 
     def realdata(self) -> None:
         # every trained run, and the test-time rows of a table (another input size or head)
-        ck = [(f"{t}/{name}", entry) for t in STEPS for name, entry in eval_rows(t)
-              if trained_steps(ROOT / run_dir(t, source_row(name))) is not None]
+        ck = [(f"{t}/{name}", entry) for t, table in TABLES.items() for name, entry in table.eval_rows()
+              if trained_steps(ROOT / run_dir(t, table.source_row(name))) is not None]
         # the PriorF row comes from the stereo training set; native resolution only (the 416x128
         # "input" table would squash these 4:3 and 3:2 photographs), 2 pairs of pictures
         self.evaluate("configs/quickstart.py", Path("runs/paper/realdata"), ck,
-                      {**data_overrides("stereo"), "eval.resolutions": ("native",), "eval.num_pictures": 2},
+                      {**TABLES["stereo"].data_overrides(), "eval.resolutions": ("native",), "eval.num_pictures": 2},
                       manifest=REALDATA)
 
 
@@ -412,7 +175,8 @@ TARGET_COLS = (("M_ED_median", "M_ED med (px²)", "lower"), ("M_ED", "M_ED mean 
                ("recall@0.01", "Recall@.01", "higher"), ("recall@0.05", "Recall@.05", "higher"))
 
 
-def _num(v) -> str:
+def format_number(v) -> str:
+    """A table cell: 3 significant digits (whole numbers from 1000), "–" for None, "nan"."""
     if v is None:
         return "–"
     v = float(v)
@@ -421,7 +185,8 @@ def _num(v) -> str:
     return f"{v:.3g}" if abs(v) < 1000 else f"{v:.0f}"
 
 
-def _wins(a, b, how: str) -> bool:
+def wins(a, b, how: str) -> bool:
+    """Whether ``a`` meets a target column's rule ``how`` against ``b`` (NaN or None never does)."""
     if a is None or b is None or a != a or b != b:
         return False
     return a < b if how == "lower" else (a >= b if how == "higher_eq" else a > b)
@@ -430,14 +195,14 @@ def _wins(a, b, how: str) -> bool:
 def compare_rows(methods: dict, mine: str, ref: str) -> list[str]:
     """Cells ``value vs ref ✓/✗`` for each target column (✓: ``mine`` meets the target against ``ref``)."""
     a, b = methods[mine]["aggregate"], methods[ref]["aggregate"]
-    return [f"{_num(a.get(k))} vs {_num(b.get(k))} {'✓' if _wins(a.get(k), b.get(k), how) else '✗'}"
-            for k, _, how in TARGET_COLS]
+    return [f"{format_number(a.get(k))} vs {format_number(b.get(k))} "
+            + ("✓" if wins(a.get(k), b.get(k), how) else "✗") for k, _, how in TARGET_COLS]
 
 
 def e2e_rows(methods: dict, subpix: bool = False) -> list[str]:
     """The end-to-end rows (``e2e*`` or ``<table>/e2e*``, not the l_e ablation) of a results table;
     ``subpix``: instead the ``+sub`` rows (the network followed by the classical sub-pixel refinement
-    on the images, ``SUBPIX``), which are kept apart from the network's own rows."""
+    on the images, ``configs.paper.common.SUBPIX``), which are kept apart from the network's own rows."""
     return [n for n, e in methods.items() if e.get("kind") == "learned"
             and n.split("/")[-1].startswith("e2e") and n.split("/")[-1] != "e2e_no_le"
             and ("+sub" in n) == subpix]
@@ -525,7 +290,7 @@ def compact_table(results: dict, resolution: str, rows: list[str] | None = None)
             elif k == "ms_per_pair" and methods[name].get("kind") in ("prior", "groundtruth"):
                 cells.append("–")
             else:
-                cells.append(_num(v))
+                cells.append(format_number(v))
         out.append(f"| {name} | " + " | ".join(cells) + " |")
     return out
 
@@ -551,14 +316,9 @@ def per_set_table(results: dict, resolution: str = "native") -> list[str]:
             med = float(np.median([p["M_ED"] for p in ok])) if ok else None
             ea = [p["M_EA"] for p in ok if p.get("M_EA") is not None and p["M_EA"] == p["M_EA"]]
             rec = sum(1 for p in prs if not p.get("failed") and p["NSGD"] < 0.05) / len(prs) if prs else None
-            cells += [_num(med), _num(float(np.mean(ea)) if ea else None), _num(rec), str(len(prs) - len(ok))]
+            cells += [format_number(med), format_number(float(np.mean(ea)) if ea else None), format_number(rec), str(len(prs) - len(ok))]
         out.append(f"| {name} | " + " | ".join(cells) + " |")
     return out
-
-
-def start_step(table: str, row: str) -> int:
-    """Steps trained before a row's first step: the sum over its chain of fine-tune sources."""
-    return sum(STEPS[table][src] for src in lineage(row)[1:])
 
 
 def _val_curves(table: str, path: Path, root: Path = ROOT) -> bool:
@@ -568,14 +328,14 @@ def _val_curves(table: str, path: Path, root: Path = ROOT) -> bool:
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
     drawn = False
-    for row in STEPS[table]:
+    for row in TABLES[table].steps:
         mpath = root / run_dir(table, row) / "metrics.jsonl"
         if not mpath.is_file():
             continue
         recs = [json.loads(line) for line in mpath.read_text().splitlines() if line.strip()]
         val = [r for r in recs if "val/M_ED_median" in r]
         if val:
-            x = [start_step(table, row) + r["step"] for r in val]
+            x = [TABLES[table].start_step(row) + r["step"] for r in val]
             axes[0].semilogy(x, [r["val/M_ED_median"] for r in val], "o-", label=row)
             axes[1].plot(x, [r["val/recall@0.05"] for r in val], "o-", label=row)
             drawn = True
@@ -616,11 +376,11 @@ PICTURE_ROWS = ("sift_ransac", "e2e_w8pt_ft3x_long", "e2e_w8pt_ft3x", "e2e_w8pt_
 def _steps_cell(root: Path, table: str, row: str) -> str:
     """```row` N`` (steps trained, from its train_summary.json; a fine-tune row names its source),
     or the planned budget marked "not trained yet"."""
-    planned = STEPS[table][row]
+    planned, fine_tunes = TABLES[table].steps[row], TABLES[table].fine_tunes
     done = trained_steps(root / run_dir(table, row))
     if done is None:
         return f"`{row}` {planned} (not trained yet)"
-    extra = f" after `{FINETUNE[row][0]}`, at {FINETUNE[row][1]}x" if row in FINETUNE else ""
+    extra = f" after `{fine_tunes[row].source}`, at {fine_tunes[row].factor}x" if row in fine_tunes else ""
     return f"`{row}` {done}{extra}" + ("" if done >= planned else f" (of {planned} planned)")
 
 
@@ -654,7 +414,7 @@ def report(root: Path = ROOT, out: Path | None = None) -> Path:
              "Written by `python scripts/paper.py report` from the runs of `python scripts/paper.py all`; "
              "see `docs/RESULTS.md` for the discussion. ✓ = the target holds (lower M_ED / M_EA, EA coverage "
              "at least as high, higher recall).", ""]
-    evals = [(t, root / "runs" / "paper" / t / "eval_test") for t in STEPS]
+    evals = [(t, root / "runs" / "paper" / t / "eval_test") for t in TABLES]
     evals += [(f"generalization: {p.name}", p) for p in sorted((root / "runs/paper/generalization").glob("*"))]
     evals += [("realdata", root / "runs" / "paper" / "realdata")]
     for title, d in evals:
@@ -665,8 +425,8 @@ def report(root: Path = ROOT, out: Path | None = None) -> Path:
         results = json.loads(rj.read_text())
         key = title.replace("generalization: ", "gen_")
         lines += [f"## {title}", "", evaluated_line(results, rj), ""]
-        if title in STEPS:
-            lines += ["Training steps (batch 8): " + ", ".join(_steps_cell(root, title, r) for r in STEPS[title]), ""]
+        if title in TABLES:
+            lines += ["Training steps (batch 8): " + ", ".join(_steps_cell(root, title, r) for r in TABLES[title].steps), ""]
             lines += ["Targets:", ""] + target_lines(results)
         for resolution in results["resolutions"]:
             lines += [f"Table 1, {resolution} resolution "
@@ -676,7 +436,7 @@ def report(root: Path = ROOT, out: Path | None = None) -> Path:
             if by_set:
                 lines += [f"Per image set ({resolution}; M_EA over the pairs with EA-inliers, failures left out "
                           "of M_ED and M_EA, counted in R@.05):", ""] + by_set + [""]
-        if title in STEPS:
+        if title in TABLES:
             if _val_curves(title, out / f"{key}_val_curves.png", root):
                 lines += [f"![validation curves]({key}_val_curves.png)", ""]
         for resolution in results["resolutions"]:
@@ -705,7 +465,7 @@ def report(root: Path = ROOT, out: Path | None = None) -> Path:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("what", nargs="+", choices=[*STEPS, "generalization", "realdata", "all", "report"],
+    p.add_argument("what", nargs="+", choices=[*TABLES, "generalization", "realdata", "all", "report"],
                    help="tables / steps to run, in this order ('all': every one but report)")
     p.add_argument("--dry_run", action="store_true", help="print the commands, run nothing")
     p.add_argument("--reeval", action="store_true", help="evaluate again even where results.json exists")
@@ -730,22 +490,22 @@ def main(argv=None) -> int:
     if a.train_only:
         if any(w == "report" for w in todo):
             p.error("--train_only trains tables; 'report' reads evaluations: run it without --train_only")
-        todo = [w for w in todo if w in STEPS]  # generalization / realdata only evaluate
-    if a.test_seed is not None and (a.test_seed <= 0 or any(w not in STEPS for w in todo)):
-        p.error(f"--test_seed needs a seed > 0 (0 is the tables' own set) and only tables ({', '.join(STEPS)}), "
+        todo = [w for w in todo if w in TABLES]  # generalization / realdata only evaluate
+    if a.test_seed is not None and (a.test_seed <= 0 or any(w not in TABLES for w in todo)):
+        p.error(f"--test_seed needs a seed > 0 (0 is the tables' own set) and only tables ({', '.join(TABLES)}), "
                 f"got {a.test_seed} for {a.what}")
     if a.rows is not None:
-        if not a.rows or any(w not in STEPS for w in todo):
-            p.error(f"--rows needs row names and only tables ({', '.join(STEPS)}), got {a.what}")
+        if not a.rows or any(w not in TABLES for w in todo):
+            p.error(f"--rows needs row names and only tables ({', '.join(TABLES)}), got {a.what}")
         for what in todo:
             try:
-                rows_needed(what, a.rows)
+                TABLES[what].rows_needed(a.rows)
             except ValueError as e:
                 p.error(str(e))
     for what in todo:
         if what == "report":
             report(out=a.out)
-        elif what in STEPS:
+        elif what in TABLES:
             r.table(what, a.rows, a.test_seed)
         else:
             getattr(r, what)()

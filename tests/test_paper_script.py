@@ -4,12 +4,16 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import shlex
 import shutil
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from configs import paper as paper_configs
+from configs.paper import common
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -23,47 +27,70 @@ def paper():
     return mod
 
 
-def _load_config(path: str):
-    spec = importlib.util.spec_from_file_location(Path(path).stem + "_cfg", ROOT / path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.path.insert(0, str(ROOT))
-    try:
-        spec.loader.exec_module(mod)
-    finally:
-        sys.path.remove(str(ROOT))
-    return mod.get_config()
+def _command_config(argv: list[str]):
+    """The config ``train.py``'s ``--config`` flag builds from a command line's flags (ml_collections)."""
+    from absl import flags
+    from ml_collections import config_flags
+
+    values, argv = flags.FlagValues(), ["train.py", *argv]
+    config_flags.DEFINE_config_file("config", None, "config file", flag_values=values, lock_config=True,
+                                    sys_argv=argv)
+    values(argv)
+    return values.config
 
 
-def test_every_override_names_a_config_field(paper):
-    """A misspelt override would fail train.py only after hours of other runs: catch it here."""
-    for table, rows in paper.STEPS.items():
-        for row in rows:
-            cfg = _load_config(paper.config_of(row))
-            for key, value in paper.train_overrides(table, row).items():
-                node = cfg
-                for part in key.split("."):
-                    assert part in node, f"{table}/{row}: override {key} is not a field of {paper.config_of(row)}"
-                    node = node[part]
-                if isinstance(node, (int, float, str, bool)) and not isinstance(value, tuple):
-                    assert type(node) is type(value) or isinstance(node, float), (key, node, value)
+def _printed_train_commands(paper, capsys, tmp_path, monkeypatch) -> list[list[str]]:
+    """Every table's ``train.py`` command as ``scripts/paper.py all --train_only --dry_run`` prints it."""
+    monkeypatch.setattr(paper, "ROOT", tmp_path)  # nothing trained there: every row's command
+    assert paper.main(["all", "--train_only", "--dry_run"]) == 0
+    return [shlex.split(line[2:]) for line in capsys.readouterr().out.splitlines() if " train.py " in line]
+
+
+def test_every_row_config_is_the_printed_command_and_trains(paper, capsys, tmp_path, monkeypatch):
+    """``configs/paper/<table>.py``'s ``get_config(row)`` is the config the printed ``train.py``
+    command trains (a misspelt or mistyped override fails here, not after hours of other runs),
+    loads as ``--config=configs/paper/<table>.py:<row>``, and passes ``train_lib.check_config``."""
+    from fmat_jax import train_lib
+
+    commands = _printed_train_commands(paper, capsys, tmp_path, monkeypatch)
+    assert len(commands) == sum(len(t.steps) for t in paper.TABLES.values())
+    monkeypatch.chdir(ROOT)  # the commands name config files relative to the repository
+    for cmd in commands:
+        _, table, row = cmd[3].removeprefix("--workdir=").rsplit("/", 2)
+        flags = [a for a in cmd[2:] if not a.startswith("--workdir=")]
+        cfg = paper_configs.tables()[table].get_config(row)
+        assert _command_config(flags).to_dict() == cfg.to_dict(), (table, row)
+        assert _command_config([f"--config=configs/paper/{table}.py:{row}"]).to_dict() == cfg.to_dict()
+        train_lib.check_config(cfg, num_devices=1)
+
+
+def test_a_bad_row_or_override_is_refused_with_the_table_file():
+    table = paper_configs.tables()["stereo"]
+    with pytest.raises(ValueError, match=r"configs/paper/stereo.py: 'e2e_w8pt\+cons' is not a trained row"):
+        table.get_config("e2e_w8pt+cons")
+    with pytest.raises(KeyError, match="optim.lerning_rate: 'lerning_rate' is not a field of config.optim"):
+        common.set_field(table.get_config("e2e"), "optim.lerning_rate", 1e-3)
+    with pytest.raises(ValueError, match=r"configs/paper/x.py: row 'e2e_w8pt_ft9x' is neither a base row"):
+        common.Table("x", {}, {"e2e_w8pt": 800, "e2e_w8pt_ft9x": 10})
 
 
 def test_dry_run_prints_train_and_eval_commands(paper, capsys):
     assert paper.main(["stereo", "--dry_run"]) == 0
     out = capsys.readouterr().out
-    for row, steps in paper.STEPS["stereo"].items():
+    for row, steps in paper.TABLES["stereo"].steps.items():
         if not paper._done(ROOT / paper.run_dir("stereo", row), steps):
             assert f"--workdir=runs/paper/stereo/{row}" in out
     assert "eval.py --config=configs/quickstart.py --only_checkpoints" in out or "evaluated already" in out
 
 
 def test_rows_trains_only_what_the_rows_need(paper, capsys, monkeypatch, tmp_path):
-    # a test-time row needs its source; a fine-tune row needs its whole chain, in STEPS order
-    assert paper.rows_needed("tum", ["e2e_w8pt_long_ft2x+cons"]) == ["e2e_w8pt", "e2e_w8pt_long", "e2e_w8pt_long_ft2x"]
-    assert paper.rows_needed("tum", ["e2e_w8pt_native_cons_low", "deepf"]) == [
+    # a test-time row needs its source; a fine-tune row needs its whole chain, in training order
+    tum = paper.TABLES["tum"]
+    assert tum.rows_needed(["e2e_w8pt_long_ft2x+cons"]) == ["e2e_w8pt", "e2e_w8pt_long", "e2e_w8pt_long_ft2x"]
+    assert tum.rows_needed(["e2e_w8pt_native_cons_low", "deepf"]) == [
         "e2e_w8pt", "e2e_w8pt_long", "e2e_w8pt_long_ft2x", "e2e_w8pt_long_ft2x_cons", "e2e_w8pt_native_cons_low", "deepf"]
     with pytest.raises(ValueError, match=r"\['e2e_w8pt_ft3x'\] not rows of table 'tum'"):
-        paper.rows_needed("tum", ["e2e_w8pt_ft3x"])
+        tum.rows_needed(["e2e_w8pt_ft3x"])
     monkeypatch.setattr(paper, "ROOT", tmp_path)  # no run is trained or evaluated there
     assert paper.main(["tum", "--rows", "e2e_w8pt+cons,deepf", "--dry_run"]) == 0
     out = capsys.readouterr().out
@@ -96,7 +123,7 @@ def test_train_only_trains_every_row_and_evaluates_nothing(paper, capsys, monkey
     assert paper.main(["stereo", "generalization", "tum", "--train_only", "--dry_run"]) == 0
     out = capsys.readouterr().out
     trained = [line.split("--workdir=")[1].split()[0] for line in out.splitlines() if " train.py " in line]
-    assert trained == [f"runs/paper/{t}/{r}" for t in ("stereo", "tum") for r in paper.STEPS[t]]
+    assert trained == [f"runs/paper/{t}/{r}" for t in ("stereo", "tum") for r in paper.TABLES[t].steps]
     assert " eval.py " not in out and "stereo: --train_only, not evaluated" in out
     with pytest.raises(SystemExit):
         paper.main(["tum", "report", "--train_only", "--dry_run"])
@@ -135,7 +162,7 @@ def test_target_lines_mark_wins_and_losses(paper):
     assert len(every) == 1 and "`e2e_w8pt_x` vs `sift_ransac`" in every[0] and "✗" not in every[0]
     assert "best E2E by M_ED median: `e2e_w8pt`" in "\n".join(lines)
     # NaN never counts as a win
-    assert not paper._wins(float("nan"), 1.0, "lower")
+    assert not paper.wins(float("nan"), 1.0, "lower")
 
 
 def test_report_from_a_finished_eval(paper, tmp_path):
@@ -170,9 +197,10 @@ def test_report_from_a_finished_eval(paper, tmp_path):
     path = paper.report(root=tmp_path)
     text = path.read_text()
     # steps as trained (a stopped run says so), fine-tune rows with their source, missing runs marked
-    assert f"`e2e_w8pt` 20 (of {paper.STEPS['stereo']['e2e_w8pt']} planned)" in text
+    steps = paper.TABLES["stereo"].steps
+    assert f"`e2e_w8pt` 20 (of {steps['e2e_w8pt']} planned)" in text
     assert "`e2e_w8pt_ft2x` 300 after `e2e_w8pt`, at 2x" in text
-    assert f"`deepf` {paper.STEPS['stereo']['deepf']} (not trained yet)" in text
+    assert f"`deepf` {steps['deepf']} (not trained yet)" in text
     assert "best E2E vs SIFT+RANSAC" in text and "Not evaluated yet" in text  # tum missing
     assert "Evaluated 2026-12-18T04:00:00Z on cpu (1 device(s), 2 CPU cores of AMD EPYC, jax 0.10.2)." in text
     assert "Evaluated before dates were recorded (results.json modified 20" in text
@@ -193,56 +221,64 @@ def test_report_from_a_finished_eval(paper, tmp_path):
     shutil.rmtree(tmp_path / "runs")
 
 
-def test_eval_rows_and_fine_tune_overrides(paper):
-    rows = dict(paper.eval_rows("stereo"))
-    assert rows["e2e_w8pt@2x"] == "runs/paper/stereo/e2e_w8pt@256x832"
-    assert list(rows)[:4] == ["e2e_w8pt", "e2e_w8pt@2x", "e2e_w8pt+cons", "e2e_w8pt_ft2x"]
-    # the consensus rows: the same run with the head fields of CONSENSUS, which eval.py can parse
+def test_eval_rows_follow_their_run_and_parse_as_eval_entries(paper):
+    """Every eval-only row of every table follows its trained row, names that row's run (at the
+    scaled input size for a size factor) and carries its head fields as eval.py reads them."""
     from fmat_jax.predict import parse_overrides
 
-    path, _, query = rows["e2e_w8pt_ft3x+cons"].partition("?")
-    assert path == "runs/paper/stereo/e2e_w8pt_ft3x" and parse_overrides(query) == paper.CONSENSUS
-    assert paper.source_row("e2e_w8pt_ft3x+cons") == "e2e_w8pt_ft3x" and paper.source_row("e2e_w8pt@2x") == "e2e_w8pt"
-    assert paper.source_row("deepf") == "deepf"
-    cons = paper.train_overrides("tum", "e2e_w8pt_long_ft2x_cons")
-    assert cons["model.consensus_hypotheses"] == 1024 and cons["model.consensus_threshold_px"] == 2.0
+    rows = dict(paper.TABLES["stereo"].eval_rows())
+    assert rows["e2e_w8pt@2x"] == "runs/paper/stereo/e2e_w8pt@256x832"
+    assert list(rows)[:4] == ["e2e_w8pt", "e2e_w8pt@2x", "e2e_w8pt+cons", "e2e_w8pt_ft2x"]
+    for name, table in paper.TABLES.items():
+        names = [n for n, _ in table.eval_rows()]
+        assert [n for n in names if n in table.steps] == list(table.steps)
+        for row, entry in table.eval_rows():
+            src = table.source_row(row)
+            assert names.index(src) <= names.index(row) and table.rows_needed([row])[-1] == src
+            path, _, query = entry.partition("?")
+            if row in table.steps:
+                assert entry == f"runs/paper/{name}/{row}"
+                continue
+            spec = table.test_time_rows[row]
+            size = "" if spec.factor == 1 else "@{}x{}".format(*table.input_size(spec.factor))
+            assert path == f"runs/paper/{name}/{src}{size}" and parse_overrides(query) == spec.head, (name, row)
+    assert paper.TABLES["tum"].source_row("e2e_w8pt_long_ft2x_cons_kp4+sub_tau1_sv") == "e2e_w8pt_long_ft2x_cons"
+    assert paper.TABLES["tum"].source_row("deepf") == "deepf"
+
+
+def test_fine_tune_overrides_start_from_the_source_run_at_the_scaled_size(paper):
+    tum, odometry = paper.TABLES["tum"], paper.TABLES["odometry"]
+    cons = tum.train_overrides("e2e_w8pt_long_ft2x_cons")
     assert cons["train.init_from"] == "runs/paper/tum/e2e_w8pt_long_ft2x" and cons["data.image_size"] == (384, 512)
     # the native-size row: 2.5x tum's 192x256 is its native 480x640, trained with the eval-time head
-    native = paper.train_overrides("tum", "e2e_w8pt_native_cons")
+    native = tum.train_overrides("e2e_w8pt_native_cons")
     assert native["data.image_size"] == (480, 640) and native["train.init_from"] == "runs/paper/tum/e2e_w8pt_long_ft2x_cons"
-    assert {k: native[f"model.{k}"] for k in paper.CONSENSUS} == paper.CONSENSUS
-    # its low-peak variant: the same start, size and head, a third of the peak learning rate
-    low = paper.train_overrides("tum", "e2e_w8pt_native_cons_low")
-    assert low["train.init_from"] == native["train.init_from"] and low["data.image_size"] == (480, 640)
-    assert low["optim.learning_rate"] == pytest.approx(native["optim.learning_rate"] / 3) and low["train.num_steps"] == 400
-    assert {k: low[f"model.{k}"] for k in paper.CONSENSUS} == paper.CONSENSUS
-    ft = paper.train_overrides("odometry", "e2e_w8pt_ft2x")
+    assert {k: native[f"model.{k}"] for k in common.CONSENSUS} == common.CONSENSUS
+    ft = odometry.train_overrides("e2e_w8pt_ft2x")
     assert ft["train.init_from"] == "runs/paper/odometry/e2e_w8pt"
-    assert ft["data.image_size"] == tuple(2 * v for v in paper.input_size("odometry"))
-    assert ft["loss.f_loss_start"] == 0.0 and ft["optim.learning_rate"] == 3e-4
+    assert ft["data.image_size"] == tuple(2 * v for v in odometry.input_size())
+    assert ft["optim.learning_rate"] == common.FINETUNE["e2e_w8pt_ft2x"].lr
+    assert all(ft[k] == v for k, v in common.FINETUNE_FIXED.items())
     # a chain: ft2x_long continues ft2x at the same (2x) size; long continues at the table's size
-    assert paper.train_overrides("odometry", "e2e_w8pt_ft3x")["data.image_size"] == (384, 1248)
-    ft_long = paper.train_overrides("stereo", "e2e_w8pt_ft2x_long")
+    assert odometry.train_overrides("e2e_w8pt_ft3x")["data.image_size"] == (384, 1248)
+    ft_long = paper.TABLES["stereo"].train_overrides("e2e_w8pt_ft2x_long")
     assert ft_long["train.init_from"] == "runs/paper/stereo/e2e_w8pt_ft2x"
     assert ft_long["data.image_size"] == (256, 832)
-    assert paper.train_overrides("tum", "e2e_w8pt_long")["data.image_size"] == (192, 256)
-    assert paper.train_overrides("tum", "e2e_w8pt_long_ft2x")["data.image_size"] == (384, 512)
-    assert paper.config_of("e2e_w8pt_long_ft2x") == paper.CONFIGS["e2e_w8pt"]
-    assert "train.init_from" not in paper.train_overrides("stereo", "e2e_w8pt")
-    # every fine-tune row starts from a run of the same table, trained before it
-    for table, steps in paper.STEPS.items():
-        names = list(steps)
-        for row in names:
-            if row in paper.FINETUNE:
-                assert names.index(paper.FINETUNE[row][0]) < names.index(row), (table, row)
+    assert tum.train_overrides("e2e_w8pt_long")["data.image_size"] == (192, 256)
+    assert tum.train_overrides("e2e_w8pt_long_ft2x")["data.image_size"] == (384, 512)
+    assert tum.config_of("e2e_w8pt_long_ft2x") == common.CONFIGS["e2e_w8pt"]
+    assert "train.init_from" not in paper.TABLES["stereo"].train_overrides("e2e_w8pt")
+    # the paper's fc-head rows: its literal recipe, from scratch
+    assert all(tum.train_overrides("e2e")[k] == v for k, v in common.PAPER_LITERAL.items())
 
 
 def test_tum_rich_is_the_tum_recipe_on_the_rich_world(paper):
     """The texture comparison of docs/NOTES.md: every tum_rich run has the same overrides as the
     tum run of the same name, except the preset and the run it starts from."""
-    assert list(paper.STEPS["tum_rich"]) == ["e2e_w8pt", "e2e_w8pt_long", "e2e_w8pt_long_ft2x", "e2e_w8pt_long_ft2x_cons"]
-    for row in paper.STEPS["tum_rich"]:
-        a, b = paper.train_overrides("tum", row), paper.train_overrides("tum_rich", row)
+    tum, rich = paper.TABLES["tum"], paper.TABLES["tum_rich"]
+    assert list(rich.steps) == list(tum.steps)[:len(rich.steps)]
+    for row in rich.steps:
+        a, b = tum.train_overrides(row), rich.train_overrides(row)
         assert b.pop("data.preset") == "tum_indoor_rich" and a.pop("data.preset") == "tum_indoor"
         if "train.init_from" in a:
             assert b.pop("train.init_from") == a.pop("train.init_from").replace("/tum/", "/tum_rich/")
@@ -250,26 +286,29 @@ def test_tum_rich_is_the_tum_recipe_on_the_rich_world(paper):
 
 
 def test_start_step_of_fine_tune_chains(paper):
-    assert paper.start_step("odometry", "e2e_w8pt") == 0
-    assert paper.start_step("odometry", "e2e_w8pt_ft2x") == 2800
-    assert paper.start_step("odometry", "e2e_w8pt_ft3x_long2") == 2800 + 300 + 150 + 250
-    assert paper.start_step("tum", "e2e_w8pt_native_cons") == 800 + 1600 + 300 + 300
-    assert paper.start_step("tum", "e2e_w8pt_native_cons_low") == paper.start_step("tum", "e2e_w8pt_native_cons")
+    odometry, tum = paper.TABLES["odometry"], paper.TABLES["tum"]
+    assert odometry.start_step("e2e_w8pt") == 0
+    assert odometry.start_step("e2e_w8pt_ft2x") == odometry.steps["e2e_w8pt"]
+    assert odometry.start_step("e2e_w8pt_ft3x_long2") == sum(
+        odometry.steps[r] for r in ("e2e_w8pt", "e2e_w8pt_ft2x", "e2e_w8pt_ft3x", "e2e_w8pt_ft3x_long"))
+    assert tum.start_step("e2e_w8pt_native_cons_low") == tum.start_step("e2e_w8pt_native_cons") == sum(
+        tum.steps[r] for r in ("e2e_w8pt", "e2e_w8pt_long", "e2e_w8pt_long_ft2x", "e2e_w8pt_long_ft2x_cons"))
 
 
 def test_input_size_factors(paper):
-    assert paper.input_size("tum") == (192, 256) and paper.input_size("tum", 2.5) == (480, 640)
-    assert paper.input_size("stereo", 3) == (384, 1248)
+    tum, stereo = paper.TABLES["tum"], paper.TABLES["stereo"]
+    assert tum.input_size() == (192, 256) and tum.input_size(2.5) == (480, 640)
+    assert stereo.input_size(3) == (384, 1248)
     with pytest.raises(ValueError, match=r"192x256 times 1.1 is not a whole multiple of 8"):
-        paper.input_size("tum", 1.1)
+        tum.input_size(1.1)
     with pytest.raises(ValueError, match="not a whole multiple of 8"):
-        paper.input_size("stereo", 1.0625)  # 136 x 442: whole, but 442 is not a multiple of 8
+        stereo.input_size(1.0625)  # 136 x 442: whole, but 442 is not a multiple of 8
 
 
-def test_fine_tune_row_before_its_source_is_an_error(paper, monkeypatch):
-    monkeypatch.setitem(paper.STEPS, "stereo", {"e2e_w8pt_ft2x": 300, "e2e_w8pt": 800})
-    with pytest.raises(ValueError, match="needs its source 'e2e_w8pt' listed before it"):
-        paper.train_overrides("stereo", "e2e_w8pt_ft2x")
+def test_fine_tune_row_before_its_source_is_an_error():
+    with pytest.raises(ValueError, match="configs/paper/stereo.py: fine-tune row 'e2e_w8pt_ft2x' needs its "
+                                         "source 'e2e_w8pt' listed before it"):
+        common.Table("stereo", {}, {"e2e_w8pt_ft2x": 300, "e2e_w8pt": 800})
 
 
 def test_best_deepf_and_compact_table(paper):
@@ -366,38 +405,11 @@ def test_target_lines_check_the_subpix_row_on_its_own_line(paper):
     assert "best E2E + sub-pixel refinement vs SIFT+RANSAC" in text and "`e2e_w8pt+sub` vs `sift_ransac`" in text
 
 
-def test_subpix_rows_carry_the_consensus_head_and_the_refinement(paper):
-    from fmat_jax.predict import parse_overrides
-
-    rows = dict(paper.eval_rows("tum"))
-    for src in ("e2e_w8pt_long_ft2x_cons", "e2e_w8pt_native_cons_low"):
-        path, _, query = rows[f"{src}+sub"].partition("?")
-        assert path == f"runs/paper/tum/{src}" and parse_overrides(query) == {**paper.CONSENSUS, **paper.SUBPIX}
-        assert paper.rows_needed("tum", [f"{src}+sub"])[-1] == src
-    path, _, query = rows["e2e_w8pt_long_ft2x_cons+sub_tau1"].partition("?")
-    assert parse_overrides(query) == {**paper.CONSENSUS, **paper.SUBPIX, "subpix_threshold_px": 1.0}
-    path, _, query = rows["e2e_w8pt_long_ft2x_cons+sub_tau1_n64"].partition("?")
-    assert parse_overrides(query) == {**paper.CONSENSUS, **paper.SUBPIX, "subpix_threshold_px": 1.0,
-                                      "subpix_min_matches": 64}
-    path, _, query = rows["e2e_w8pt_long_ft2x_cons+sub_tau1_sv"].partition("?")
-    assert parse_overrides(query) == {**paper.CONSENSUS, **paper.SUBPIX, "subpix_threshold_px": 1.0,
-                                      "subpix_min_sv_ratio": 0.4}
-    assert "e2e_w8pt_long_ft2x_cons+sub_tau1_sv" in paper.e2e_rows(
-        {"e2e_w8pt_long_ft2x_cons+sub_tau1_sv": {"kind": "learned"}}, subpix=True)
-
-
-def test_keypoint_grid_rows(paper):
-    """``_kp4`` rows: the trained run on a stride-4 keypoint grid, alone (a network row, not ``+sub``)
-    and with the ``+sub_tau1_sv`` refinement."""
-    from fmat_jax.predict import parse_overrides
-
-    rows = dict(paper.eval_rows("tum"))
-    path, _, query = rows["e2e_w8pt_long_ft2x_cons_kp4"].partition("?")
-    assert path == "runs/paper/tum/e2e_w8pt_long_ft2x_cons" and parse_overrides(query) == {"keypoint_stride": 4}
-    path, _, query = rows["e2e_w8pt_long_ft2x_cons_kp4+sub_tau1_sv"].partition("?")
-    assert parse_overrides(query) == {**paper.CONSENSUS, **paper.SUBPIX, "subpix_threshold_px": 1.0,
-                                      "subpix_min_sv_ratio": 0.4, "keypoint_stride": 4}
-    assert paper.rows_needed("tum", ["e2e_w8pt_long_ft2x_cons_kp4"])[-1] == "e2e_w8pt_long_ft2x_cons"
-    methods = {n: {"kind": "learned"} for n in ("e2e_w8pt_long_ft2x_cons_kp4", "e2e_w8pt_long_ft2x_cons_kp4+sub_tau1_sv")}
+def test_subpix_and_keypoint_rows_are_told_apart(paper):
+    """``+sub`` rows (the network + the classical refinement) are kept apart from the network's own
+    rows; a ``_kp4`` row alone (another keypoint grid, the trained head) is a network row."""
+    methods = {n: {"kind": "learned"} for n in ("e2e_w8pt_long_ft2x_cons_kp4", "e2e_w8pt_long_ft2x_cons_kp4+sub_tau1_sv",
+                                                "e2e_w8pt_long_ft2x_cons+sub_tau1_sv")}
     assert paper.e2e_rows(methods) == ["e2e_w8pt_long_ft2x_cons_kp4"]
-    assert paper.e2e_rows(methods, subpix=True) == ["e2e_w8pt_long_ft2x_cons_kp4+sub_tau1_sv"]
+    assert paper.e2e_rows(methods, subpix=True) == ["e2e_w8pt_long_ft2x_cons_kp4+sub_tau1_sv",
+                                                    "e2e_w8pt_long_ft2x_cons+sub_tau1_sv"]
