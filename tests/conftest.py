@@ -35,7 +35,7 @@ def tiny_config(tiny_cache):
 
 
 def load_script(relpath: str, name: str):
-    """A repository script (``benchmarks/…``, ``scripts/…``) as a module, for its tests."""
+    """A repository script (``tools/…``, ``scripts/…``) as a module, for its tests."""
     spec = importlib.util.spec_from_file_location(name, ROOT / relpath)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)

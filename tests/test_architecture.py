@@ -1,5 +1,5 @@
 """docs/ARCHITECTURE.md against the tree: every module it names exists, every module of the package,
-the command lines, ``scripts/`` and ``benchmarks/`` is named, and each row's "imports from the
+the command lines, ``scripts/``, ``benchmarks/`` and ``tools/`` is named, and each row's "imports from the
 project" column is what the module's code imports (imports inside functions included)."""
 
 from __future__ import annotations
@@ -52,8 +52,9 @@ def module_rows(text: str, where: str = str(DOC)) -> dict[str, tuple[set[str], i
 
 def tree_modules(root: Path) -> set[str]:
     """Every module the document must name: ``fmat_jax/**/*.py``, ``scripts/*.py``,
-    ``benchmarks/*.py``, ``train.py`` and ``eval.py`` (paths relative to ``root``)."""
+    ``benchmarks/*.py``, ``tools/*.py``, ``train.py`` and ``eval.py`` (paths relative to ``root``)."""
     files = [*root.glob("fmat_jax/**/*.py"), *root.glob("scripts/*.py"), *root.glob("benchmarks/*.py"),
+             *root.glob("tools/*.py"),
              root / "train.py", root / "eval.py"]
     return {p.relative_to(root).as_posix() for p in files if p.is_file()}
 
@@ -119,7 +120,7 @@ def test_architecture_names_every_module_and_only_existing_ones():
 
 def test_the_tables_cover_the_package_scripts_and_benchmarks():
     rows = module_rows((ROOT / DOC).read_text())
-    for prefix in ("fmat_jax/", "fmat_jax/data/", "fmat_jax/models/", "scripts/", "benchmarks/"):
+    for prefix in ("fmat_jax/", "fmat_jax/data/", "fmat_jax/models/", "scripts/", "benchmarks/", "tools/"):
         assert any(p.startswith(prefix) for p in rows), prefix
     assert {"train.py", "eval.py"} <= set(rows)
 

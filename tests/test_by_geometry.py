@@ -1,4 +1,4 @@
-"""benchmarks/by_geometry.py: pose features are right, pairs are matched to their manifest (a wrong
+"""tools/by_geometry.py: pose features are right, pairs are matched to their manifest (a wrong
 manifest is refused), and each third of a feature compares the two rows on its own pairs."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from conftest import load_script
 
 @pytest.fixture(scope="module")
 def geo():
-    return load_script("benchmarks/by_geometry.py", "by_geometry")
+    return load_script("tools/by_geometry.py", "by_geometry")
 
 
 def _rz(deg):

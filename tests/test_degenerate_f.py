@@ -1,4 +1,4 @@
-"""benchmarks/degenerate_f.py: the singular-value ratio in [-1, 1]² coordinates against a float64
+"""tools/degenerate_f.py: the singular-value ratio in [-1, 1]² coordinates against a float64
 hand computation, rank-1 matrices at 0, and the per-method lines."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from conftest import load_script
 
 @pytest.fixture(scope="module")
 def deg():
-    return load_script("benchmarks/degenerate_f.py", "degenerate_f")
+    return load_script("tools/degenerate_f.py", "degenerate_f")
 
 
 def _T(W, H):  # x_n = (2x + 1)/W - 1

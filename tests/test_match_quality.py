@@ -1,4 +1,4 @@
-"""benchmarks/match_quality.py: the epipolar error of a match set against a hand computation, the
+"""tools/match_quality.py: the epipolar error of a match set against a hand computation, the
 counts it reports, and a bad run failing with its message."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from conftest import load_script
 
 @pytest.fixture(scope="module")
 def mq():
-    return load_script("benchmarks/match_quality.py", "match_quality")
+    return load_script("tools/match_quality.py", "match_quality")
 
 
 RECTIFIED = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # x2ᵀ F x1 = y1 - y2

@@ -1,4 +1,4 @@
-"""benchmarks/paper_head_expressiveness.py: the bounded fit, virtual points and a set's rows."""
+"""tools/paper_head_expressiveness.py: the bounded fit, virtual points and a set's rows."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from conftest import ROOT
 
 def _load():
     # registered in sys.modules before it runs: its dataclasses look their module up there
-    spec = importlib.util.spec_from_file_location("paper_head_expressiveness", ROOT / "benchmarks/paper_head_expressiveness.py")
+    spec = importlib.util.spec_from_file_location("paper_head_expressiveness", ROOT / "tools/paper_head_expressiveness.py")
     mod = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = mod
     spec.loader.exec_module(mod)

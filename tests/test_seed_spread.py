@@ -1,4 +1,4 @@
-"""benchmarks/seed_spread.py: seeded entries are grouped, ranges and win counts follow the paper
+"""tools/seed_spread.py: seeded entries are grouped, ranges and win counts follow the paper
 script's target rule, and bad input fails naming what is missing."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from conftest import load_script
 
 @pytest.fixture(scope="module")
 def spread():
-    return load_script("benchmarks/seed_spread.py", "seed_spread")
+    return load_script("tools/seed_spread.py", "seed_spread")
 
 
 def _agg(med, mean, ea, cov, r1, r5):

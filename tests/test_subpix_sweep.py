@@ -1,4 +1,4 @@
-"""benchmarks/subpix_sweep.py's settings parser: the fields map to predictor overrides that
+"""tools/subpix_sweep.py's settings parser: the fields map to predictor overrides that
 ``load_predictor`` accepts, and bad items fail with the expected form."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from fmat_jax.predict import SUBPIX_DEFAULTS
 
 @pytest.fixture(scope="module")
 def sweep():
-    return load_script("benchmarks/subpix_sweep.py", "subpix_sweep")
+    return load_script("tools/subpix_sweep.py", "subpix_sweep")
 
 
 def test_settings_fields(sweep):

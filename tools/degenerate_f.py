@@ -17,8 +17,8 @@ seed; ``ROW=NET`` with ``#`` rows pairs them seed by seed.
 
 Usage::
 
-    python benchmarks/degenerate_f.py runs/paper/tum/eval_seeds_val/results.json --lowest 4
-    python benchmarks/degenerate_f.py runs/paper/tum/eval_seeds_seed3/results.json \
+    python tools/degenerate_f.py runs/paper/tum/eval_seeds_val/results.json --lowest 4
+    python tools/degenerate_f.py runs/paper/tum/eval_seeds_seed3/results.json \
         --fallback e2e_w8pt_long_ft2x_cons+sub_tau1=e2e_w8pt_long_ft2x_cons --thresholds 0.1,0.3,0.5
 """
 

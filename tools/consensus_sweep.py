@@ -9,9 +9,9 @@ to the native pixels and scores it with ``fmat_jax.evaluation.pair_metrics``. It
 per setting and names the one with the lowest median M_ED (ties: fewer hypotheses). Use the
 ``val`` split: choosing on ``test`` would tune on the numbers being reported.
 
-Usage (the choice of ``scripts/paper.py``'s ``CONSENSUS``, on the tum_indoor val split)::
+Usage (the choice of ``configs/paper/common.py``'s ``CONSENSUS``, on the tum_indoor val split)::
 
-    python benchmarks/consensus_sweep.py --run runs/paper/tum/e2e_w8pt_long_ft2x --preset tum_indoor \
+    python tools/consensus_sweep.py --run runs/paper/tum/e2e_w8pt_long_ft2x --preset tum_indoor \
         --split val --num_pairs 100
 """
 
@@ -56,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
 
     cfg = quickstart.get_config()
     cfg.data.preset = args.preset
-    cfg.data.num_train, cfg.data.num_val, cfg.data.num_test = 800, 100, 200  # scripts/paper.py's splits
+    cfg.data.num_train, cfg.data.num_val, cfg.data.num_test = 800, 100, 200  # configs/paper/common.py's splits
     cfg.eval.split = args.split
     pred = load_predictor(args.run)
     if pred.name != "e2e" or pred.config.model.head != "w8pt":

@@ -18,7 +18,7 @@ their image names are checked against the manifest (named as eval.py names them,
 
 Usage::
 
-    python benchmarks/by_geometry.py --row e2e_w8pt_long_ft2x_cons_kp4 --reference sift_ransac \\
+    python tools/by_geometry.py --row e2e_w8pt_long_ft2x_cons_kp4 --reference sift_ransac \\
         runs/paper/tum/eval_kp_seed0/results.json=data_cache/tum_indoor_s0_x1/test/pairs.jsonl ...
 """
 

@@ -11,13 +11,13 @@ tune on the numbers being reported.
 ``--control`` adds the classical rows with the same refinement of their SIFT matches (the first
 setting), to show how much of a gain is the refinement's and how much the network's matches'.
 
-Usage (the choice of ``scripts/paper.py``'s ``SUBPIX``, on the tum_indoor val split)::
+Usage (the choice of ``configs/paper/common.py``'s ``SUBPIX``, on the tum_indoor val split)::
 
-    python benchmarks/subpix_sweep.py --run runs/paper/tum/e2e_w8pt_long_ft2x_cons --preset tum_indoor \
+    python tools/subpix_sweep.py --run runs/paper/tum/e2e_w8pt_long_ft2x_cons --preset tum_indoor \
         --split val --num_pairs 100
-    python benchmarks/subpix_sweep.py --run runs/paper/tum/e2e_w8pt_long_ft2x_cons --preset tum_indoor \
+    python tools/subpix_sweep.py --run runs/paper/tum/e2e_w8pt_long_ft2x_cons --preset tum_indoor \
         --split test --settings 7:3:0.7 --control       # the SIFT control beside the chosen setting
-    python benchmarks/subpix_sweep.py --run runs/paper/tum/e2e_w8pt_long_ft2x_cons --preset tum_indoor \
+    python tools/subpix_sweep.py --run runs/paper/tum/e2e_w8pt_long_ft2x_cons --preset tum_indoor \
         --split val --image_size 192x256 --settings 7:3:0.7:16:0,7:3:0.7:16:-1   # coarse to fine or not
 
 A fifth field sets ``subpix_levels`` (coarse pyramid levels; -1: from the resize, the default), a
@@ -85,12 +85,12 @@ def main(argv: list[str] | None = None) -> int:
     settings = parse_settings(args.settings)
 
     from configs import quickstart
-    from paper import CONSENSUS  # scripts/paper.py: the eval-time head the refined matches go through
+    from configs.paper.common import CONSENSUS  # the eval-time head the refined matches go through
 
     cfg = quickstart.get_config()
     cfg.data.preset = args.preset
     cfg.data.seed = args.seed
-    cfg.data.num_train, cfg.data.num_val, cfg.data.num_test = 800, 100, 200  # scripts/paper.py's splits
+    cfg.data.num_train, cfg.data.num_val, cfg.data.num_test = 800, 100, 200  # configs/paper/common.py's splits
     cfg.eval.split = args.split
     plain = load_predictor(args.run, image_size=args.image_size, overrides=CONSENSUS)
     refined = [load_predictor(args.run, image_size=args.image_size, overrides={**CONSENSUS, **s}) for s in settings]
@@ -162,5 +162,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.path[:0] = [".", "scripts"]  # configs/, scripts/paper.py
+    sys.path.insert(0, ".")  # configs/
     sys.exit(main())

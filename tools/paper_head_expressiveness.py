@@ -47,8 +47,8 @@ kitti_odometry, tum_indoor, walkaround; cameras from ``synthetic.pair_geometry``
 
 Usage (2 CPU cores, another job running: ~4.5 min for the first, ~30 s for the second)::
 
-    python benchmarks/paper_head_expressiveness.py --out /tmp/expressiveness.md
-    python benchmarks/paper_head_expressiveness.py --tables descent \
+    python tools/paper_head_expressiveness.py --out /tmp/expressiveness.md
+    python tools/paper_head_expressiveness.py --tables descent \
         --sets kitti_stereo,kitti_odometry,tum_indoor,walkaround,kitti_test,photos_train
 """
 
@@ -672,7 +672,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             p.pts1, p.pts2 = p.pts1[:MAX_POINTS], p.pts2[:MAX_POINTS]
         pairs = [p for p in pairs if len(p.pts1) > 0]
         loaded.append((name, pairs, prior_head_F(prior_pairs)))
-    lines = [f"Expressiveness of the fc heads' reconstruction layers (python benchmarks/paper_head_expressiveness.py "
+    lines = [f"Expressiveness of the fc heads' reconstruction layers (python tools/paper_head_expressiveness.py "
              f"{' '.join(argv) if argv is not None else ' '.join(sys.argv[1:])})", ""]
     if "main" in tables:
         rows = []

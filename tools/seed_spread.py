@@ -14,7 +14,7 @@ Usage::
     C="consensus_hypotheses=512&consensus_threshold_px=2.0&consensus_top=8&consensus_refine_iters=8"
     python eval.py --config=configs/quickstart.py --only_checkpoints --out=runs/seeds ... \\
         "--config.eval.checkpoints=('net#0=$P?$C&consensus_seed=0','net#1=$P?$C&consensus_seed=1',)"
-    python benchmarks/seed_spread.py runs/seeds/results.json --baseline sift_ransac --baseline poselib
+    python tools/seed_spread.py runs/seeds/results.json --baseline sift_ransac --baseline poselib
 """
 
 from __future__ import annotations

@@ -14,9 +14,9 @@ Usage::
 
     S="consensus_hypotheses=512&consensus_threshold_px=2.0&consensus_top=8&consensus_refine_iters=8"
     S="$S&subpix_radius=7&subpix_search=3&subpix_min_score=0.7&subpix_threshold_px=1.0"
-    python benchmarks/match_quality.py --run runs/paper/tum/e2e_w8pt_long_ft2x_cons --overrides "$S" \\
+    python tools/match_quality.py --run runs/paper/tum/e2e_w8pt_long_ft2x_cons --overrides "$S" \\
         --manifest $FMAT_REALDATA/pairs.jsonl
-    python benchmarks/match_quality.py --run runs/paper/tum/e2e_w8pt_long_ft2x_cons --overrides "$S" \\
+    python tools/match_quality.py --run runs/paper/tum/e2e_w8pt_long_ft2x_cons --overrides "$S" \\
         --preset tum_indoor --split val --num_pairs 100
 """
 
@@ -75,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = quickstart.get_config()
     cfg.data.preset = args.preset if args.manifest is None else "kitti_stereo"
     cfg.data.seed = args.seed
-    cfg.data.num_train, cfg.data.num_val, cfg.data.num_test = 800, 100, 200  # scripts/paper.py's splits
+    cfg.data.num_train, cfg.data.num_val, cfg.data.num_test = 800, 100, 200  # configs/paper/common.py's splits
     cfg.eval.split = args.split
     try:
         pred = load_predictor(args.run, overrides=parse_overrides(args.overrides, "--overrides"))
