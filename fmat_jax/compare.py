@@ -2,7 +2,7 @@
 
 A row of Table 1 is one statistic over a couple of hundred pairs, and two rows differ by the luck
 of those pairs as much as by the methods (the consensus head's draw alone moves the M_ED median by
-8–37 %: ``benchmarks/seed_spread.py``). This module resamples the pairs with replacement, the **same**
+8–37 %: ``tools/seed_spread.py``). This module resamples the pairs with replacement, the **same**
 resample for both methods (a paired bootstrap: Efron & Tibshirani, *An Introduction to the
 Bootstrap*, 1993, §6 and §16.4), and recomputes every target column exactly as
 :func:`fmat_jax.metrics.aggregate` computes it on the full set (failures left out of the means

@@ -48,7 +48,7 @@ and the design below is our choice.
      coordinates, so a near-rectified stereo F needs ``|α|`` in the hundreds (exact rectified
      stereo only as a limit); ``fc_parametrization`` selects another layer
      (:func:`~fmat_jax.geometry.reconstruct_fc`: the dependent column moved, rows, or the
-     complete ``U diag(1, s, 0) Vᵀ``); ``benchmarks/paper_head_expressiveness.py`` measures it.
+     complete ``U diag(1, s, 0) Vᵀ``); ``tools/paper_head_expressiveness.py`` measures it.
      ``fc_input = "prior_residual"`` adds one number per cell to the flatten: ``w ·`` the match's
      signed distance from its epipolar line under ``fc_init_F`` (:func:`prior_residuals`, divided
      by its ±10 px clip), in which a correction to that F is linear.
