@@ -122,7 +122,8 @@ def main(argv: list[str] | None = None) -> int:
     predictor, origin = _make_predictor(args)
     device = jax.devices()[0]
     print(f"predictor: {predictor.name} at input {predictor.image_size[1]}x{predictor.image_size[0]} (WxH), {origin}")
-    print(f"device: {device.platform} {getattr(device, 'device_kind', '')}; host: {platform.processor() or platform.machine()}, "
+    host = platform.processor() or platform.machine()
+    print(f"device: {device.platform} {getattr(device, 'device_kind', '')}; host: {host}, "
           f"{os.cpu_count()} CPUs, OpenCV threads {cv2.getNumThreads()}", flush=True)
     rendered = [render_pair("kitti_stereo", 0, i, "test", max_points=8, num_queries=8) for i in range(args.num_pairs)]
 
@@ -136,13 +137,15 @@ def main(argv: list[str] | None = None) -> int:
                 b = cv2.resize(b, (w, h), interpolation=cv2.INTER_AREA)
             pairs.append((a, b))
 
-        def add(method, ms, **extra):
+        def add(method, ms, w=w, h=h, **extra):
             rows.append({"method": method, "width": w, "height": h, "ms_per_pair": ms, **extra})
             print(f"  {method:28s} {w}x{h}: {ms:9.2f} ms/pair", flush=True)
 
+        # the timed lambdas below are called within their iteration (B023 does not apply)
+
         # batch 1, end to end
         predictor.predict(*pairs[0])
-        add("predictor batch 1", _median_ms(lambda: [predictor.predict(a, b) for a, b in pairs], args.repeats)
+        add("predictor batch 1", _median_ms(lambda: [predictor.predict(a, b) for a, b in pairs], args.repeats)  # noqa: B023
             / len(pairs))
         # the network alone
         x1, S1 = preprocess_image(pairs[0][0], predictor.image_size)
@@ -151,13 +154,14 @@ def main(argv: list[str] | None = None) -> int:
         if predictor.name == "sift_pointcn":  # its SIFT inputs, computed once outside the timing
             inputs.update(predictor._sift_inputs([pairs[0][0]], [pairs[0][1]], [S1], [S2]))
         predictor.forward(inputs)
-        add("predictor forward only", _median_ms(lambda: predictor.forward(inputs), args.repeats * len(pairs)))
+        add("predictor forward only", _median_ms(lambda: predictor.forward(inputs), args.repeats * len(pairs)))  # noqa: B023
         # batched
         B = int(args.batch)
         s1 = [pairs[i % len(pairs)][0] for i in range(B)]
         s2 = [pairs[i % len(pairs)][1] for i in range(B)]
         predictor.predict_batch(s1, s2)
-        add(f"predictor batch {B}", _median_ms(lambda: predictor.predict_batch(s1, s2), args.repeats) / B, batch=B)
+        add(f"predictor batch {B}", _median_ms(lambda: predictor.predict_batch(s1, s2), args.repeats) / B,  # noqa: B023
+            batch=B)
         for method in methods:
             baselines.estimate(method, *pairs[0])  # warm-up
             times, fails = [], 0
@@ -179,7 +183,8 @@ def main(argv: list[str] | None = None) -> int:
         by = {r["method"]: r["ms_per_pair"] for r in rows if (r["width"], r["height"]) == (w, h)}
         if "sift_ransac" in by:
             ratio = by["predictor batch 1"] / by["sift_ransac"]
-            ratios.append({"width": w, "height": h, "ratio": ratio, "target": RATIO_TARGET, "met": ratio <= RATIO_TARGET})
+            ratios.append({"width": w, "height": h, "ratio": ratio, "target": RATIO_TARGET,
+                           "met": ratio <= RATIO_TARGET})
             print(f"\n{w}x{h}: predictor (batch 1) / SIFT+RANSAC = {ratio:.3f} (target <= {RATIO_TARGET}: "
                   f"{'met' if ratio <= RATIO_TARGET else 'NOT met'})")
     if skipped:

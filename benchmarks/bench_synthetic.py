@@ -33,7 +33,8 @@ def main() -> None:
     cfg = baselines.ClassicalConfig()
     print(f"{args.pairs} test-split pairs per preset at native size, SIFT ratio 0.8, threshold "
           f"{cfg.ransac_threshold} px\n")
-    print("| preset | size | render pairs/s | F spread (px) | method | matches (median) | NSGD median | recall@.01 | recall@.05 | GT M_ED median (px²) | failures |")
+    print("| preset | size | render pairs/s | F spread (px) | method | matches (median) | NSGD median | recall@.01 | "
+          "recall@.05 | GT M_ED median (px²) | failures |")
     print("|---|---|---:|---:|---|---:|---:|---:|---:|---:|---:|")
     for preset in args.presets.split(","):
         t0 = time.perf_counter()

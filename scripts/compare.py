@@ -31,7 +31,8 @@ def pooled(loaded: list[tuple[str, dict]]) -> dict:
         names = [n for n in loaded[0][1][r]["methods"] if all(n in res[r]["methods"] for _, res in loaded)]
         out[r] = {"methods": {n: {"kind": loaded[0][1][r]["methods"][n].get("kind"),
                                   "pairs": [dict(row, index=f * 10**7 + row["index"])
-                                            for f, (_, res) in enumerate(loaded) for row in res[r]["methods"][n]["pairs"]]}
+                                            for f, (_, res) in enumerate(loaded)
+                                            for row in res[r]["methods"][n]["pairs"]]}
                               for n in names}}
     return out
 

@@ -87,7 +87,8 @@ def card_markdown(name: str, card: dict) -> str:
                   ""]
         if r.get("command"):
             lines += ["```bash", r["command"], "```", ""]
-        lines += ["| row | resolution | M_ED median | M_ED mean | M_EA ° | EA cov. | R@.01 | R@.02 | R@.05 | AUC@10 | ms/pair |",
+        lines += ["| row | resolution | M_ED median | M_ED mean | M_EA ° | EA cov. | R@.01 | R@.02 | R@.05 | AUC@10 "
+                  "| ms/pair |",
                   "|---|---|---|---|---|---|---|---|---|---|---|"]
         for row, by_res in r["rows"].items():
             for res, a in by_res.items():
@@ -126,7 +127,8 @@ def main(argv: list[str] | None = None) -> int:
             export_inference_checkpoint(args.run, tmp / "checkpoint")
             _, meta = restore_for_inference(tmp / "checkpoint")
             cfg = meta["config"]
-            card.update(model=cfg["model"]["name"] + (f" ({cfg['model'].get('head')} head)" if "head" in cfg["model"] else ""),
+            head = f" ({cfg['model'].get('head')} head)" if "head" in cfg["model"] else ""
+            card.update(model=cfg["model"]["name"] + head,
                         input_size=list(cfg["data"]["image_size"]), step=meta.get("step"),
                         val_metrics={k: round(float(v), 6) for k, v in (meta.get("metrics") or {}).items()})
         else:
@@ -152,7 +154,8 @@ def main(argv: list[str] | None = None) -> int:
             shutil.rmtree(pretrained.ROOT / f".{name}.tmp", ignore_errors=True)
         print(f"export_model: error: {e}", file=sys.stderr)
         return 2
-    print(f"{target}: {card['size_bytes'] / 1e6:.2f} MB, step {card.get('step')}; cards: {', '.join(pretrained.names())}")
+    print(f"{target}: {card['size_bytes'] / 1e6:.2f} MB, step {card.get('step')}; "
+          f"cards: {', '.join(pretrained.names())}")
     return 0
 
 

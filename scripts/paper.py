@@ -6,10 +6,13 @@
     python scripts/paper.py walkaround      # E2E-w8pt and SIFT+PointCN on walkaround (object photo pairs)
     python scripts/paper.py photos          # SIFT+PointCN on walkaround + tum_indoor mixed
     python scripts/paper.py generalization  # the stereo models on the odometry test set, and the reverse
-    python scripts/paper.py realdata        # every trained model on the 30 real photograph pairs (synthetic training only)
+    python scripts/paper.py realdata        # every trained model on the 30 real photograph pairs (synthetic
+                                            # training only)
     python scripts/paper.py tum_rich        # the tum recipe on tum_indoor_rich (photograph-like textures)
-    python scripts/paper.py all             # stereo, odometry, generalization, tum, walkaround, photos, tum_rich, realdata
-    python scripts/paper.py report --out DIR   # DIR/README.md (default runs/paper/report): target checks, tables, figures
+    python scripts/paper.py all             # stereo, odometry, generalization, tum, walkaround, photos,
+                                            # tum_rich, realdata
+    python scripts/paper.py report --out DIR   # DIR/README.md (default runs/paper/report): target checks,
+                                               # tables, figures
     python scripts/paper.py odometry tum report   # several, in the order given
     python scripts/paper.py stereo --dry_run   # print the commands, run nothing
     python scripts/paper.py all --train_only   # train (or resume) every table's runs, evaluate nothing
@@ -50,6 +53,7 @@ from configs.paper.common import run_dir  # noqa: E402
 
 # the tables' worlds, rows and steps: configs/paper/<table>.py
 TABLES = paper_configs.tables()
+
 
 def _fmt(value) -> str:
     if isinstance(value, tuple):
@@ -316,7 +320,8 @@ def per_set_table(results: dict, resolution: str = "native") -> list[str]:
             med = float(np.median([p["M_ED"] for p in ok])) if ok else None
             ea = [p["M_EA"] for p in ok if p.get("M_EA") is not None and p["M_EA"] == p["M_EA"]]
             rec = sum(1 for p in prs if not p.get("failed") and p["NSGD"] < 0.05) / len(prs) if prs else None
-            cells += [format_number(med), format_number(float(np.mean(ea)) if ea else None), format_number(rec), str(len(prs) - len(ok))]
+            mean_ea = float(np.mean(ea)) if ea else None
+            cells += [format_number(med), format_number(mean_ea), format_number(rec), str(len(prs) - len(ok))]
         out.append(f"| {name} | " + " | ".join(cells) + " |")
     return out
 
@@ -426,7 +431,8 @@ def report(root: Path = ROOT, out: Path | None = None) -> Path:
         key = title.replace("generalization: ", "gen_")
         lines += [f"## {title}", "", evaluated_line(results, rj), ""]
         if title in TABLES:
-            lines += ["Training steps (batch 8): " + ", ".join(_steps_cell(root, title, r) for r in TABLES[title].steps), ""]
+            steps = ", ".join(_steps_cell(root, title, r) for r in TABLES[title].steps)
+            lines += [f"Training steps (batch 8): {steps}", ""]
             lines += ["Targets:", ""] + target_lines(results)
         for resolution in results["resolutions"]:
             lines += [f"Table 1, {resolution} resolution "
@@ -455,8 +461,8 @@ def report(root: Path = ROOT, out: Path | None = None) -> Path:
                 lines += [f"![epipolar lines of {row}, first test pair]({name})", ""]
                 shown += 1
         md = (d / "results.md").read_text().replace("\n# ", "\n### ").replace("\n## ", "\n#### ")
-        lines += ["<details><summary>full tables (results.md)</summary>", "", md.replace("# Evaluation", "### Evaluation", 1), "",
-                  "</details>", ""]
+        lines += ["<details><summary>full tables (results.md)</summary>", "",
+                  md.replace("# Evaluation", "### Evaluation", 1), "", "</details>", ""]
     path = out / "README.md"
     path.write_text("\n".join(lines))
     print(f"wrote {path}")

@@ -12,7 +12,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = Path("docs") / "ARCHITECTURE.md"
-PROJECT_PACKAGES = ("fmat_jax", "configs")
+PROJECT_PACKAGES = ("fmat_jax", "configs", "tools")
 
 
 def module_rows(text: str, where: str = str(DOC)) -> dict[str, tuple[set[str], int]]:

@@ -1,27 +1,14 @@
-"""tools/paper_head_expressiveness.py: the bounded fit, virtual points and a set's rows."""
+"""tools/paper_head_expressiveness.py and its fc_head_sets, fc_head_layers: the bounded fit, virtual
+points and a set's rows."""
 
 from __future__ import annotations
-
-import importlib.util
-import sys
 
 import jax
 import numpy as np
 import pytest
 
-from conftest import ROOT
-
-
-def _load():
-    # registered in sys.modules before it runs: its dataclasses look their module up there
-    spec = importlib.util.spec_from_file_location("paper_head_expressiveness", ROOT / "tools/paper_head_expressiveness.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
-
-
-phe = _load()
+from tools import fc_head_layers, fc_head_sets
+from tools import paper_head_expressiveness as phe
 
 
 @pytest.fixture(autouse=True)
@@ -40,9 +27,9 @@ def _grid_min(Fn, layer, bound, n=401):
     return np.min(np.linalg.norm(A @ m, axis=0) / np.linalg.norm(m, axis=0))
 
 
-@pytest.mark.parametrize("name", sorted(phe.LAYERS))
+@pytest.mark.parametrize("name", sorted(fc_head_layers.LAYERS))
 def test_best_m_is_the_box_minimum(name):
-    layer = phe.LAYERS[name]
+    layer = fc_head_layers.LAYERS[name]
     rng = np.random.default_rng(0)
     for bound in (0.3, 1.0, 10.0):
         for _ in range(3):
@@ -63,10 +50,10 @@ def test_best_m_is_the_box_minimum(name):
 
 def test_stereo_pairs():
     """Synthetic stereo: the paper layer needs |α| in the hundreds; pivot1 and svd are exact."""
-    pairs = phe.load_synthetic("kitti_stereo", "test", 3, None)
+    pairs = fc_head_sets.load_synthetic("kitti_stereo", "test", 3, None)
     rng = np.random.default_rng(0)
     for p in pairs:
-        phe.virtual_points(p, rng)
+        fc_head_sets.virtual_points(p, rng)
         x1 = np.c_[p.pts1, np.ones(len(p.pts1))]
         x2 = np.c_[p.pts2, np.ones(len(p.pts2))]
         lines = x1 @ p.F.T
@@ -74,8 +61,8 @@ def test_stereo_pairs():
         assert len(p.pts1) > 100 and dist.max() < 1e-6  # on the GT epipolar lines
         w, h = p.size2
         assert np.all((p.pts2 >= -1e-6) & (p.pts2 <= np.array([w - 1, h - 1]) + 1e-6))
-    prior = phe.prior_head_F(phe.load_synthetic("kitti_stereo", "train", 5, None))
-    assert phe.prior_pivot(prior) == 0
+    prior = fc_head_layers.prior_head_F(fc_head_sets.load_synthetic("kitti_stereo", "train", 5, None))
+    assert fc_head_layers.prior_pivot(prior) == 0
     rows = {r.layer: r for r in phe.evaluate_set("s", pairs, prior, 1.0, refine=False)}
     assert set(rows) == {"paper", "transposed", "pivot1 (prior pivot)", "svd"}
     assert np.all(rows["paper"].coef > 50) and np.all(rows["paper"].residual > 0.5)
@@ -85,13 +72,13 @@ def test_stereo_pairs():
 
 
 def test_refine_keeps_the_bound_and_lowers_med():
-    pairs = phe.load_synthetic("kitti_stereo", "test", 1, None)
-    phe.virtual_points(pairs[0], np.random.default_rng(1))
-    p, layer = pairs[0], phe.LAYERS["paper"]
-    Fn = phe.head_F(p)
+    pairs = fc_head_sets.load_synthetic("kitti_stereo", "test", 1, None)
+    fc_head_sets.virtual_points(pairs[0], np.random.default_rng(1))
+    p, layer = pairs[0], fc_head_layers.LAYERS["paper"]
+    Fn = fc_head_sets.head_F(p)
     _, m = layer.best_m(Fn, 1.0)
     F0 = layer.fit(Fn, m)
-    F1 = phe.refine_med(p, layer, Fn, m, 1.0)
-    assert phe.m_ed(p, phe.pixel_F(p, F1)) <= phe.m_ed(p, phe.pixel_F(p, F0))
+    F1 = fc_head_layers.refine_med(p, layer, Fn, m, 1.0)
+    assert fc_head_sets.m_ed(p, fc_head_sets.pixel_F(p, F1)) <= fc_head_sets.m_ed(p, fc_head_sets.pixel_F(p, F0))
     n = np.linalg.svd(F1)[2][2]
     assert max(abs(n[0]), abs(n[1])) / abs(n[2]) <= 1.0 + 1e-6  # still |α|, |β| <= 1

@@ -126,7 +126,10 @@ def main(argv: list[str] | None = None) -> int:
             if len(p1):  # padded to a power of two, so the jitted refinement compiles for few sizes
                 n = len(p1)
                 k = subpixel.padded_size(n)
-                pad = lambda p: np.float32(np.concatenate([p, np.repeat(p[:1], k - n, axis=0)]))
+
+                def pad(p, k=k, n=n):
+                    return np.float32(np.concatenate([p, np.repeat(p[:1], k - n, axis=0)]))
+
                 q2, score, valid = (np.asarray(v)[:n] for v in refine_jit(
                     _gray(pair.image1, "image1"), _gray(pair.image2, "image2"), pad(p1), pad(p2),
                     radius=s0["subpix_radius"], search=s0["subpix_search"]))
@@ -149,7 +152,8 @@ def main(argv: list[str] | None = None) -> int:
         a = E.aggregate_rows(r)
         results.append({"name": name, **{k: a[k] for k in ("M_ED_median", "M_ED", "M_EA", "EA_coverage_points",
                                                            "recall@0.01", "recall@0.05", "failures")}})
-        print(f"| {name} | {a['M_ED_median']:.3g} | {a['M_ED']:.4g} | {a['M_EA']:.3g} | {a['EA_coverage_points']:.3f} | "
+        print(f"| {name} | {a['M_ED_median']:.3g} | {a['M_ED']:.4g} | {a['M_EA']:.3g} | "
+              f"{a['EA_coverage_points']:.3f} | "
               f"{a['recall@0.01']:.3f} | {a['recall@0.05']:.3f} | {a['failures']:.0f} |", flush=True)
     grid = results[1:1 + len(settings)]
     k = min(range(len(grid)), key=lambda j: grid[j]["M_ED_median"])

@@ -208,7 +208,8 @@ class Table:
         h, w = self.preset.get("data.image_size", (128, 416))
         size = (round(h * factor), round(w * factor))
         if any(v % 8 or v != side * factor for v, side in zip(size, (h, w))):
-            raise ValueError(f"input_size({self.name!r}, {factor}): {h}x{w} times {factor} is not a whole multiple of 8")
+            raise ValueError(f"input_size({self.name!r}, {factor}): {h}x{w} times {factor} "
+                             "is not a whole multiple of 8")
         return size
 
     def data_overrides(self) -> dict:

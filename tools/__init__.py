@@ -1,0 +1,1 @@
+"""Sweeps and analyses of trained runs and evaluations, each run as ``python tools/<name>.py``."""
