@@ -95,6 +95,54 @@ def _median_ms(fn, repeats: int) -> float:
     return float(statistics.median(times))
 
 
+def _time_size(predictor: Predictor, rendered: list[dict], w: int, h: int, methods: list[str], repeats: int,
+               batch: int) -> list[dict]:
+    """The rows of one image size ``w`` x ``h``: the predictor (batch 1, forward only, batched) and
+    the classical ``methods``, each the median ms per pair over ``repeats`` passes."""
+    rows = []
+    pairs = []
+    for r in rendered:
+        a, b = r["image1"], r["image2"]
+        if (a.shape[1], a.shape[0]) != (w, h):
+            a = cv2.resize(a, (w, h), interpolation=cv2.INTER_AREA)
+            b = cv2.resize(b, (w, h), interpolation=cv2.INTER_AREA)
+        pairs.append((a, b))
+
+    def add(method, ms, **extra):
+        rows.append({"method": method, "width": w, "height": h, "ms_per_pair": ms, **extra})
+        print(f"  {method:28s} {w}x{h}: {ms:9.2f} ms/pair", flush=True)
+
+    # batch 1, end to end
+    predictor.predict(*pairs[0])
+    add("predictor batch 1", _median_ms(lambda: [predictor.predict(a, b) for a, b in pairs], repeats)
+        / len(pairs))
+    # the network alone
+    x1, S1 = preprocess_image(pairs[0][0], predictor.image_size)
+    x2, S2 = preprocess_image(pairs[0][1], predictor.image_size)
+    inputs = {"image1": x1[None], "image2": x2[None]}
+    if predictor.name == "sift_pointcn":  # its SIFT inputs, computed once outside the timing
+        inputs.update(predictor._sift_inputs([pairs[0][0]], [pairs[0][1]], [S1], [S2]))
+    predictor.forward(inputs)
+    add("predictor forward only", _median_ms(lambda: predictor.forward(inputs), repeats * len(pairs)))
+    # batched
+    B = int(batch)
+    s1 = [pairs[i % len(pairs)][0] for i in range(B)]
+    s2 = [pairs[i % len(pairs)][1] for i in range(B)]
+    predictor.predict_batch(s1, s2)
+    add(f"predictor batch {B}", _median_ms(lambda: predictor.predict_batch(s1, s2), repeats) / B, batch=B)
+    for method in methods:
+        baselines.estimate(method, *pairs[0])  # warm-up
+        times, fails = [], 0
+        for _ in range(repeats):
+            for a, b in pairs:
+                t0 = time.perf_counter()
+                res = baselines.estimate(method, a, b)
+                times.append(1e3 * (time.perf_counter() - t0))
+                fails += int(not res.ok)
+        add(method, float(statistics.median(times)), failures=fails, runs=len(times))
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", type=Path, default=None, help="trained run dir (default: a fresh model)")
@@ -129,49 +177,7 @@ def main(argv: list[str] | None = None) -> int:
 
     rows = []
     for w, h in _parse_sizes(args.sizes):
-        pairs = []
-        for r in rendered:
-            a, b = r["image1"], r["image2"]
-            if (a.shape[1], a.shape[0]) != (w, h):
-                a = cv2.resize(a, (w, h), interpolation=cv2.INTER_AREA)
-                b = cv2.resize(b, (w, h), interpolation=cv2.INTER_AREA)
-            pairs.append((a, b))
-
-        def add(method, ms, w=w, h=h, **extra):
-            rows.append({"method": method, "width": w, "height": h, "ms_per_pair": ms, **extra})
-            print(f"  {method:28s} {w}x{h}: {ms:9.2f} ms/pair", flush=True)
-
-        # the timed lambdas below are called within their iteration (B023 does not apply)
-
-        # batch 1, end to end
-        predictor.predict(*pairs[0])
-        add("predictor batch 1", _median_ms(lambda: [predictor.predict(a, b) for a, b in pairs], args.repeats)  # noqa: B023
-            / len(pairs))
-        # the network alone
-        x1, S1 = preprocess_image(pairs[0][0], predictor.image_size)
-        x2, S2 = preprocess_image(pairs[0][1], predictor.image_size)
-        inputs = {"image1": x1[None], "image2": x2[None]}
-        if predictor.name == "sift_pointcn":  # its SIFT inputs, computed once outside the timing
-            inputs.update(predictor._sift_inputs([pairs[0][0]], [pairs[0][1]], [S1], [S2]))
-        predictor.forward(inputs)
-        add("predictor forward only", _median_ms(lambda: predictor.forward(inputs), args.repeats * len(pairs)))  # noqa: B023
-        # batched
-        B = int(args.batch)
-        s1 = [pairs[i % len(pairs)][0] for i in range(B)]
-        s2 = [pairs[i % len(pairs)][1] for i in range(B)]
-        predictor.predict_batch(s1, s2)
-        add(f"predictor batch {B}", _median_ms(lambda: predictor.predict_batch(s1, s2), args.repeats) / B,  # noqa: B023
-            batch=B)
-        for method in methods:
-            baselines.estimate(method, *pairs[0])  # warm-up
-            times, fails = [], 0
-            for _ in range(args.repeats):
-                for a, b in pairs:
-                    t0 = time.perf_counter()
-                    res = baselines.estimate(method, a, b)
-                    times.append(1e3 * (time.perf_counter() - t0))
-                    fails += int(not res.ok)
-            add(method, float(statistics.median(times)), failures=fails, runs=len(times))
+        rows += _time_size(predictor, rendered, w, h, methods, args.repeats, args.batch)
 
     print()
     print("| method | size (WxH) | ms/pair (median) |")

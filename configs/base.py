@@ -3,6 +3,13 @@
 Every field can be overridden on the command line, e.g.
 ``python train.py --config configs/quickstart.py --config.train.num_steps=100``;
 a misspelt field is an error (the config is locked).
+
+The ``model`` and ``loss`` sections are the package's own defaults, imported, not written out:
+``fmat_jax.models.default_model_config(name)`` is a different field set for each model (which
+``build_model`` also fills in for a field a config lacks, and checks for unknown ones), and
+``fmat_jax.losses.LOSS_FIELDS`` is what ``batch_loss`` checks its fields against. A copy here would
+be a second definition of the same defaults, kept equal only by a test; the import keeps one, in the
+module that uses them. Configs import the package, never the reverse.
 """
 
 from __future__ import annotations
@@ -15,6 +22,7 @@ from fmat_jax.losses import LOSS_FIELDS
 from fmat_jax.models import default_model_config
 
 
+# one field per line, each with its comment (flax's config convention): long by design
 def get_config(model: str = "e2e") -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
     # seed of parameter init, data order and dropout-free training noise

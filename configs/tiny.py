@@ -1,6 +1,9 @@
 """Tiny config for tests: a few synthetic pairs at small size, a tiny E2E, a few steps.
 
     python train.py --config configs/tiny.py --workdir /tmp/tiny
+
+The model is ``fmat_jax.models.tiny_model_config`` (the package's fields shrunk, the same model the
+package's own tests build), imported for the reason ``configs/base.py`` gives.
 """
 
 from configs import base

@@ -58,6 +58,63 @@ def match_stats(F_gt: np.ndarray, pts1: np.ndarray, pts2: np.ndarray) -> dict[st
             "median_error_within_1px": float(np.median(e[good])) if good.any() else float("nan")}
 
 
+def score_pair(pred, pair, bc, num_points: int) -> tuple[dict[str, dict], dict[str, dict]]:
+    """One pair: the ``match_stats`` of each of ``MATCH_SETS`` and the eval's metrics of each of
+    ``ESTIMATES`` (``bc``: the classical rows' settings, as eval.py runs them)."""
+    from fmat_jax.data.features import sift_matches
+
+    stats: dict[str, dict] = {}
+    rows: dict[str, dict] = {}
+    inputs, S1, S2 = pred._inputs([pair.image1], [pair.image2])
+    out = pred.forward(inputs)
+    p1 = transform_points_np(np.linalg.inv(S1[0]), np.asarray(out["pts1"][0], np.float64))
+    p2 = transform_points_np(np.linalg.inv(S2[0]), np.asarray(out["pts2"][0], np.float64))
+    w_net = np.asarray(out["weights"][0])
+    if pred.subpix["subpix_radius"] > 0:  # the test-time refinement
+        res = pred._refined(out, 0, S1[0], S2[0], pair.image1, pair.image2)
+    else:
+        res = {"F": pred._to_original(out["F"][0], S1[0], S2[0]), "pts1": p1, "pts2": p2,
+               "weights": np.asarray(out.get("weights_final", out["weights"])[0], np.float64)}
+    head = res["weights"] > 0
+    q1, q2, _ = sift_matches(pair.image1, pair.image2, ratio=bc.ratio, max_features=bc.max_features,
+                             mutual=bc.mutual)
+    for name, (a, b) in zip(MATCH_SETS, ((p1, p2), (p1[w_net > 0], p2[w_net > 0]),
+                                         (res["pts1"][head], res["pts2"][head]), (q1, q2))):
+        stats[name] = match_stats(pair.F, a, b)
+    ests = {ESTIMATES[0]: (res["F"], "")}
+    for name, method, (a, b) in zip(ESTIMATES[1:], ("sift_magsac", "poselib", "sift_magsac", "poselib"),
+                                    ((res["pts1"][head], res["pts2"][head]),) * 2 + ((q1, q2),) * 2):
+        if method == "poselib" and "poselib" not in baselines.available_methods():
+            continue
+        r = baselines.estimate_from_matches(method, a, b, bc)
+        ests[name] = (r.F if r.ok else None, r.reason)
+    for name, (F, reason) in ests.items():
+        rows[name] = E.pair_metrics(E._checked(F, reason, 0.0), pair, num_points)
+    return stats, rows
+
+
+def print_summary(stats: dict[str, list[dict]], rows: dict[str, list[dict]], summary: dict) -> None:
+    """Print the match and estimate tables (medians / the eval's aggregates) and fill ``summary``'s
+    ``matches`` and ``estimates`` with them."""
+    print("\nMatches (median over pairs; error = RMS distance to the true epipolar lines)\n")
+    print("| matches | count | within 1 px | within 3 px | median error within 1 px (px) |\n|---|---:|---:|---:|---:|")
+    for name, s in stats.items():
+        if not s:
+            continue
+        med = {k: float(np.nanmedian([x[k] for x in s])) for k in s[0]}
+        summary["matches"][name] = med
+        print(f"| {name} | {med['matches']:.0f} | {med['within_1px']:.0f} | {med['within_3px']:.0f} | "
+              f"{med['median_error_within_1px']:.3g} |")
+    print("\nEstimates (the eval's metrics)\n")
+    print("| estimate | " + " | ".join(c for _, c in METRIC_COLS) + " |\n|---|" + "---:|" * len(METRIC_COLS))
+    for name, r in rows.items():
+        if not r:
+            continue
+        a = E.aggregate_rows(r)
+        summary["estimates"][name] = {k: a.get(k) for k, _ in METRIC_COLS}
+        print(f"| {name} | " + " | ".join(f"{a.get(k, float('nan')):.4g}" for k, _ in METRIC_COLS) + " |")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--run", required=True, help="trained E2E (w8pt head) or SIFT + PointCN run directory")
@@ -91,60 +148,20 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{args.run} ({'with' if refined else 'without'} the refinement) on {len(records)} pairs of {where}",
           flush=True)
 
-    from fmat_jax.data.features import sift_matches
-
     stats: dict[str, list[dict]] = {k: [] for k in MATCH_SETS}
     rows: dict[str, list[dict]] = {k: [] for k in ESTIMATES}
     t0 = time.perf_counter()
     for i, rec in enumerate(records):
-        pair = E.native_pair(rec, i, num_points)
-        inputs, S1, S2 = pred._inputs([pair.image1], [pair.image2])
-        out = pred.forward(inputs)
-        p1 = transform_points_np(np.linalg.inv(S1[0]), np.asarray(out["pts1"][0], np.float64))
-        p2 = transform_points_np(np.linalg.inv(S2[0]), np.asarray(out["pts2"][0], np.float64))
-        w_net = np.asarray(out["weights"][0])
-        if refined:
-            res = pred._refined(out, 0, S1[0], S2[0], pair.image1, pair.image2)
-        else:
-            res = {"F": pred._to_original(out["F"][0], S1[0], S2[0]), "pts1": p1, "pts2": p2,
-                   "weights": np.asarray(out.get("weights_final", out["weights"])[0], np.float64)}
-        head = res["weights"] > 0
-        q1, q2, _ = sift_matches(pair.image1, pair.image2, ratio=bc.ratio, max_features=bc.max_features,
-                                 mutual=bc.mutual)
-        for name, (a, b) in zip(MATCH_SETS, ((p1, p2), (p1[w_net > 0], p2[w_net > 0]),
-                                             (res["pts1"][head], res["pts2"][head]), (q1, q2))):
-            stats[name].append(match_stats(pair.F, a, b))
-        ests = {ESTIMATES[0]: (res["F"], "")}
-        for name, method, (a, b) in zip(ESTIMATES[1:], ("sift_magsac", "poselib", "sift_magsac", "poselib"),
-                                        ((res["pts1"][head], res["pts2"][head]),) * 2 + ((q1, q2),) * 2):
-            if method == "poselib" and "poselib" not in baselines.available_methods():
-                continue
-            r = baselines.estimate_from_matches(method, a, b, bc)
-            ests[name] = (r.F if r.ok else None, r.reason)
-        for name, (F, reason) in ests.items():
-            rows[name].append(E.pair_metrics(E._checked(F, reason, 0.0), pair, num_points))
+        pair_stats, pair_rows = score_pair(pred, E.native_pair(rec, i, num_points), bc, num_points)
+        for name, st in pair_stats.items():
+            stats[name].append(st)
+        for name, row in pair_rows.items():
+            rows[name].append(row)
         if (i + 1) % 10 == 0:
             print(f"  {i + 1} pairs, {time.perf_counter() - t0:.0f} s", flush=True)
-
-    print("\nMatches (median over pairs; error = RMS distance to the true epipolar lines)\n")
-    print("| matches | count | within 1 px | within 3 px | median error within 1 px (px) |\n|---|---:|---:|---:|---:|")
     summary = {"run": args.run, "overrides": args.overrides, "pairs": where, "num_pairs": len(records),
                "matches": {}, "estimates": {}}
-    for name, s in stats.items():
-        if not s:
-            continue
-        med = {k: float(np.nanmedian([x[k] for x in s])) for k in s[0]}
-        summary["matches"][name] = med
-        print(f"| {name} | {med['matches']:.0f} | {med['within_1px']:.0f} | {med['within_3px']:.0f} | "
-              f"{med['median_error_within_1px']:.3g} |")
-    print("\nEstimates (the eval's metrics)\n")
-    print("| estimate | " + " | ".join(c for _, c in METRIC_COLS) + " |\n|---|" + "---:|" * len(METRIC_COLS))
-    for name, r in rows.items():
-        if not r:
-            continue
-        a = E.aggregate_rows(r)
-        summary["estimates"][name] = {k: a.get(k) for k, _ in METRIC_COLS}
-        print(f"| {name} | " + " | ".join(f"{a.get(k, float('nan')):.4g}" for k, _ in METRIC_COLS) + " |")
+    print_summary(stats, rows, summary)
     if args.out:
         Path(args.out).write_text(json.dumps({**summary, "per_pair": stats}, indent=1))
     return 0

@@ -69,6 +69,38 @@ def setting_name(s: dict) -> str:
             + (f" tau={s['subpix_threshold_px']:g}px" if "subpix_threshold_px" in s else ""))
 
 
+def sift_control_rows(pair, bc, s0: dict, refine_jit, num_points: int) -> dict[str, dict]:
+    """The SIFT control of one pair: SIFT + RANSAC / MAGSAC++ on its ratio-test matches, and on
+    those matches refined with setting ``s0`` (``refine_jit``: the jitted ``subpixel.refine_matches``)."""
+    from fmat_jax import subpixel
+    from fmat_jax.data.features import sift_matches
+    from fmat_jax.predict import _gray
+
+    p1, p2, _ = sift_matches(pair.image1, pair.image2, ratio=bc.ratio, max_features=bc.max_features,
+                             mutual=bc.mutual)
+    if len(p1):  # padded to a power of two, so the jitted refinement compiles for few sizes
+        n = len(p1)
+        k = subpixel.padded_size(n)
+
+        def pad(p):
+            return np.float32(np.concatenate([p, np.repeat(p[:1], k - n, axis=0)]))
+
+        q2, score, valid = (np.asarray(v)[:n] for v in refine_jit(
+            _gray(pair.image1, "image1"), _gray(pair.image2, "image2"), pad(p1), pad(p2),
+            radius=s0["subpix_radius"], search=s0["subpix_search"]))
+        keep = np.asarray(subpixel.match_gate(score, valid, s0["subpix_min_score"])) > 0
+        q1, q2 = p1[keep], np.asarray(q2, np.float64)[keep]
+    else:
+        q1, q2 = p1, p2
+    rows = {}
+    for method in ("sift_ransac", "sift_magsac"):
+        for suffix, (a, b) in (("", (p1, p2)), ("+sub", (q1, q2))):
+            res = baselines.estimate_from_matches(method, a, b, bc)
+            rows[method + suffix] = E.pair_metrics(E._checked(res.F if res.ok else None, res.reason, 0.0),
+                                                   pair, num_points)
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--run", required=True, help="trained E2E (w8pt head) or SIFT + PointCN run directory")
@@ -100,12 +132,9 @@ def main(argv: list[str] | None = None) -> int:
     rows: dict[str, list] = {n: [] for n in names}
     if args.control:
         from fmat_jax import subpixel
-        from fmat_jax.data.features import sift_matches
-        from fmat_jax.predict import _gray
 
         refine_jit = jax.jit(subpixel.refine_matches, static_argnames=("radius", "search"))
         bc = E.classical_config(cfg)  # the classical rows' settings, as eval.py runs them
-        s0 = settings[0]
         for n in ("sift_ransac", "sift_ransac+sub", "sift_magsac", "sift_magsac+sub"):
             rows[n] = []
     print(f"{args.run} at {plain.image_size}; {len(records)} pairs of split {args.split!r} of {args.preset} "
@@ -121,27 +150,8 @@ def main(argv: list[str] | None = None) -> int:
             F = pred._refined(out, 0, S1[0], S2[0], pair.image1, pair.image2)["F"]
             rows[name].append(E.pair_metrics(E._checked(F, "", 0.0), pair, num_points))
         if args.control:
-            p1, p2, _ = sift_matches(pair.image1, pair.image2, ratio=bc.ratio, max_features=bc.max_features,
-                                     mutual=bc.mutual)
-            if len(p1):  # padded to a power of two, so the jitted refinement compiles for few sizes
-                n = len(p1)
-                k = subpixel.padded_size(n)
-
-                def pad(p, k=k, n=n):
-                    return np.float32(np.concatenate([p, np.repeat(p[:1], k - n, axis=0)]))
-
-                q2, score, valid = (np.asarray(v)[:n] for v in refine_jit(
-                    _gray(pair.image1, "image1"), _gray(pair.image2, "image2"), pad(p1), pad(p2),
-                    radius=s0["subpix_radius"], search=s0["subpix_search"]))
-                keep = np.asarray(subpixel.match_gate(score, valid, s0["subpix_min_score"])) > 0
-                q1, q2 = p1[keep], np.asarray(q2, np.float64)[keep]
-            else:
-                q1, q2 = p1, p2
-            for method in ("sift_ransac", "sift_magsac"):
-                for suffix, (a, b) in (("", (p1, p2)), ("+sub", (q1, q2))):
-                    res = baselines.estimate_from_matches(method, a, b, bc)
-                    rows[method + suffix].append(E.pair_metrics(E._checked(res.F if res.ok else None, res.reason, 0.0),
-                                                                pair, num_points))
+            for name, row in sift_control_rows(pair, bc, settings[0], refine_jit, num_points).items():
+                rows[name].append(row)
         if (i + 1) % 20 == 0:
             print(f"  {i + 1} pairs, {time.perf_counter() - t0:.0f} s", flush=True)
 
