@@ -52,7 +52,7 @@ def get_config(model: str = "e2e") -> ml_collections.ConfigDict:
     # +-augment_roll_deg degrees (an exact new pair: F, GT points and pose follow; 0 = off)
     d.augment_roll_deg = 0.0
     # training augmentation: photometric jitter of each image (gamma, contrast, brightness, blur,
-    # sensor noise; pipeline.photometric_jitter) at this strength in [0, 1] (0 = off)
+    # sensor noise; examples.photometric_jitter) at this strength in [0, 1] (0 = off)
     d.augment_photometric = 0.0
     # real training pairs (manifest, kitti_raw, fmbench): num_query sparse matcher targets from
     # SIFT matches verified under F_gt (squared symmetric epipolar distance < query_threshold px²),

@@ -84,7 +84,7 @@ from fmat_jax.data.npgeom import (
     symmetric_epipolar_sq,
     transform_points_np,
 )
-from fmat_jax.data.pipeline import load_native
+from fmat_jax.data.examples import load_native
 from fmat_jax.data.sources import SPLITS, load_splits
 from fmat_jax.io import atomic_write_json, atomic_write_text, to_jsonable
 from fmat_jax.predict import Predictor, load_predictor, parse_overrides
@@ -198,7 +198,7 @@ class EvalPair:
 
 
 def native_pair(record: PairRecord, index: int, num_points: int) -> EvalPair:
-    """The pair as stored (:func:`fmat_jax.data.pipeline.load_native`), first ``num_points`` GT points."""
+    """The pair as stored (:func:`fmat_jax.data.examples.load_native`), first ``num_points`` GT points."""
     d = load_native(record)
     n = int(num_points)
     return EvalPair(

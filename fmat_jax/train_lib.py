@@ -45,7 +45,8 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from fmat_jax import metrics as M
 from fmat_jax.checkpoint import CheckpointStore
-from fmat_jax.data.pipeline import BatchIterator, ExampleCache, shard_batch
+from fmat_jax.data.batching import BatchIterator, shard_batch
+from fmat_jax.data.examples import ExampleCache
 from fmat_jax.data.sources import load_splits
 from fmat_jax.losses import batch_loss
 from fmat_jax.models import build_model, dummy_inputs, init_params

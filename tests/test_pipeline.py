@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 from pathlib import Path
@@ -12,7 +13,7 @@ import pytest
 
 from _reference import skew
 from fmat_jax.data import gt_matches as gtm
-from fmat_jax.data import pipeline
+from fmat_jax.data import batching, examples
 from fmat_jax.data.features import read_gray, sift_matches, to_uint8_gray
 from fmat_jax.data.manifest import PairRecord, load_matches, read_manifest, write_manifest
 from fmat_jax.data.npgeom import rescale_fundamental_np, resize_matrix_np, symmetric_epipolar_sq
@@ -233,7 +234,7 @@ def record(tmp_path):
 
 class TestLoadExample:
     def test_shapes_and_dtypes(self, record):
-        ex = pipeline.load_example(record, image_size=(32, 48), num_points=40, num_query=8, index=7)
+        ex = examples.load_example(record, image_size=(32, 48), num_points=40, num_query=8, index=7)
         expect = {"image1": (32, 48), "image2": (32, 48), "F": (3, 3), "points1": (40, 2), "points2": (40, 2),
                   "points_mask": (40,), "query1": (8, 2), "query2": (8, 2), "query_visible": (8,), "query_mask": (8,), "query_known": (8,),
                   "K1": (3, 3), "K2": (3, 3), "R": (3, 3), "t": (3,), "has_pose": (), "size1": (2,), "size2": (2,),
@@ -245,7 +246,7 @@ class TestLoadExample:
         assert np.abs(ex["F"]).max() == pytest.approx(1.0) and ex["has_pose"] == 1.0
 
     def test_rescaled_geometry_is_consistent(self, record):
-        ex = pipeline.load_example(record, image_size=(32, 48), num_points=30)
+        ex = examples.load_example(record, image_size=(32, 48), num_points=30)
         m = ex["points_mask"] > 0
         d = symmetric_epipolar_sq(ex["F"].astype(float), ex["points1"][m].astype(float), ex["points2"][m].astype(float))
         assert m.sum() == 30 and d.max() < 1e-6
@@ -270,20 +271,20 @@ class TestLoadExample:
                                    np.asarray(geometry.rescale_fundamental(F, S1, S2)), rtol=1e-4, atol=1e-6)
 
     def test_images_resized_with_inter_area(self, record):
-        ex = pipeline.load_example(record, image_size=(24, 32), num_points=4)
+        ex = examples.load_example(record, image_size=(24, 32), num_points=4)
         g = cv2.cvtColor(cv2.imread(str(record.image1)), cv2.COLOR_BGR2GRAY).astype(np.float32) / 255
         np.testing.assert_allclose(ex["image1"], cv2.resize(g, (32, 24), interpolation=cv2.INTER_AREA), atol=1e-6)
-        same = pipeline.load_example(record, image_size=(48, 64), num_points=4)  # native size: untouched
+        same = examples.load_example(record, image_size=(48, 64), num_points=4)  # native size: untouched
         np.testing.assert_allclose(same["image1"], g, atol=1e-7)
 
     def test_padding_sampling_and_masks(self, record):
-        full = pipeline.load_example(record, (32, 48), num_points=50, num_query=20)
+        full = examples.load_example(record, (32, 48), num_points=50, num_query=20)
         assert full["points_mask"].sum() == 30 and np.all(full["points1"][30:] == 0) and np.all(full["points_mask"][30:] == 0)
         assert full["query_mask"].sum() == 12 and full["query_visible"].sum() == 8
-        first = pipeline.load_example(record, (32, 48), num_points=10)
+        first = examples.load_example(record, (32, 48), num_points=10)
         np.testing.assert_array_equal(first["points1"], full["points1"][:10])  # rng=None: stored order
-        r1 = pipeline.load_example(record, (32, 48), num_points=10, rng=np.random.default_rng(3))
-        r2 = pipeline.load_example(record, (32, 48), num_points=10, rng=np.random.default_rng(3))
+        r1 = examples.load_example(record, (32, 48), num_points=10, rng=np.random.default_rng(3))
+        r2 = examples.load_example(record, (32, 48), num_points=10, rng=np.random.default_rng(3))
         np.testing.assert_array_equal(r1["points1"], r2["points1"])
         assert r1["points_mask"].sum() == 10 and not np.array_equal(r1["points1"], first["points1"])
         rows = {tuple(p) for p in full["points1"][:30]}
@@ -293,7 +294,7 @@ class TestLoadExample:
 
     def test_no_matches_no_pose(self, record):
         bare = PairRecord(image1=record.image1, image2=record.image2, F=record.F)
-        ex = pipeline.load_example(bare, (32, 48), num_points=5, num_query=3)
+        ex = examples.load_example(bare, (32, 48), num_points=5, num_query=3)
         assert ex["points_mask"].sum() == 0 and ex["query_mask"].sum() == 0 and ex["has_pose"] == 0
         np.testing.assert_array_equal(ex["K1"], np.eye(3))
 
@@ -302,16 +303,16 @@ class TestLoadExample:
         cv2.imwrite(str(tmp_path / "a.png"), img1)
         cv2.imwrite(str(tmp_path / "b.png"), img2)
         rec = PairRecord(image1=tmp_path / "a.png", image2=tmp_path / "b.png", F=skew([1000.0, 50.0, 1.0]) @ HOMOG)
-        ex = pipeline.load_example(rec, (90, 120), num_points=4, sift_matches=True, num_sift=64)
+        ex = examples.load_example(rec, (90, 120), num_points=4, sift_matches=True, num_sift=64)
         assert ex["sift1"].shape == (64, 2) and ex["sift_mask"].sum() == 64
         S = resize_matrix_np((240, 180), (120, 90))
         Hs = S @ HOMOG @ np.linalg.inv(S)
         err = np.linalg.norm(_apply_h(Hs, ex["sift1"].astype(float)) - ex["sift2"], axis=1)
         assert np.median(err) < 0.3
-        assert "sift1" not in pipeline.load_example(rec, (90, 120), num_points=4)
+        assert "sift1" not in examples.load_example(rec, (90, 120), num_points=4)
 
     def test_load_native(self, record):
-        nat = pipeline.load_native(record)
+        nat = examples.load_native(record)
         assert nat["image1"].shape == (48, 64) and nat["image1"].dtype == np.uint8 and nat["image2"].shape == (60, 80)
         np.testing.assert_array_equal(nat["F"], record.F)
         assert nat["points1"].shape == (30, 2) and nat["points1"].dtype == np.float64 and nat["size2"] == (80, 60)
@@ -319,16 +320,16 @@ class TestLoadExample:
 
     def test_errors(self, record, tmp_path):
         with pytest.raises(ValueError, match=r"different sizes .*p_1.png is \(64, 48\), .*p_2.png is \(80, 60\)"):
-            pipeline.load_example(record, (32, 48), num_points=4, require_same_size=True)
+            examples.load_example(record, (32, 48), num_points=4, require_same_size=True)
         missing = PairRecord(image1=tmp_path / "gone.png", image2=record.image2, F=record.F)
         with pytest.raises(FileNotFoundError, match="gone.png"):
-            pipeline.load_example(missing, (32, 48), num_points=4)
+            examples.load_example(missing, (32, 48), num_points=4)
         (tmp_path / "broken.png").write_bytes(b"\x89PNG broken")
         broken = PairRecord(image1=record.image1, image2=tmp_path / "broken.png", F=record.F)
         with pytest.raises(ValueError, match="broken.png"):
-            pipeline.load_example(broken, (32, 48), num_points=4)
+            examples.load_example(broken, (32, 48), num_points=4)
         with pytest.raises(ValueError, match="image_size"):
-            pipeline.load_example(record, (0, 48), num_points=4)
+            examples.load_example(record, (0, 48), num_points=4)
 
 
 # ----------------------------------------------------------------------------- batches
@@ -342,7 +343,7 @@ def split(tmp_path):
 def _it(records, **kw):
     base = dict(batch_size=4, image_size=(12, 16), num_points=8, num_query=4, seed=5)
     base.update(kw)
-    return pipeline.BatchIterator(records, **base)
+    return batching.BatchIterator(records, **base)
 
 
 def _collect(it, n):
@@ -395,7 +396,7 @@ class TestBatchIterator:
         it.batch_at(0)
         it.batch_at(2)  # epoch 1 revisits the records of epoch 0
         assert len(it.cache) >= 4 and it.cache.hits >= 1
-        shared = pipeline.ExampleCache(64)  # shared across iterators: the second one only hits
+        shared = examples.ExampleCache(64)  # shared across iterators: the second one only hits
         a = _it(split, shuffle=False, drop_remainder=False, cache=shared)
         first = list(a)
         misses = shared.misses
@@ -458,13 +459,34 @@ class TestBatchIterator:
         with pytest.raises(TypeError, match="repeats forever"):
             len(_it(split))
 
+    def test_example_options(self, split):
+        """The example-building arguments are one frozen, validated ExampleOptions; an example built
+        from it by hand is the iterator's row."""
+        it = _it(split, num_query=4, roll_deg=10.0, photometric=0.5, shuffle=False)
+        opts = it.options
+        assert opts == batching.ExampleOptions(image_size=[12, 16], num_points=8, num_query=4, roll_deg=10,
+                                               photometric=0.5)
+        assert opts.image_size == (12, 16) and isinstance(opts.roll_deg, float) and it.roll_deg == 10.0
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            opts.num_points = 3
+        idx, _ = it.global_indices(1)
+        ex = opts.example(opts.prepare(split[idx[2]]), it.seed, 1, 2, idx[2], it.sample_points)
+        batch = it.batch_at(1)
+        for k, v in ex.items():
+            np.testing.assert_array_equal(batch[k][2], v, err_msg=k)
+        for bad, msg in ((dict(image_size=(0, 16)), "image_size"), (dict(photometric=1.5), "photometric"),
+                         (dict(sparse_query_fraction=-0.1), "sparse_query_fraction"),
+                         (dict(roll_deg=float("inf")), "roll_deg")):
+            with pytest.raises(ValueError, match=msg):
+                batching.ExampleOptions(**{"image_size": (12, 16), "num_points": 8, **bad})
+
 
 def test_shard_batch(split):
     jax = pytest.importorskip("jax")
     b = _it(split).batch_at(0)
     mesh = jax.sharding.Mesh(np.array(jax.devices()[:1]), ("data",))
     sh = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
-    out = pipeline.shard_batch(b, sh)
+    out = batching.shard_batch(b, sh)
     assert out.keys() == b.keys()
     np.testing.assert_array_equal(np.asarray(out["points1"]), b["points1"])
     assert isinstance(out["F"], jax.Array)
@@ -475,7 +497,7 @@ class TestRollCamera2:
 
     @staticmethod
     def _prepared(record, smooth=True):
-        p = pipeline.prepare_pair(record, (48, 64))
+        p = examples.prepare_pair(record, (48, 64))
         if smooth:  # a smooth image 2, so that bilinear resampling can be checked pixel-wise
             p["image2"] = texture(48, 64, 3).astype(np.float32) / 255.0
         return p
@@ -487,7 +509,7 @@ class TestRollCamera2:
     @pytest.mark.parametrize("angle", [-25.0, 7.5, 90.0])
     def test_exact_geometry(self, record, angle):
         p = self._prepared(record)
-        r = pipeline.roll_camera2(p, angle)
+        r = examples.roll_camera2(p, angle)
         assert len(r["points1"]) == len(r["points2"]) > 0
         assert self._sym(r["F"], r["points1"], r["points2"]).max() < 1e-8  # the points satisfy the new F
         assert np.abs(r["F"]).max() == pytest.approx(1.0)
@@ -517,11 +539,11 @@ class TestRollCamera2:
 
     def test_zero_and_inverse(self, record):
         p = self._prepared(record)
-        same = pipeline.roll_camera2(p, 0.0)
+        same = examples.roll_camera2(p, 0.0)
         for k in p:
             assert same[k] is p[k]
         before = {k: np.copy(v) for k, v in p.items() if isinstance(v, np.ndarray)}
-        back = pipeline.roll_camera2(pipeline.roll_camera2(p, 12.0), -12.0)
+        back = examples.roll_camera2(examples.roll_camera2(p, 12.0), -12.0)
         np.testing.assert_allclose(back["F"], p["F"], atol=1e-12)
         np.testing.assert_allclose(back["R"], p["R"], atol=1e-12)
         for k, v in before.items():  # the input (a cached example) was not modified
@@ -530,12 +552,12 @@ class TestRollCamera2:
     def test_without_intrinsics_rolls_about_the_centre(self, record):
         p = self._prepared(record)
         p.update(K1=None, K2=None, R=None, t=None, has_pose=False)
-        r = pipeline.roll_camera2(p, 30.0)
+        r = examples.roll_camera2(p, 30.0)
         assert self._sym(r["F"], r["points1"], r["points2"]).max() < 1e-8
         assert r["R"] is None and r["t"] is None
         # the image centre is the fixed point of the roll; a point right of it goes down (clockwise)
         p.update(points1=np.zeros((2, 2)), points2=np.array([[31.5, 23.5], [41.5, 23.5]]))
-        r = pipeline.roll_camera2(p, 90.0)
+        r = examples.roll_camera2(p, 90.0)
         np.testing.assert_allclose(r["points2"], [[31.5, 23.5], [31.5, 33.5]], atol=1e-9)
 
     def test_points_leaving_the_image(self, record):
@@ -546,7 +568,7 @@ class TestRollCamera2:
         p["query2"] = p["points2"].copy()
         p["query_visible"] = np.array([1.0, 1.0])
         p["K2"] = np.array([[50.0, 0, 31.5], [0, 50.0, 23.5], [0, 0, 1]])
-        r = pipeline.roll_camera2(p, 45.0)
+        r = examples.roll_camera2(p, 45.0)
         np.testing.assert_allclose(r["points2"], [[31.5, 23.5]], atol=1e-9)
         np.testing.assert_array_equal(r["points1"], [[10.0, 10.0]])
         assert r["query_visible"].tolist() == [1.0, 0.0] and len(r["query2"]) == 2
@@ -608,7 +630,7 @@ class TestSources:
                    image_scale=0.25, cache_dir=str(tmp_path), progress=False)
         s = load_splits(cfg, require=("train", "val", "test"))
         assert [len(s[k]) for k in ("train", "val", "test")] == [2, 1, 1]
-        ex = pipeline.load_example(s["train"][0], (32, 96), num_points=16, num_query=8)
+        ex = examples.load_example(s["train"][0], (32, 96), num_points=16, num_query=8)
         m = ex["points_mask"] > 0
         assert m.sum() > 0
         d = symmetric_epipolar_sq(ex["F"].astype(float), ex["points1"][m].astype(float), ex["points2"][m].astype(float))

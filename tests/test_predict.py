@@ -10,7 +10,7 @@ import pytest
 from fmat_jax import train_lib
 from fmat_jax.checkpoint import CheckpointStore, restore_for_inference
 from fmat_jax.data.npgeom import fundamental_from_pose_np, symmetric_epipolar_sq, transform_points_np
-from fmat_jax.data.pipeline import load_native
+from fmat_jax.data.examples import load_native
 from fmat_jax.data.sources import load_splits
 from fmat_jax.data.synthetic import pair_geometry
 from fmat_jax.models import build_model

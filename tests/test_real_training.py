@@ -13,7 +13,7 @@ import pytest
 from conftest import ROOT, make_tiny_config
 from fmat_jax import losses
 from fmat_jax.data import gt_matches as gtm
-from fmat_jax.data import pipeline, sources
+from fmat_jax.data import batching, examples, sources
 from fmat_jax.data.manifest import PairRecord, load_matches, write_manifest
 from fmat_jax.data.npgeom import resize_matrix_np, symmetric_epipolar_sq
 
@@ -52,7 +52,7 @@ class TestSparseTargets:
 
     def test_example_fills_queries(self, real_record, tmp_path):
         rec = gtm.ensure_gt_matches([real_record], tmp_path / "c", num=10, num_query=40, progress=False)[0]
-        ex = pipeline.load_example(rec, (96, 128), 10, num_query=60, rng=np.random.default_rng(0))
+        ex = examples.load_example(rec, (96, 128), 10, num_query=60, rng=np.random.default_rng(0))
         known, mask = ex["query_known"], ex["query_mask"]
         assert ex["query1"].shape == (60, 2) and np.all(mask == 1)  # no padding: every query is real
         assert known.sum() == 30  # sparse_query_fraction 0.5 of 60, of the 40 available
@@ -67,19 +67,19 @@ class TestSparseTargets:
         kq1, kq2 = ex["query1"][known == 1].astype(float), ex["query2"][known == 1].astype(float)
         assert np.median(np.linalg.norm(_apply_h(H_in, kq1) - kq2, axis=1)) < 0.5
         # fraction 1: as many known as exist, the rest filler; fraction 0: filler only
-        ex1 = pipeline.load_example(rec, (96, 128), 10, num_query=60)
-        full = pipeline.finalize_example(pipeline.prepare_pair(rec, (96, 128)), 10, 60, sparse_query_fraction=1.0)
+        ex1 = examples.load_example(rec, (96, 128), 10, num_query=60)
+        full = examples.finalize_example(examples.prepare_pair(rec, (96, 128)), 10, 60, sparse_query_fraction=1.0)
         assert full["query_known"].sum() == 40 and ex1["query_known"].sum() == 30
-        none = pipeline.finalize_example(pipeline.prepare_pair(rec, (96, 128)), 10, 60, sparse_query_fraction=0.0)
+        none = examples.finalize_example(examples.prepare_pair(rec, (96, 128)), 10, 60, sparse_query_fraction=0.0)
         assert none["query_known"].sum() == 0 and np.all(none["query_mask"] == 1)
         with pytest.raises(ValueError, match="sparse_query_fraction"):
-            pipeline.finalize_example(pipeline.prepare_pair(rec, (96, 128)), 10, 60, sparse_query_fraction=1.5)
+            examples.finalize_example(examples.prepare_pair(rec, (96, 128)), 10, 60, sparse_query_fraction=1.5)
 
     def test_dense_targets_unchanged(self, tiny_config):
         from fmat_jax.data.sources import load_splits
 
         rec = load_splits(tiny_config.data)["train"][0]
-        ex = pipeline.load_example(rec, (32, 96), 16, num_query=64)
+        ex = examples.load_example(rec, (32, 96), 16, num_query=64)
         np.testing.assert_array_equal(ex["query_known"], ex["query_mask"])
 
 
@@ -132,32 +132,32 @@ class TestLossWithUnknownTargets:
 class TestPhotometricJitter:
     def test_range_determinism_and_strength(self):
         img = np.random.default_rng(0).uniform(0, 1, (40, 60)).astype(np.float32)
-        a = pipeline.photometric_jitter(img, np.random.default_rng(3), 1.0)
-        b = pipeline.photometric_jitter(img, np.random.default_rng(3), 1.0)
+        a = examples.photometric_jitter(img, np.random.default_rng(3), 1.0)
+        b = examples.photometric_jitter(img, np.random.default_rng(3), 1.0)
         np.testing.assert_array_equal(a, b)
         assert a.dtype == np.float32 and a.shape == img.shape and a.min() >= 0 and a.max() <= 1
         assert np.abs(a - img).mean() > 1e-3
-        np.testing.assert_array_equal(pipeline.photometric_jitter(img, np.random.default_rng(3), 0.0), img)
-        weak = [np.abs(pipeline.photometric_jitter(img, np.random.default_rng(s), 0.1) - img).mean() for s in range(20)]
-        strong = [np.abs(pipeline.photometric_jitter(img, np.random.default_rng(s), 1.0) - img).mean() for s in range(20)]
+        np.testing.assert_array_equal(examples.photometric_jitter(img, np.random.default_rng(3), 0.0), img)
+        weak = [np.abs(examples.photometric_jitter(img, np.random.default_rng(s), 0.1) - img).mean() for s in range(20)]
+        strong = [np.abs(examples.photometric_jitter(img, np.random.default_rng(s), 1.0) - img).mean() for s in range(20)]
         assert np.mean(weak) < np.mean(strong)
         with pytest.raises(ValueError, match="augment_photometric"):
-            pipeline.photometric_jitter(img, np.random.default_rng(0), 2.0)
+            examples.photometric_jitter(img, np.random.default_rng(0), 2.0)
 
     def test_batches_jittered_geometry_kept(self, tiny_config):
         from fmat_jax.data.sources import load_splits
 
         recs = load_splits(tiny_config.data)["train"]
         kw = dict(batch_size=4, image_size=(32, 96), num_points=16, num_query=64, cache_mb=0, prefetch=1)
-        plain = pipeline.BatchIterator(recs, **kw).batch_at(0)
-        jit1 = pipeline.BatchIterator(recs, photometric=1.0, **kw).batch_at(0)
-        jit2 = pipeline.BatchIterator(recs, photometric=1.0, **kw).batch_at(0)
+        plain = batching.BatchIterator(recs, **kw).batch_at(0)
+        jit1 = batching.BatchIterator(recs, photometric=1.0, **kw).batch_at(0)
+        jit2 = batching.BatchIterator(recs, photometric=1.0, **kw).batch_at(0)
         np.testing.assert_array_equal(jit1["image1"], jit2["image1"])  # a pure function of (seed, step)
         assert np.abs(jit1["image1"] - plain["image1"]).mean() > 1e-3
         for k in ("F", "points1", "points2", "query1", "query2"):
             np.testing.assert_array_equal(jit1[k], plain[k])
         with pytest.raises(ValueError, match="augment_photometric"):
-            pipeline.BatchIterator(recs, photometric=-0.1, **kw)
+            batching.BatchIterator(recs, photometric=-0.1, **kw)
 
 
 class TestManifestSource:

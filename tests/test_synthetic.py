@@ -17,13 +17,18 @@ import numpy as np
 import pytest
 
 from _reference import symmetric_epipolar_sq
+from conftest import load_script
 from fmat_jax.data import render as R_
 from fmat_jax.data import synthetic as S
 from fmat_jax.data import textures as T
 from fmat_jax.data.manifest import load_matches, read_manifest
 from fmat_jax.data.npgeom import resize_matrix_np
+from fmat_jax.data.synthetic import cameras, scenes
+from fmat_jax.data.synthetic import pairs as SP
 
 PRESET_NAMES = sorted(S.PRESETS)
+# how much F varies over a set of pairs, as benchmarks/bench_synthetic.py reports it
+f_variation = load_script("benchmarks/bench_synthetic.py", "bench_synthetic").f_variation
 SMALL = 0.25
 
 
@@ -137,7 +142,7 @@ class TestRenderPair:
         right. The wall point behind the box as seen from camera 2 is not visible; a wall point
         beside it and a point on the box's front face are."""
         rng = np.random.default_rng(0)
-        sc = S._Scene()
+        sc = scenes.Scene()
         sc.add(rng, (-50, -50, 10.0), (1, 0, 0), (0, 1, 0), (100, 100), (0, 0, -1), closed=False,
                tex_size_m=(1, 2), num_textures=1, backdrop=True)
         sc.add_box(rng, (0.5, 0.0, 5.0), (0.4, 0.4, 0.4), 0.0, tex_size_m=(1, 2), num_textures=1)
@@ -145,12 +150,12 @@ class TestRenderPair:
         K = np.array([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]])
         R = np.eye(3)
         t = np.array([-1.0, 0.0, 0.0])  # camera 2 centre at (1, 0, 0)
-        q2 = S._transform(q1, R, t)
+        q2 = scenes.transform_quads(q1, R, t)
         # (0, 0, 10): the segment from camera 2 to it passes the box centre (0.5, 0, 5)
         X = np.array([[0.0, 0.0, 10.0], [-3.0, 0.0, 10.0], [0.5, 0.0, 4.8]])
         x = X @ K.T
         pts1 = x[:, :2] / x[:, 2:]
-        z1, pts2, z2, vis = S._transfer(q1, q2, K, K, R, t, pts1, (100, 100), (None, None))
+        z1, pts2, z2, vis = SP.transfer(q1, q2, K, K, R, t, pts1, (100, 100), (None, None))
         np.testing.assert_allclose(z1, X[:, 2], rtol=1e-12)
         np.testing.assert_allclose(z2, X[:, 2], rtol=1e-12)
         x2 = (X + t) @ K.T
@@ -162,7 +167,7 @@ class TestRenderPair:
         quad lies in front of it (the exact ray cast does not rely on this)."""
         pre = S.PRESETS["kitti_odometry"]
         for i in range(30):
-            q = S._street_scene(pre, np.random.default_rng(i), 10)[0].arrays()
+            q = scenes.street_scene(pre, np.random.default_rng(i), 10)[0].arrays()
             corners = np.concatenate([q["O"], q["O"] + q["ext"][:, :1] * q["U"],
                                       q["O"] + q["ext"][:, 1:] * q["V"],
                                       q["O"] + q["ext"][:, :1] * q["U"] + q["ext"][:, 1:] * q["V"]])
@@ -174,7 +179,7 @@ class TestRenderPair:
         pre = S.PRESETS["kitti_stereo"]
         within = [S.pair_geometry(pre, 0, i)["F"] for i in range(pre.pairs_per_drive)]
         assert all(np.array_equal(within[0], F) for F in within)  # one calibration per drive
-        across = S.f_variation([S.pair_geometry(pre, 0, d * pre.pairs_per_drive)["F"] for d in range(20)], pre.size)
+        across = f_variation([S.pair_geometry(pre, 0, d * pre.pairs_per_drive)["F"] for d in range(20)], pre.size)
         # not one constant matrix, but only a few pixels of epipolar disagreement between drives
         assert 0.5 < across["gap_px_mean"] < 10.0, across
         g = S.pair_geometry(pre, 0, 0)
@@ -184,8 +189,8 @@ class TestRenderPair:
 
     def test_kitti_odometry_f_varies_a_lot(self):
         pre = S.PRESETS["kitti_odometry"]
-        odo = S.f_variation([S.pair_geometry(pre, 0, i)["F"] for i in range(20)], pre.size)
-        stereo = S.f_variation([S.pair_geometry("kitti_stereo", 0, 20 * d)["F"] for d in range(20)], pre.size)
+        odo = f_variation([S.pair_geometry(pre, 0, i)["F"] for i in range(20)], pre.size)
+        stereo = f_variation([S.pair_geometry("kitti_stereo", 0, 20 * d)["F"] for d in range(20)], pre.size)
         assert odo["gap_px_mean"] > 30.0 and odo["gap_px_mean"] > 10 * stereo["gap_px_mean"], (odo, stereo)
         g = S.pair_geometry(pre, 0, 0)
         C2 = -g["R"].T @ g["t"]
@@ -229,7 +234,7 @@ class TestRenderPair:
         angles = []
         for i in range(40):
             g = S.pair_geometry(pre, 3, i)
-            o = S._orbit_draw(pre, S._pair_rngs(pre, 3, i)["pose"])
+            o = cameras.orbit_draw(pre, cameras.pair_rngs(pre, 3, i)["pose"])
             d = o["distance"]
             T2 = g["R"] @ np.array([0.0, 0.0, d]) + g["t"]  # the fixated point in camera 2
             assert abs(T2[2] / d - o["radial"]) < 0.06, (T2, d, o["radial"])
@@ -243,7 +248,7 @@ class TestRenderPair:
         assert angles.max() < pre.orbit_angle[1] + pre.orbit_aim + 1e-9 and angles.max() > 15.0
         focals = {S.pair_geometry(pre, 3, k * pre.pairs_per_drive)["K1"][0, 0] for k in range(10)}
         assert max(focals) / min(focals) > 1.3  # a different camera per drive
-        var = S.f_variation([S.pair_geometry(pre, 3, i)["F"] for i in range(20)], pre.size)
+        var = f_variation([S.pair_geometry(pre, 3, i)["F"] for i in range(20)], pre.size)
         assert var["gap_px_mean"] > 30.0, var
 
     def test_walkaround_scene_keeps_clear_of_both_cameras(self):
@@ -253,7 +258,7 @@ class TestRenderPair:
         pre = S.PRESETS["walkaround"]
         for i in range(12):
             p = S.render_pair(pre, 5, i, image_scale=0.1, max_points=20, num_queries=50, return_depth=True)
-            d = S._orbit_draw(pre, S._pair_rngs(pre, 5, i)["pose"])["distance"]
+            d = cameras.orbit_draw(pre, cameras.pair_rngs(pre, 5, i)["pose"])["distance"]
             assert np.all(np.isfinite(p["depth_map1"]))
             assert p["depth_map1"].min() > 0.2 * d, (i, p["depth_map1"].min(), d)
             assert np.nanmin(p["depth_map2"]) > 0.2 * d, (i, np.nanmin(p["depth_map2"]), d)
@@ -284,6 +289,33 @@ def _depth_in_camera2(p: dict, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
     den = a[:, :2] - x2 * a[:, 2:3]
     z1 = np.sum(num * den, axis=1) / np.sum(den * den, axis=1)
     return z1 * (r1 @ p["R"][2]) + p["t"][2]
+
+
+class TestFVariation:
+    """benchmarks/bench_synthetic.py's spread of F over a set of pairs."""
+
+    @staticmethod
+    def _rectified(dy: float) -> np.ndarray:
+        """F of a rectified pair whose rows are shifted by ``dy`` px: ``y2 = y1 + dy``."""
+        return np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, -dy]])
+
+    def test_the_same_geometry_has_no_spread(self):
+        F = S.pair_geometry("kitti_odometry", 0, 3)["F"]
+        v = f_variation([F, -2.5 * F, {"F": 0.1 * F}], size=(1242, 375))  # scale and sign are not geometry
+        assert v["num"] == 3.0
+        for k in ("mean_dist", "max_dist", "max_pairwise", "entry_std", "gap_px_mean", "gap_px_max"):
+            assert v[k] < 1e-9, (k, v)
+
+    def test_gap_is_the_pixel_shift_of_the_epipolar_lines(self):
+        v = f_variation([self._rectified(0.0), self._rectified(3.0), -self._rectified(1.0)], size=(640, 480))
+        np.testing.assert_allclose([v["gap_px_mean"], v["gap_px_max"]], [2.0, 3.0], rtol=1e-12)
+        assert v["max_pairwise"] > 0 and "gap_px_mean" not in f_variation([self._rectified(1.0)])
+
+    def test_bad_input(self):
+        with pytest.raises(ValueError, match=r"expected F of shape \(3, 3\), got \(2, 3\)"):
+            f_variation([np.ones((2, 3))])
+        with pytest.raises(ValueError, match="at least one record"):
+            f_variation([])
 
 
 class TestTextures:
@@ -540,7 +572,7 @@ def test_a_scene_with_a_crack_is_drawn_again(monkeypatch):
     geo = S.pair_geometry(p, seed, index, 1.0)
     pool = T.texture_pool("train")
     with pytest.raises(S.SceneNotClosedError, match="draw 0: 1 pixels of image 1 see no surface"):
-        S._render_scene(p, seed, index, geo, pool, 0, 50, 10)
+        SP.render_scene(p, seed, index, geo, pool, 0, 50, 10)
     a = S.render_pair("tum_indoor", seed, index, "train", max_points=50, num_queries=10, return_depth=True)
     b = S.render_pair("tum_indoor", seed, index, "train", max_points=50, num_queries=10)
     assert np.isfinite(a["depth_map1"]).all() and len(a["points1"]) == 50
@@ -548,7 +580,7 @@ def test_a_scene_with_a_crack_is_drawn_again(monkeypatch):
     # the pose (and so F) is the pair's own; only the scene was drawn again
     np.testing.assert_array_equal(a["F"], geo["F"])
     # with no redraw allowed the error names the pair
-    monkeypatch.setattr(S, "SCENE_ATTEMPTS", 1)
+    monkeypatch.setattr(SP, "SCENE_ATTEMPTS", 1)
     with pytest.raises(S.SceneNotClosedError, match=r"tum_indoor seed 10 index 520 is not closed in any of its 1 scene draws"):
         S.render_pair("tum_indoor", seed, index, "train", max_points=50, num_queries=10)
 

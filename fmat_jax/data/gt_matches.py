@@ -12,7 +12,7 @@ For training on real pairs the same ``.npz`` can also carry sparse matcher targe
 distance under ``F_gt`` is below ``query_threshold`` (a looser test than the metric points', so
 that blurred or less precisely calibrated sets still give enough), stored as ``query1``,
 ``query2``, ``query_visible`` (ones) and ``query_sparse = True``: the pipeline then fills the rest
-of a training example's queries with points whose target is unknown (``pipeline.finalize_example``).
+of a training example's queries with points whose target is unknown (``examples.finalize_example``).
 """
 
 from __future__ import annotations

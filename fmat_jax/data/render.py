@@ -43,6 +43,7 @@ import numpy as np
 
 from fmat_jax.data import synthetic
 from fmat_jax.data.manifest import PairRecord, write_manifest
+from fmat_jax.data.synthetic.cameras import check_ids, scaled_size
 from fmat_jax.io import atomic_write_bytes, atomic_write_json
 
 __all__ = [
@@ -259,8 +260,8 @@ def render_set(
         raise ValueError(f"render_set: texture_split must be one of {list(SPLITS)}, got {texture_split!r}")
     if workers < 1:
         raise ValueError(f"render_set: workers must be >= 1, got {workers}")
-    synthetic._check_ids(seed, 0)
-    synthetic._scaled_size(synthetic.PRESETS[name], image_scale)  # validates image_scale
+    check_ids(seed, 0)
+    scaled_size(synthetic.PRESETS[name], image_scale)  # validates image_scale
     out_dir = Path(out_dir)
     params = {
         "preset": name,
