@@ -3,7 +3,7 @@
 The consensus head (``fmat_jax.geometry.consensus_eight_point``, model fields
 ``consensus_*``) has no parameters, so its settings can be chosen after training. This script
 runs the network once per pair (its matches and PointCN weights are the same for every
-setting), then the head of ``fmat_jax.models.layers.weighted_eight_point_head`` for each point of
+setting), then the head of ``fmat_jax.models.w8pt_head.weighted_eight_point_head`` for each point of
 a grid on those outputs (batch 1, so the sampling key is the one ``predict`` uses), maps F back
 to the native pixels and scores it with ``fmat_jax.evaluation.pair_metrics``. It prints one row
 per setting and names the one with the lowest median M_ED (ties: fewer hypotheses). Use the
@@ -27,7 +27,7 @@ import jax
 import numpy as np
 
 from fmat_jax import evaluation as E
-from fmat_jax.models import layers
+from fmat_jax.models import w8pt_head
 from fmat_jax.predict import load_predictor
 
 
@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     for K, tau, it in itertools.product(_ints(args.hypotheses), _floats(args.thresholds), _ints(args.refine_iters)):
         setting = {"consensus_hypotheses": K, "consensus_threshold_px": tau, "consensus_top": args.top,
                    "consensus_refine_iters": it}
-        head = jax.jit(lambda p1, p2, w, s=setting: layers.weighted_eight_point_head(
+        head = jax.jit(lambda p1, p2, w, s=setting: w8pt_head.weighted_eight_point_head(
             p1, p2, w, width=W, height=H, **s)[0][0])
         show(f"K={K} τ={tau:g} iters={it}", setting, lambda p1, p2, w, F, h=head: h(p1, p2, w))
     grid = [r for r in results if r["setting"] is not None]

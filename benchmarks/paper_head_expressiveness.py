@@ -1,7 +1,7 @@
 """Can the fc head's reconstruction layer express the GT F of a data set? And can descent reach it?
 
 The paper's F-matrix reconstruction layer builds ``F_n = [f1 | f2 | α f1 + β f2]`` in the heads'
-[-1, 1] coordinates (``fmat_jax.geometry.reconstruct_fc``, ``models.layers.fc_head_to_pixels``).
+[-1, 1] coordinates (``fmat_jax.geometry.reconstruct_fc``, ``models.fc_head.fc_head_to_pixels``).
 Such a matrix has the right null vector ``m = (α, β, −1)``: ``(−α, −β)`` is the epipole of image
 1 in [-1, 1] units. So the layer expresses every rank-2 F whose epipole is finite, but an F whose
 epipole lies ``d`` image half-widths away needs ``|α|`` or ``|β| ≈ d``: a near-rectified stereo F
@@ -39,7 +39,7 @@ path a last-layer bias takes) on the first ``--descent-pairs`` pairs, each at a 
 pixels, with the paper's loss (0.1 L1 + 0.01 L2 on max-abs normalized F + 0.001 l_e on the
 correspondences) and the training optimizer (``train_lib.make_optimizer`` with ``configs/base.py``'s
 ``optim``), ``--descent-steps`` steps, from the layer's default start and from the prior
-(``models.layers.fc_init_params``); it prints the median M_ED (stored size) reached.
+(``models.fc_head.fc_init_params``); it prints the median M_ED (stored size) reached.
 
 Sets: the real manifests of ``--realdata`` (default ``../shared/realdata``: kitti_{train,val,test},
 tum_{train,val,test}, photos_train, pairs) and 200 test pairs of each synthetic preset (kitti_stereo,
@@ -201,7 +201,7 @@ def virtual_points(pair: Pair, rng: np.random.Generator, grid: tuple[int, int] =
 
 
 def to_unit(size: Sequence[int]) -> np.ndarray:
-    """``T`` of ``models.layers.normalization_matrix``: pixels of a ``(W, H)`` image onto [-1, 1]² (float64)."""
+    """``T`` of ``models.coords.normalization_matrix``: pixels of a ``(W, H)`` image onto [-1, 1]² (float64)."""
     sx, sy = 2.0 / size[0], 2.0 / size[1]
     return np.array([[sx, 0.0, 0.5 * sx - 1.0], [0.0, sy, 0.5 * sy - 1.0], [0.0, 0.0, 1.0]])
 
@@ -556,14 +556,14 @@ def descent(pairs: Sequence[Pair], prior_n: np.ndarray, parametrization: str, st
             num_points: int = 100) -> tuple[np.ndarray, np.ndarray]:
     """Optimize the head outputs of each pair directly with the paper loss; returns (M_ED, max|α, β|) per pair.
 
-    ``start``: ``"default"`` (``layers.FC_INIT_PARAMS_BY_PARAMETRIZATION``) or ``"prior"``
-    (``layers.fc_init_params`` of the prior in the pair's input frame). Pairs whose start the layer
+    ``start``: ``"default"`` (``fc_head.FC_INIT_PARAMS_BY_PARAMETRIZATION``) or ``"prior"``
+    (``fc_head.fc_init_params`` of the prior in the pair's input frame). Pairs whose start the layer
     cannot express get NaN.
     """
     import jax.numpy as jnp
 
     from fmat_jax import geometry
-    from fmat_jax.models import layers
+    from fmat_jax.models import fc_head
 
     P = geometry.FC_PARAMETRIZATIONS[parametrization]
     th0, Ts, Fin, p1s, p2s, masks, S = [], [], [], [], [], [], []
@@ -574,10 +574,10 @@ def descent(pairs: Sequence[Pair], prior_n: np.ndarray, parametrization: str, st
         F_in = normalize_maxabs_np(rescale_fundamental_np(p.F, S1, S2))
         T = to_unit(size_in)
         if start == "default":
-            th = np.asarray(layers.FC_INIT_PARAMS_BY_PARAMETRIZATION[parametrization], np.float64)
+            th = np.asarray(fc_head.FC_INIT_PARAMS_BY_PARAMETRIZATION[parametrization], np.float64)
         else:
             try:
-                th = np.asarray(layers.fc_init_params((T.T @ prior_n @ T).ravel(), parametrization, *size_in))
+                th = np.asarray(fc_head.fc_init_params((T.T @ prior_n @ T).ravel(), parametrization, *size_in))
             except ValueError:
                 th = np.full(P, np.nan)
         ok.append(np.all(np.isfinite(th)))

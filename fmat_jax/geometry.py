@@ -1,3 +1,4 @@
+# Over 500 lines only through its docstrings: one cohesive set of pure jnp two-view functions.
 """Two-view geometry in pure ``jax.numpy``: one example per call, ``jax.vmap`` for batches.
 
 Conventions (see ``docs/ARCHITECTURE.md``):
@@ -331,7 +332,7 @@ def fc_params_from_fundamental(F: jax.Array, parametrization: str = "paper") -> 
 
     Args:
       F: ``(3, 3)`` in the coordinates of the head (the fc heads: [-1, 1], see
-        ``models.layers.fc_head_to_pixels``).
+        ``models.fc_head.fc_head_to_pixels``).
       parametrization: a key of :data:`FC_PARAMETRIZATIONS` (static).
     Returns:
       ``(P,)``.
@@ -659,7 +660,7 @@ def singular_value_ratio(F: jax.Array, size1: Sequence[float], size2: Sequence[f
     """``σ₂/σ₁`` of F in coordinates where each image spans ``[-1, 1]²``: a degeneracy test.
 
     ``F_n = T₂⁻ᵀ F T₁⁻¹`` with ``x_n = (2x + 1)/W − 1`` (likewise ``y``; the map of
-    ``fmat_jax.models.layers.normalization_matrix``), then the ratio of its two largest singular
+    ``fmat_jax.models.coords.normalization_matrix``), then the ratio of its two largest singular
     values. A fundamental matrix has rank 2 (H&Z §9.2.4) and, for cameras whose focal length is
     comparable to the image size, two comparable singular values there (1 for an essential
     matrix, H&Z §9.6); an estimate near 0 is close to rank 1 and its epipolar lines hardly

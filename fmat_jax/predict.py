@@ -27,7 +27,7 @@ import numpy as np
 from fmat_jax.checkpoint import restore_for_inference
 from fmat_jax import geometry, subpixel
 from fmat_jax.data.npgeom import normalize_maxabs_np, resize_matrix_np, transform_points_np
-from fmat_jax.models import build_model, layers
+from fmat_jax.models import build_model, coords, w8pt_head
 from fmat_jax.models.e2e import CELL
 
 __all__ = ["Predictor", "load_predictor", "preprocess_image", "INFERENCE_FIELDS", "SUBPIX_DEFAULTS",
@@ -74,7 +74,7 @@ KEYPOINT_DEFAULTS = {"keypoint_stride": 0}
 # fields that change only parameter-free inference steps, so a trained checkpoint can be run with
 # other values (``load_predictor(overrides=...)``, eval entries ``name=path?field=value``): the
 # w8pt / consensus F head's model fields, the keypoint grid and the sub-pixel refinement above
-INFERENCE_FIELDS = layers.W8PT_HEAD_FIELDS + tuple(KEYPOINT_DEFAULTS) + tuple(SUBPIX_DEFAULTS)
+INFERENCE_FIELDS = w8pt_head.W8PT_HEAD_FIELDS + tuple(KEYPOINT_DEFAULTS) + tuple(SUBPIX_DEFAULTS)
 
 
 def _as_image(img: Any, name: str) -> np.ndarray:
@@ -273,9 +273,9 @@ class Predictor:
         gate = subpixel.match_gate(score, valid, float(self.subpix["subpix_min_score"]))
         pts2r = pts2.at[idx].set(jnp.where(weights[idx, None] > 0, p2k, pts2[idx]))  # padding: unmoved
         w = jnp.zeros_like(weights).at[idx].set(weights[idx] * gate)
-        head = {name: self.config.model.get(name, layers.W8PT_HEAD_DEFAULTS[name]) for name in layers.W8PT_HEAD_FIELDS}
+        head = {name: self.config.model.get(name, w8pt_head.W8PT_HEAD_DEFAULTS[name]) for name in w8pt_head.W8PT_HEAD_FIELDS}
         head["consensus_threshold_px"] = threshold
-        F, _ = layers.weighted_eight_point_head(pts1[None], pts2r[None], w[None], width=width, height=height, **head)
+        F, _ = w8pt_head.weighted_eight_point_head(pts1[None], pts2r[None], w[None], width=width, height=height, **head)
         return F[0], pts2r, w
 
     def _refined(self, out: dict, i: int, S1: np.ndarray, S2: np.ndarray, img1: Any, img2: Any) -> dict[str, np.ndarray]:
@@ -463,9 +463,9 @@ def keypoint_grid(height: int, width: int, stride: int) -> np.ndarray:
 
     Returns:
       ``(⌊H/s⌋ ⌊W/s⌋, 2)`` float32 ``(x, y)``, row-major; for ``s = 8`` the E2E model's own
-      keypoints (its stride-8 cell centres, ``layers.feature_positions``).
+      keypoints (its stride-8 cell centres, ``models.coords.feature_positions``).
     """
-    return np.asarray(layers.feature_positions(height // stride, width // stride, stride), np.float32)
+    return np.asarray(coords.feature_positions(height // stride, width // stride, stride), np.float32)
 
 
 def _check_keypoint_stride(stride: Any, model_cfg: Any, image_size: Sequence[int]) -> np.ndarray | None:

@@ -26,7 +26,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from fmat_jax.models import layers
+from fmat_jax.models.sampling import bilinear_corners
 
 __all__ = ["sample_image", "refine_matches", "refine_matches_pyramid", "downsample2", "pyramid_levels",
            "match_gate", "padded_size"]
@@ -42,7 +42,7 @@ def sample_image(image: jax.Array, xy: jax.Array) -> jax.Array:
       ``(...)`` values.
     """
     h, w = image.shape
-    idx, wts = layers._bilinear_corners(xy, h, w)  # the models' border-clamped bilinear corners
+    idx, wts = bilinear_corners(xy, h, w)  # the models' border-clamped bilinear corners
     flat = image.reshape(-1)
     return sum(wt * flat[i] for i, wt in zip(idx, wts))
 

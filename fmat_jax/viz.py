@@ -1,3 +1,4 @@
+# Over 500 lines only through its docstrings: one cohesive set of off-screen drawings and their helpers.
 """Pictures: epipolar-line figures (the paper's qualitative figure), recall curves, training curves.
 
 Everything renders off-screen with matplotlib's Agg canvas (``matplotlib.figure.Figure`` +

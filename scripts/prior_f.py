@@ -8,7 +8,7 @@ val split; the test split is never read) on the config's ``data`` and maps it to
 pixels (``data.image_size``, as the network sees a pair resized to it). Prints the 9 numbers
 (row-major, max-abs normalized) as a line to paste into a config (``c.model.fc_init_F = (...)``),
 and, with ``--parametrization``, the head outputs that reach it
-(``models.layers.fc_init_params``: refused when that layer cannot express it).
+(``models.fc_head.fc_init_params``: refused when that layer cannot express it).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from ml_collections import config_flags
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fmat_jax import evaluation  # noqa: E402
-from fmat_jax.models import layers  # noqa: E402
+from fmat_jax.models import fc_head  # noqa: E402
 
 FLAGS = flags.FLAGS
 config_flags.DEFINE_config_file("config", None, "Path of a configs/<name>.py file.", lock_config=True)
@@ -40,7 +40,7 @@ def main(argv):
     print(f"# prior F ({prior.choice}: {prior.reason}; {prior.num_train} train pairs) at model input {w}x{h}")
     print("c.model.fc_init_F = (" + ", ".join(f"{v:.9g}" for v in F.reshape(-1)) + ")")
     if FLAGS.parametrization:
-        p = layers.fc_init_params(F.reshape(-1), FLAGS.parametrization, w, h)
+        p = fc_head.fc_init_params(F.reshape(-1), FLAGS.parametrization, w, h)
         print(f"# {FLAGS.parametrization} head outputs: " + ", ".join(f"{v:.6g}" for v in p))
 
 

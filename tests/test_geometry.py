@@ -458,6 +458,13 @@ class TestWeightedEightPoint:
 
 
 class TestSampsonResidual:
+    def test_hand_computed(self):
+        F = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]], np.float32)  # rectified: y2 = y1
+        p1 = np.array([[10.0, 5.0], [3.0, 2.0]], np.float32)
+        p2 = np.array([[4.0, 5.0], [3.0, 4.0]], np.float32)
+        # residual y1 - y2, gradient norm sqrt(2): distance |y1 - y2| / sqrt(2)
+        np.testing.assert_allclose(jax.jit(g.sampson_residual)(F, p1, p2), [0.0, 2.0 / np.sqrt(2.0)], atol=1e-5)
+
     def test_against_numpy(self):
         rng = np.random.default_rng(40)
         K1, K2, R, t = random_camera_pair(rng)

@@ -11,8 +11,8 @@ import ml_collections
 import numpy as np
 import pytest
 
-from fmat_jax import models
-from fmat_jax.models import layers
+from fmat_jax import geometry, models
+from fmat_jax.models import coords, encoder, fc_head, pointcn, sampling, w8pt_head
 
 H, W, B, M = 32, 96, 2, 24
 N_GRID = (H // 8) * (W // 8)
@@ -231,7 +231,7 @@ def test_sift_all_masked_finite():
 def test_query1_replaces_grid():
     built = _BUILT.get("e2e_w8pt") or _Built("e2e", {})
     rng = np.random.default_rng(5)
-    grid = np.asarray(models.layers.feature_positions(H // 8, W // 8, 8))
+    grid = np.asarray(coords.feature_positions(H // 8, W // 8, 8))
     # 7 random queries and, last, the grid point 5: it must get the grid keypoint's match logits
     q = np.concatenate([rng.random((B, 7, 2)) * [W - 1, H - 1], np.broadcast_to(grid[5], (B, 1, 2))], axis=1)
     q = q.astype(np.float32)
@@ -277,7 +277,7 @@ def test_cell_index_matches_nearest_cell_centre():
     rng = np.random.default_rng(9)
     pts = (rng.random((200, 2)) * [W, H] - 0.5).astype(np.float32)  # the whole pixel area
     idx = np.asarray(models.e2e.cell_index(pts, H, W))
-    centres = np.asarray(models.layers.feature_positions(H // 8, W // 8, 8))
+    centres = np.asarray(coords.feature_positions(H // 8, W // 8, 8))
     # the cell holding a point is the one whose centre is nearest in the max-norm
     nearest = np.argmin(np.abs(pts[:, None, :] - centres[None]).max(axis=-1), axis=1)
     np.testing.assert_array_equal(idx, nearest)
@@ -348,7 +348,7 @@ def test_location_aware_max_pool_matches_numpy():
 
     @_jit
     def run(v):
-        lap = lambda u: layers.location_aware_max_pool(u, 4, (16, 24))  # noqa: E731
+        lap = lambda u: encoder.location_aware_max_pool(u, 4, (16, 24))  # noqa: E731
         return lap(v), jax.grad(lambda u: jnp.sum(lap(u)))(v)
 
     got, g = map(np.asarray, run(x))
@@ -366,7 +366,7 @@ def test_soft_location_pool_sharp_score():
     peaks = {(0, 0): (1, 0), (0, 1): (0, 3), (1, 0): (3, 1), (1, 1): (2, 2)}  # cell -> element
     for i, j in peaks.values():
         score[0, i, j] = 50.0
-    pooled, pos = map(np.asarray, _jit(layers.soft_location_pool, static_argnums=2)(np.repeat(desc, 2, 0), score, 4))
+    pooled, pos = map(np.asarray, _jit(encoder.soft_location_pool, static_argnums=2)(np.repeat(desc, 2, 0), score, 4))
     assert pooled.shape == (2, 2, 2, 5) and pos.shape == (2, 2, 2, 2)
     for (ci, cj), (i, j) in peaks.items():
         np.testing.assert_allclose(pos[0, ci, cj], [4 * j + 1.5, 4 * i + 1.5], atol=1e-4)
@@ -383,7 +383,7 @@ def test_context_norm_per_pair():
     x2[2] = x[2] * 100.0 + 7.0  # pair 2 scaled and shifted
     mask = (np.arange(50)[None, :] < np.array([[50], [30], [10]])).astype(np.float32)
     xp = np.where(mask[..., None] > 0, x, 1e3).astype(np.float32)  # padding values must not matter
-    cn = _jit(lambda v, m=None: layers.context_norm(v, m, eps=0.0))
+    cn = _jit(lambda v, m=None: pointcn.context_norm(v, m, eps=0.0))
     y, y2, ym = np.asarray(cn(x)), np.asarray(cn(x2)), np.asarray(cn(xp, mask))
     np.testing.assert_allclose(y.mean(axis=1), 0.0, atol=1e-5)
     np.testing.assert_allclose(y.std(axis=1), 1.0, atol=1e-4)
@@ -396,7 +396,7 @@ def test_context_norm_per_pair():
 
 
 def test_pointcn_permutation_equivariant():
-    pc = layers.PointCN(channels=16, blocks=2)
+    pc = pointcn.PointCN(channels=16, blocks=2)
     x = np.random.default_rng(3).normal(size=(2, 20, 5)).astype(np.float32)
     perm = np.random.default_rng(4).permutation(20)
     p = _jit(pc.init)(_key(), x)
@@ -405,14 +405,14 @@ def test_pointcn_permutation_equivariant():
 
 
 def test_soft_argmax_sharp_peak():
-    pos = np.asarray(layers.feature_positions(6, 9, 4))
+    pos = np.asarray(coords.feature_positions(6, 9, 4))
     np.testing.assert_allclose(pos[23], [4 * 5 + 1.5, 4 * 2 + 1.5])
     logits = np.full((2, 54), -1e3, np.float32)
     logits[:, 23] = 0.0
     logits[1, 24] = 0.0  # a two-point peak: halfway
     @_jit
     def run(lg, p):
-        return layers.soft_argmax(lg, p), layers.soft_argmax(lg, jnp.broadcast_to(p, (2, 54, 2)))
+        return sampling.soft_argmax(lg, p), sampling.soft_argmax(lg, jnp.broadcast_to(p, (2, 54, 2)))
 
     shared, batched = run(logits, pos)
     want = [pos[23], 0.5 * (pos[23] + pos[24])]
@@ -423,7 +423,7 @@ def test_soft_argmax_sharp_peak():
 def test_bilinear_sample():
     fmap = np.random.default_rng(5).normal(size=(4, 5, 3)).astype(np.float32)
     uv = np.array([[0.0, 0.0], [4.0, 3.0], [1.5, 2.0], [2.25, 0.5], [-3.0, 10.0]], np.float32)
-    got = np.asarray(_jit(layers.bilinear_sample)(fmap, uv))
+    got = np.asarray(_jit(sampling.bilinear_sample)(fmap, uv))
     np.testing.assert_allclose(got[0], fmap[0, 0], atol=1e-6)
     np.testing.assert_allclose(got[1], fmap[3, 4], atol=1e-6)
     np.testing.assert_allclose(got[2], 0.5 * (fmap[2, 1] + fmap[2, 2]), atol=1e-6)
@@ -440,11 +440,11 @@ def test_window_correlation_matches_full_volume():
 
     @_jit
     def run(d, f, u):
-        vals, uv_k = layers.window_correlation(d, f, u, 2)
+        vals, uv_k = sampling.window_correlation(d, f, u, 2)
         # reference: bilinear sampling of each descriptor's full correlation map at uv_k
         full = jnp.einsum("nd,hwd->nhw", d, f)[..., None]
-        ref = jax.vmap(layers.bilinear_sample)(full, uv_k)[..., 0]
-        g = jax.grad(lambda v: jnp.sum(layers.window_correlation(d, f, v, 2)[0] ** 2))(u)
+        ref = jax.vmap(sampling.bilinear_sample)(full, uv_k)[..., 0]
+        g = jax.grad(lambda v: jnp.sum(sampling.window_correlation(d, f, v, 2)[0] ** 2))(u)
         return vals, uv_k, ref, g
 
     vals, uv_k, ref, g = map(np.asarray, run(desc, fmap, uv))
@@ -458,7 +458,7 @@ def test_window_correlation_matches_full_volume():
 
 def test_standardize_images():
     imgs = np.stack([np.zeros((H, W)), np.linspace(0, 1, H * W).reshape(H, W)]).astype(np.float32)
-    out = np.asarray(_jit(layers.standardize_images)(imgs))
+    out = np.asarray(_jit(coords.standardize_images)(imgs))
     assert out.shape == (2, H, W, 1)
     assert np.abs(out[0]).max() == 0.0
     assert abs(out[1].mean()) < 1e-5 and abs(out[1].std() - 1.0) < 1e-3
@@ -479,26 +479,26 @@ def _random_F(rng: np.random.Generator):
 
 def test_fc_head_to_pixels_denormalizes():
     F, *_ = _random_F(np.random.default_rng(7))
-    T = np.asarray(layers.normalization_matrix(W, H), np.float64)
+    T = np.asarray(coords.normalization_matrix(W, H), np.float64)
     Fn = np.linalg.inv(T).T @ F @ np.linalg.inv(T)
     # [f1, f2, α, β] with f3 = α f1 + β f2 (least squares, exact for rank 2)
     ab = np.linalg.lstsq(Fn[:, :2], Fn[:, 2], rcond=None)[0]
     params = np.concatenate([Fn[:, 0], Fn[:, 1], ab])[None].astype(np.float32)
-    got = np.asarray(_jit(layers.fc_head_to_pixels, static_argnums=(1, 2))(params, W, H)[0], np.float64)
+    got = np.asarray(_jit(fc_head.fc_head_to_pixels, static_argnums=(1, 2))(params, W, H)[0], np.float64)
     want = F / np.abs(F).max()
     np.testing.assert_allclose(got * np.sign(np.sum(got * want)), want, atol=1e-4)
     # normalize_points maps the pixel area onto [-1, 1], as T does
     corners = np.array([[-0.5, -0.5], [W - 0.5, H - 0.5]], np.float32)
-    np.testing.assert_allclose(layers.normalize_points(corners, W, H), [[-1, -1], [1, 1]], atol=1e-6)
+    np.testing.assert_allclose(coords.normalize_points(corners, W, H), [[-1, -1], [1, 1]], atol=1e-6)
     np.testing.assert_allclose((T @ np.c_[corners, np.ones(2)].T)[:2].T, [[-1, -1], [1, 1]], atol=1e-6)
 
 
 def test_fc_head_init_is_forward_motion():
-    head = layers.FCHead((8,))
+    head = fc_head.FCHead((8,))
     x = np.ones((1, 10), np.float32)
     out = _jit(lambda k, v: head.apply(head.init(k, v), v))(_key(), x)
-    np.testing.assert_allclose(out[0], layers.FC_INIT_PARAMS, atol=1e-1)
-    F = np.asarray(layers.fc_head_to_pixels(out, W, H)[0], np.float64)
+    np.testing.assert_allclose(out[0], fc_head.FC_INIT_PARAMS, atol=1e-1)
+    F = np.asarray(fc_head.fc_head_to_pixels(out, W, H)[0], np.float64)
     s = np.linalg.svd(F, compute_uv=False)
     assert np.all(np.isfinite(F)) and s[2] / s[0] < 1e-5 and s[1] / s[0] > 1e-3
 
@@ -531,16 +531,16 @@ def test_fc_options_default_to_paper():
     built = _BUILT.get("e2e_fc") or _Built("e2e", {"head": "fc"})
     out = built.params["fc_head"]["params_out"]
     assert out["kernel"].shape == (16, 8)  # tiny fc_hidden[-1] → [f1, f2, α, β]: checkpoints unchanged
-    np.testing.assert_array_equal(np.asarray(out["bias"]), np.asarray(layers.FC_INIT_PARAMS, np.float32))
+    np.testing.assert_array_equal(np.asarray(out["bias"]), np.asarray(fc_head.FC_INIT_PARAMS, np.float32))
 
 
 def test_fc_default_inits_are_cross_product_matrices():
     from fmat_jax import geometry
 
     axis = {"paper": 2, "transposed": 2, "svd": 2, "pivot1": 0, "pivot2": 1}
-    assert set(axis) == set(geometry.FC_PARAMETRIZATIONS) == set(layers.FC_INIT_PARAMS_BY_PARAMETRIZATION)
+    assert set(axis) == set(geometry.FC_PARAMETRIZATIONS) == set(fc_head.FC_INIT_PARAMS_BY_PARAMETRIZATION)
     for name, k in axis.items():
-        p = np.asarray(layers.FC_INIT_PARAMS_BY_PARAMETRIZATION[name], np.float64)
+        p = np.asarray(fc_head.FC_INIT_PARAMS_BY_PARAMETRIZATION[name], np.float64)
         assert p.shape == (geometry.FC_PARAMETRIZATIONS[name],)
         want = np.asarray(geometry.skew(np.eye(3)[k]))
         np.testing.assert_array_equal(np.asarray(geometry.reconstruct_fc(p, name)), want)
@@ -551,17 +551,17 @@ def test_fc_default_inits_are_cross_product_matrices():
 @pytest.mark.parametrize("name,F", [("svd", F_NEAR_STEREO), ("pivot1", F_NEAR_STEREO), ("paper", F_NEAR_STEREO),
                                     ("paper", F_FORWARD), ("transposed", F_FORWARD), ("svd", F_FORWARD)])
 def test_fc_head_starts_at_init_F(name, F):
-    init = layers.fc_init_params(F.ravel(), name, W, H)
-    head = layers.FCHead((8,), name, init)
+    init = fc_head.fc_init_params(F.ravel(), name, W, H)
+    head = fc_head.FCHead((8,), name, init)
     x = np.zeros((1, 10), np.float32)  # hidden ReLUs are 0: the output is the bias
     params = head.init(_key(), x)
     out = head.apply(params, x)
     np.testing.assert_array_equal(np.asarray(out[0]), np.asarray(init, np.float32))
-    got = np.asarray(layers.fc_head_to_pixels(out, W, H, name)[0], np.float64)
+    got = np.asarray(fc_head.fc_head_to_pixels(out, W, H, name)[0], np.float64)
     assert _same_F(got, F) < 1e-4 and np.sum(got * F) > 0  # the same F, with its sign
     # a default start is elsewhere (so the check above can fail)
-    dflt = layers.FCHead((8,), name).apply(layers.FCHead((8,), name).init(_key(), x), x)
-    assert _same_F(layers.fc_head_to_pixels(dflt, W, H, name)[0], F) > 0.2
+    dflt = fc_head.FCHead((8,), name).apply(fc_head.FCHead((8,), name).init(_key(), x), x)
+    assert _same_F(fc_head.fc_head_to_pixels(dflt, W, H, name)[0], F) > 0.2
 
 
 @pytest.mark.parametrize("name,overrides", [("e2e", {"head": "fc"}), ("deepf", {})])
@@ -617,7 +617,7 @@ def test_weighted_eight_point_head_recovers_F():
     p2_noisy = p2.copy()
     p2_noisy[:5] += 15.0  # outliers with weight 0
     def head_fn(a, b, c):
-        return layers.weighted_eight_point_head(a, b, c, width=W, height=H, reweight_iters=2)
+        return w8pt_head.weighted_eight_point_head(a, b, c, width=W, height=H, reweight_iters=2)
 
     head = _jit(head_fn)
     Fh, wf = head(p1[None].astype(np.float32), p2_noisy[None].astype(np.float32), w)
@@ -634,14 +634,6 @@ def test_weighted_eight_point_head_recovers_F():
         assert np.all(np.isfinite(g))
 
 
-def test_sampson_distance_hand_computed():
-    F = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]], np.float32)  # rectified: y2 = y1
-    p1 = np.array([[10.0, 5.0], [3.0, 2.0]], np.float32)
-    p2 = np.array([[4.0, 5.0], [3.0, 4.0]], np.float32)
-    # residual y1 - y2, gradient norm sqrt(2): distance |y1 - y2| / sqrt(2)
-    np.testing.assert_allclose(_jit(layers.sampson_distance)(F, p1, p2), [0.0, 2.0 / np.sqrt(2.0)], atol=1e-5)
-
-
 def test_consensus_head_ignores_outliers_the_8_point_takes():
     """A third of the matches wrong, all with weight 1: the 8-point head is off, the consensus head is not."""
     rng = np.random.default_rng(9)
@@ -654,10 +646,10 @@ def test_consensus_head_ignores_outliers_the_8_point_takes():
     args = (np.stack([p1, p1]).astype(np.float32), np.stack([p2_bad, p2_bad]).astype(np.float32), w)
 
     def inlier_residual(Fh):  # pixels, on the right matches
-        return np.median(np.asarray(layers.sampson_distance(jnp.asarray(Fh), p1[k:], p2[k:])))
+        return np.median(np.asarray(geometry.sampson_residual(jnp.asarray(Fh), p1[k:], p2[k:])))
 
-    plain = _jit(lambda a, b, c: layers.weighted_eight_point_head(a, b, c, width=W, height=H, reweight_iters=0))
-    cons = _jit(lambda a, b, c: layers.weighted_eight_point_head(
+    plain = _jit(lambda a, b, c: w8pt_head.weighted_eight_point_head(a, b, c, width=W, height=H, reweight_iters=0))
+    cons = _jit(lambda a, b, c: w8pt_head.weighted_eight_point_head(
         a, b, c, width=W, height=H, consensus_hypotheses=128, consensus_threshold_px=1.0))
     assert inlier_residual(plain(*args)[0][0]) > 1.0
     Fc, wf = cons(*args)
@@ -676,8 +668,8 @@ def test_consensus_seed_draws_other_minimal_sets():
     p2 = p2 + rng.normal(0, 0.5, p2.shape)  # noisy, so every minimal set gives its own F
     args = (p1[None].astype(np.float32), p2[None].astype(np.float32), np.ones((1, 60), np.float32))
     one = dict(width=W, height=H, consensus_hypotheses=1, consensus_top=1, consensus_refine_iters=0)
-    F = {s: np.asarray(layers.weighted_eight_point_head(*args, **one, consensus_seed=s)[0][0]) for s in (0, 1, 2)}
-    np.testing.assert_array_equal(np.asarray(layers.weighted_eight_point_head(*args, **one)[0][0]), F[0])
+    F = {s: np.asarray(w8pt_head.weighted_eight_point_head(*args, **one, consensus_seed=s)[0][0]) for s in (0, 1, 2)}
+    np.testing.assert_array_equal(np.asarray(w8pt_head.weighted_eight_point_head(*args, **one)[0][0]), F[0])
 
     def diff(a, b):  # up to sign
         return min(np.abs(a - b).max(), np.abs(a + b).max())
@@ -685,7 +677,7 @@ def test_consensus_seed_draws_other_minimal_sets():
     assert diff(F[0], F[1]) > 1e-3 and diff(F[0], F[2]) > 1e-3 and diff(F[1], F[2]) > 1e-3
     for bad in (-1, 1.5, True, "0"):
         with pytest.raises(ValueError, match="consensus_seed: expected an integer >= 0"):
-            layers.weighted_eight_point_head(*args, **one, consensus_seed=bad)
+            w8pt_head.weighted_eight_point_head(*args, **one, consensus_seed=bad)
 
 
 def test_consensus_head_in_the_models():
@@ -707,15 +699,15 @@ def test_w8pt_head_fields_declared_once():
     import dataclasses
     import inspect
 
-    sig = inspect.signature(layers.weighted_eight_point_head).parameters
-    assert {k: sig[k].default for k in layers.W8PT_HEAD_FIELDS} == layers.W8PT_HEAD_DEFAULTS
+    sig = inspect.signature(w8pt_head.weighted_eight_point_head).parameters
+    assert {k: sig[k].default for k in w8pt_head.W8PT_HEAD_FIELDS} == w8pt_head.W8PT_HEAD_DEFAULTS
     for name in ("e2e", "sift_pointcn"):
         cls = models.MODELS[name][0]
-        assert issubclass(cls, layers.W8ptHeadFields)
+        assert issubclass(cls, w8pt_head.W8ptHeadFields)
         fields = {f.name: f.default for f in dataclasses.fields(cls)}
-        assert {k: fields[k] for k in layers.W8PT_HEAD_FIELDS} == layers.W8PT_HEAD_DEFAULTS
+        assert {k: fields[k] for k in w8pt_head.W8PT_HEAD_FIELDS} == w8pt_head.W8PT_HEAD_DEFAULTS
         cfg = models.default_model_config(name)
-        assert {k: cfg[k] for k in layers.W8PT_HEAD_FIELDS} == layers.W8PT_HEAD_DEFAULTS
+        assert {k: cfg[k] for k in w8pt_head.W8PT_HEAD_FIELDS} == w8pt_head.W8PT_HEAD_DEFAULTS
     # a field reaches the head: one round of reweighting vs none changes F
     model0 = models.build_model(models.tiny_model_config("sift_pointcn"))
     model1 = models.build_model(models.tiny_model_config("sift_pointcn", reweight_iters=1))

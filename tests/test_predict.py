@@ -339,7 +339,7 @@ def test_subpix_refines_the_matches_in_the_original_pixels(trained_run, test_pai
     refined, and the result must equal refining all of them. ``levels``: ``subpix_levels`` (-1:
     from the resize, :func:`fmat_jax.subpixel.pyramid_levels`)."""
     from fmat_jax import subpixel
-    from fmat_jax.models import layers
+    from fmat_jax.models import w8pt_head
 
     workdir, _ = trained_run
     sub = load_predictor(workdir, overrides={**head, "subpix_radius": 4, "subpix_search": 3, "subpix_min_score": 0.5,
@@ -376,10 +376,10 @@ def test_subpix_refines_the_matches_in_the_original_pixels(trained_run, test_pai
     np.testing.assert_allclose(got["pts2"][weighted], np.float64(p2r)[weighted], atol=1e-4)
     np.testing.assert_allclose(got["pts2"][~weighted], np.float64(p2_in)[~weighted], atol=1e-4)
     np.testing.assert_allclose(got["weights"], w, atol=1e-6)
-    fields = {k: sub.config.model[k] for k in layers.W8PT_HEAD_FIELDS}
+    fields = {k: sub.config.model[k] for k in w8pt_head.W8PT_HEAD_FIELDS}
     fields["consensus_threshold_px"] *= float(np.sqrt(abs(np.linalg.det(np.linalg.inv(S2)[:2, :2]))))
-    F_ref = np.float64(layers.weighted_eight_point_head(p1_in[None], p2r[None], w[None], width=img1.shape[1],
-                                                        height=img1.shape[0], **fields)[0][0])
+    F_ref = np.float64(w8pt_head.weighted_eight_point_head(p1_in[None], p2r[None], w[None], width=img1.shape[1],
+                                                           height=img1.shape[0], **fields)[0][0])
     F_ref /= np.abs(F_ref).max()
     assert min(np.abs(got["F"] - F_ref).max(), np.abs(got["F"] + F_ref).max()) < 1e-3
     # the network path: predict and predict_with_matches agree
@@ -395,13 +395,13 @@ def test_subpix_threshold_px_is_the_heads_threshold_in_image_pixels(trained_run,
     workdir, _ = trained_run
     img1, img2 = test_pair["image1"], test_pair["image2"]
     seen = []
-    head = P.layers.weighted_eight_point_head
+    head = P.w8pt_head.weighted_eight_point_head
 
     def spy(*args, **kwargs):
         seen.append(kwargs["consensus_threshold_px"])
         return head(*args, **kwargs)
 
-    monkeypatch.setattr(P.layers, "weighted_eight_point_head", spy)
+    monkeypatch.setattr(P.w8pt_head, "weighted_eight_point_head", spy)
     cons = {"consensus_hypotheses": 64, "consensus_top": 4, "consensus_refine_iters": 2, "subpix_radius": 4,
             "subpix_search": 3, "subpix_min_score": -1.0, "subpix_min_matches": 8}
     base = load_predictor(workdir, overrides=cons)
@@ -497,11 +497,11 @@ def test_subpix_needs_a_model_with_matches(tmp_path, tiny_cache):
 
 
 def test_keypoint_grid_at_stride_8_is_the_models_own_keypoints(trained_run, predictor, test_pair):
-    from fmat_jax.models import layers
+    from fmat_jax.models import coords
     from fmat_jax.predict import keypoint_grid
 
     h, w = predictor.image_size
-    np.testing.assert_array_equal(keypoint_grid(h, w, 8), np.asarray(layers.feature_positions(h // 8, w // 8, 8)))
+    np.testing.assert_array_equal(keypoint_grid(h, w, 8), np.asarray(coords.feature_positions(h // 8, w // 8, 8)))
     np.testing.assert_array_equal(keypoint_grid(8, 12, 4), [[1.5, 1.5], [5.5, 1.5], [9.5, 1.5],
                                                             [1.5, 5.5], [5.5, 5.5], [9.5, 5.5]])
     grid = keypoint_grid(10, 7, 3)  # whole blocks only: every point inside the image

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 
-from fmat_jax.models import deepf, e2e, layers, sift_pointcn
+from fmat_jax.models import deepf, e2e, sift_pointcn
 from fmat_jax.models.deepf import DeepF
 from fmat_jax.models.e2e import E2E
 from fmat_jax.models.sift_pointcn import SiftPointCN
@@ -41,7 +41,6 @@ __all__ = [
     "init_params",
     "param_shape_differences",
     "dummy_inputs",
-    "layers",
 ]
 
 # name -> (module class, default-config function)
@@ -81,7 +80,7 @@ def tiny_model_config(name: str, **overrides) -> ml_collections.ConfigDict:
     """:func:`default_model_config` shrunk for fast tests at about (32, 96).
 
     Channels 8–32, 2 PointCN blocks of 32 and no reweighting rounds (they dominate the compile
-    time; ``layers.weighted_eight_point_head`` is tested with them); ``overrides`` are set last.
+    time; ``w8pt_head.weighted_eight_point_head`` is tested with them); ``overrides`` are set last.
     """
     cfg = default_model_config(name)
     cfg.update(_TINY[name])

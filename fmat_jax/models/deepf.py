@@ -5,14 +5,14 @@ Image pair → F with no correspondences:
 * The two images, each standardized on its own, are **stacked as two channels** of one
   input (the variant DeepF describes first; it lets the very first convolutions compare the
   images pixel by pixel, where a siamese encoder would need a matching stage).
-* Encoder (:class:`~fmat_jax.models.layers.Encoder` with 2 input channels) to stride 4.
-* **Location Aware Pooling** (:func:`~fmat_jax.models.layers.location_aware_max_pool`): 2×2 max
+* Encoder (:class:`~fmat_jax.models.encoder.Encoder` with 2 input channels) to stride 4.
+* **Location Aware Pooling** (:func:`~fmat_jax.models.encoder.location_aware_max_pool`): 2×2 max
   pooling to stride 8 that appends, for every channel, the [-1, 1] ``(x, y)`` position its
   maximum came from (3× the channels; differentiable w.r.t. the features, positions constant).
 * ``post_channels``: a 3×3 conv, then 3×3 stride-2 convs (leaky ReLU 0.1) down to stride
   ``8 · 2^(len − 1)``; flatten; fully connected ``fc_hidden`` (ReLU) → 8 →
   reconstruction layer ``[f1, f2, α f1 + β f2]`` in [-1, 1] coordinates → ``F = Tᵀ F_n T`` →
-  ``F / max|F|`` (:func:`~fmat_jax.models.layers.fc_head_to_pixels`); ``fc_parametrization``
+  ``F / max|F|`` (:func:`~fmat_jax.models.fc_head.fc_head_to_pixels`); ``fc_parametrization``
   and ``fc_init_F`` as in E2E's fc head (another reconstruction layer; start at a given F).
 
 The flatten fixes the input image size at initialization. Output of ``DeepF.apply``: only
@@ -28,7 +28,9 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 
-from fmat_jax.models import layers
+from fmat_jax.models.coords import check_images, standardize_images
+from fmat_jax.models.encoder import Encoder, location_aware_max_pool
+from fmat_jax.models.fc_head import FCHead, check_fc_parametrization, fc_head_to_pixels, fc_init_params
 
 __all__ = ["DeepF", "default_config"]
 
@@ -47,7 +49,7 @@ def default_config() -> ml_collections.ConfigDict:
     c.fc_hidden = (256,)
     # reconstruction layer (geometry.reconstruct_fc): paper (f3 = a f1 + b f2), transposed, pivot1, pivot2, svd
     c.fc_parametrization = "paper"
-    # start: () = layers.FC_INIT_PARAMS_BY_PARAMETRIZATION, or 9 numbers: row-major F in model-input pixels (a prior)
+    # start: () = fc_head.FC_INIT_PARAMS_BY_PARAMETRIZATION, or 9 numbers: row-major F in model-input pixels (a prior)
     c.fc_init_F = ()
     return c
 
@@ -64,21 +66,21 @@ class DeepF(nn.Module):
 
     @nn.compact
     def __call__(self, inputs: dict) -> dict[str, jax.Array]:
-        b, h, w = layers.check_images(inputs, multiple=2 * STRIDE)
+        b, h, w = check_images(inputs, multiple=2 * STRIDE)
         if len(self.post_channels) < 1:
             raise ValueError("model.post_channels: expected at least one value, got ()")
-        layers.check_fc_parametrization(self.fc_parametrization)
+        check_fc_parametrization(self.fc_parametrization)
         if len(self.fc_init_F) not in (0, 9):
             raise ValueError(f"model.fc_init_F: expected () or 9 numbers (row-major F), got {len(self.fc_init_F)} numbers")
         x = jnp.concatenate(
-            [layers.standardize_images(inputs["image1"]), layers.standardize_images(inputs["image2"])],
+            [standardize_images(inputs["image1"]), standardize_images(inputs["image2"])],
             axis=-1,
         )
-        x = layers.Encoder(tuple(self.encoder_channels), name="encoder")(x)
-        x = layers.location_aware_max_pool(x, STRIDE, (h, w))
+        x = Encoder(tuple(self.encoder_channels), name="encoder")(x)
+        x = location_aware_max_pool(x, STRIDE, (h, w))
         for i, c in enumerate(self.post_channels):
             stride = (1, 1) if i == 0 else (2, 2)
             x = nn.leaky_relu(nn.Conv(c, (3, 3), strides=stride, padding="SAME", name=f"post{i}")(x), 0.1)
-        init = layers.fc_init_params(self.fc_init_F, self.fc_parametrization, w, h) if self.fc_init_F else None
-        params = layers.FCHead(tuple(self.fc_hidden), self.fc_parametrization, init, name="fc_head")(x.reshape(b, -1))
-        return {"F": layers.fc_head_to_pixels(params, w, h, self.fc_parametrization)}
+        init = fc_init_params(self.fc_init_F, self.fc_parametrization, w, h) if self.fc_init_F else None
+        params = FCHead(tuple(self.fc_hidden), self.fc_parametrization, init, name="fc_head")(x.reshape(b, -1))
+        return {"F": fc_head_to_pixels(params, w, h, self.fc_parametrization)}

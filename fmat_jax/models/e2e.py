@@ -6,12 +6,12 @@ and the design below is our choice.
 
 1. **Putative correspondences** (``m`` in image 1, ``m'`` in image 2, model-input pixels).
 
-   * Siamese encoder (:class:`~fmat_jax.models.layers.Encoder`, shared weights, UCN-style, no
+   * Siamese encoder (:class:`~fmat_jax.models.encoder.Encoder`, shared weights, UCN-style, no
      spatial transformer; both images run as one ``2B`` batch) to stride 4, then a 1×1 conv to
      ``descriptor_dim`` channels, L2-normalized per pixel, and a 1×1 conv to one score channel.
      Each image is standardized on its own first (mean 0, variance 1).
    * **Location Aware Pooling** on image 2
-     (:func:`~fmat_jax.models.layers.soft_location_pool`): every 2×2 window of the stride-4
+     (:func:`~fmat_jax.models.encoder.soft_location_pool`): every 2×2 window of the stride-4
      map becomes one stride-8 *cell* holding the descriptor at the window's (soft) maximum of
      the score and that maximum's pixel position, appended as channels. The arg-max is a
      softmax over the 4 elements, so positions move continuously with the features (the
@@ -26,13 +26,13 @@ and the design below is our choice.
      supervisable distribution (cross-entropy against the GT cell: the ``match_ce`` loss term).
    * Refinement at stride 4: the correlation of ``d1`` with image 2's stride-4 descriptor
      map, bilinearly interpolated on a ``refine_window²`` grid of stride-4 steps centred on
-     ``pts2_coarse`` (:func:`~fmat_jax.models.layers.window_correlation`: only a small patch
+     ``pts2_coarse`` (:func:`~fmat_jax.models.sampling.window_correlation`: only a small patch
      per keypoint is gathered; the interpolation keeps it differentiable w.r.t. the coarse
      location), and ``pts2`` = soft-argmax over the window (learned inverse temperature
      ``s_r``). This recovers the precision the stride-8 cells lose.
    * ``conf`` = the maximum coarse softmax probability, in [0, 1].
 
-2. **Outlier rejection**: :class:`~fmat_jax.models.layers.PointCN` over
+2. **Outlier rejection**: :class:`~fmat_jax.models.pointcn.PointCN` over
    ``[m, m' (both in [-1, 1]), conf]`` → ``logits``; ``weights = relu(tanh(logits))`` (CNe's
    choice: exactly-zero weights for rejected matches, bounded by 1).
 
@@ -43,7 +43,7 @@ and the design below is our choice.
      ``[f1, f2, α f1 + β f2]`` (rank ≤ 2) in [-1, 1] coordinates → ``F = Tᵀ F_n T`` →
      ``F / max|F|``. The flatten fixes ``N`` to the grid size ``H W / 64``: a ``query1``
      with another count raises ``ValueError``. The last layer starts near a forward-motion F
-     (:data:`~fmat_jax.models.layers.FC_INIT_PARAMS`), or at ``fc_init_F`` (e.g. the training
+     (:data:`~fmat_jax.models.fc_head.FC_INIT_PARAMS`), or at ``fc_init_F`` (e.g. the training
      set's prior F). In this layer ``(−α, −β)`` is the epipole of image 1 in [-1, 1]
      coordinates, so a near-rectified stereo F needs ``|α|`` in the hundreds (exact rectified
      stereo only as a limit); ``fc_parametrization`` selects another layer
@@ -53,7 +53,7 @@ and the design below is our choice.
      signed distance from its epipolar line under ``fc_init_F`` (:func:`prior_residuals`, divided
      by its ±10 px clip), in which a correction to that F is linear.
    * ``"w8pt"`` — the weighted 8-point problem the paper says its FC layers approximate:
-     :func:`~fmat_jax.models.layers.weighted_eight_point_head` (``geometry.weighted_eight_point``
+     :func:`~fmat_jax.models.w8pt_head.weighted_eight_point_head` (``geometry.weighted_eight_point``
      plus ``reweight_iters`` rounds of Sampson-residual reweighting with scale
      ``reweight_sigma``), or with ``consensus_hypotheses > 0`` a consensus head on the same
      weights (:func:`~fmat_jax.geometry.consensus_eight_point`: weight-guided minimal sets,
@@ -93,7 +93,13 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from fmat_jax.models import layers
+from fmat_jax.models.coords import (check_images, check_points, feature_positions, normalize_points,
+                                     pixels_to_feature, standardize_images)
+from fmat_jax.models.encoder import Encoder, soft_location_pool
+from fmat_jax.models.fc_head import FCHead, check_fc_parametrization, fc_head_to_pixels, fc_init_params
+from fmat_jax.models.pointcn import PointCN
+from fmat_jax.models.sampling import bilinear_sample, soft_argmax, window_correlation
+from fmat_jax.models.w8pt_head import W8ptHeadFields, add_w8pt_head_config
 
 __all__ = ["E2E", "default_config", "cell_index"]
 
@@ -143,17 +149,17 @@ def default_config() -> ml_collections.ConfigDict:
     c.fc_hidden = (512, 256)
     # fc head reconstruction layer (geometry.reconstruct_fc): paper (f3 = a f1 + b f2), transposed, pivot1, pivot2, svd
     c.fc_parametrization = "paper"
-    # fc head start: () = layers.FC_INIT_PARAMS_BY_PARAMETRIZATION, or 9 numbers: row-major F in model-input pixels (a prior)
+    # fc head start: () = fc_head.FC_INIT_PARAMS_BY_PARAMETRIZATION, or 9 numbers: row-major F in model-input pixels (a prior)
     c.fc_init_F = ()
     # fc head input per grid cell: "paper" ([m, m', w]) or "prior_residual" (also w·r/10: the match's
     # distance in pixels from its epipolar line under fc_init_F, clipped to ±10; needs fc_init_F)
     c.fc_input = "paper"
-    # the w8pt head's fields (layers.W8PT_HEAD_FIELDS: reweighting, rank-2, consensus head; unused by fc)
-    layers.add_w8pt_head_config(c)
+    # the w8pt head's fields (w8pt_head.W8PT_HEAD_FIELDS: reweighting, rank-2, consensus head; unused by fc)
+    add_w8pt_head_config(c)
     return c
 
 
-class E2E(layers.W8ptHeadFields):
+class E2E(W8ptHeadFields):
     """The end-to-end network (see the module docstring for the design and outputs).
 
     Call with the batch dict: ``image1``, ``image2`` ``(B, H, W)`` in [0, 1] (``H``, ``W``
@@ -173,7 +179,7 @@ class E2E(layers.W8ptHeadFields):
     fc_parametrization: str = "paper"
     fc_init_F: Sequence[float] = ()
     fc_input: str = "paper"
-    # (and the w8pt head's fields, layers.W8PT_HEAD_FIELDS, from layers.W8ptHeadFields)
+    # (and the w8pt head's fields, w8pt_head.W8PT_HEAD_FIELDS, from W8ptHeadFields)
 
     def _check_fields(self) -> None:
         if self.head not in ("w8pt", "fc"):
@@ -181,7 +187,7 @@ class E2E(layers.W8ptHeadFields):
         if self.consensus_hypotheses > 0 and self.head != "w8pt":
             raise ValueError(f"model.consensus_hypotheses: the consensus head replaces the w8pt head's 8-point; "
                              f"it needs head='w8pt', got head={self.head!r}")
-        layers.check_fc_parametrization(self.fc_parametrization)
+        check_fc_parametrization(self.fc_parametrization)
         if len(self.fc_init_F) not in (0, 9):
             raise ValueError(f"model.fc_init_F: expected () or 9 numbers (row-major F), got {len(self.fc_init_F)} numbers")
         if self.fc_input not in FC_INPUTS:
@@ -195,12 +201,12 @@ class E2E(layers.W8ptHeadFields):
     @nn.compact
     def __call__(self, inputs: dict) -> dict[str, jax.Array]:
         self._check_fields()
-        b, h, w = layers.check_images(inputs, multiple=CELL)
+        b, h, w = check_images(inputs, multiple=CELL)
         h4, w4, h8, w8 = h // STRIDE, w // STRIDE, h // CELL, w // CELL
         n_grid = h8 * w8
-        grid = layers.feature_positions(h8, w8, CELL)  # (C, 2) cell centres
+        grid = feature_positions(h8, w8, CELL)  # (C, 2) cell centres
         if inputs.get("query1") is not None:
-            pts1 = layers.check_points(inputs["query1"], "query1", b)
+            pts1 = check_points(inputs["query1"], "query1", b)
             if self.head == "fc" and pts1.shape[1] != n_grid:
                 raise ValueError(
                     f"batch inputs['query1']: the fc head flattens a fixed number of "
@@ -211,21 +217,21 @@ class E2E(layers.W8ptHeadFields):
             pts1 = jnp.broadcast_to(grid, (b, n_grid, 2))
 
         # 1. siamese encoder: both images as one batch of 2B
-        x = layers.standardize_images(jnp.concatenate([inputs["image1"], inputs["image2"]], axis=0))
-        feat = layers.Encoder(tuple(self.encoder_channels), name="encoder")(x)
+        x = standardize_images(jnp.concatenate([inputs["image1"], inputs["image2"]], axis=0))
+        feat = Encoder(tuple(self.encoder_channels), name="encoder")(x)
         desc = nn.Conv(self.descriptor_dim, (1, 1), name="descriptor")(feat)
         desc = desc / jnp.sqrt(jnp.sum(desc**2, axis=-1, keepdims=True) + 1e-12)
         score = nn.Conv(1, (1, 1), name="lap_score")(feat)
         desc1, desc2, score2 = desc[:b], desc[b:], score[b:]
 
         # LAP cells of image 2
-        cell_desc, cell_pos = layers.soft_location_pool(desc2, score2, STRIDE)
+        cell_desc, cell_pos = soft_location_pool(desc2, score2, STRIDE)
         cell_desc = cell_desc.reshape(b, n_grid, self.descriptor_dim)
         cell_pos = cell_pos.reshape(b, n_grid, 2)
 
         # keypoint descriptors of image 1
-        uv1 = layers.pixels_to_feature(pts1, STRIDE)
-        d1 = jax.vmap(layers.bilinear_sample)(desc1, uv1)
+        uv1 = pixels_to_feature(pts1, STRIDE)
+        d1 = jax.vmap(bilinear_sample)(desc1, uv1)
         d1 = d1 / jnp.sqrt(jnp.sum(d1**2, axis=-1, keepdims=True) + 1e-12)
 
         # coarse: correlation with the cells, soft-argmax over their LAP positions
@@ -237,18 +243,18 @@ class E2E(layers.W8ptHeadFields):
 
         # refinement: windowed soft-argmax on the stride-4 correlation
         s_r = jnp.exp(self.param("refine_log_inv_temp", _const(jnp.log(self.refine_inv_temperature)), ()))
-        uv_c = layers.pixels_to_feature(pts2_coarse, STRIDE)
+        uv_c = pixels_to_feature(pts2_coarse, STRIDE)
         radius = self.refine_window // 2
-        vals, uv_k = jax.vmap(lambda d, f, uv: layers.window_correlation(d, f, uv, radius))(
+        vals, uv_k = jax.vmap(lambda d, f, uv: window_correlation(d, f, uv, radius))(
             d1, desc2, uv_c
         )  # (B, N, K), (B, N, K, 2)
-        pts2 = layers.soft_argmax(s_r * vals, uv_k * STRIDE + (STRIDE - 1) / 2.0)
+        pts2 = soft_argmax(s_r * vals, uv_k * STRIDE + (STRIDE - 1) / 2.0)
 
         # 2. outlier rejection
-        p1n = layers.normalize_points(pts1, w, h)
-        p2n = layers.normalize_points(pts2, w, h)
+        p1n = normalize_points(pts1, w, h)
+        p2n = normalize_points(pts2, w, h)
         cn_in = jnp.concatenate([p1n, p2n, conf[..., None]], axis=-1)
-        logits = layers.PointCN(self.pointcn_channels, self.pointcn_blocks, self.cn_eps, name="pointcn")(cn_in)
+        logits = PointCN(self.pointcn_channels, self.pointcn_blocks, self.cn_eps, name="pointcn")(cn_in)
         weights = nn.relu(jnp.tanh(logits))
 
         # 3. F head
@@ -258,9 +264,9 @@ class E2E(layers.W8ptHeadFields):
                 r = prior_residuals(self.fc_init_F, pts1, pts2) / RESIDUAL_CLIP_PX  # in [-1, 1] as the rest
                 cols.append(weights[..., None] * r[..., None])
             fc_in = jnp.concatenate(cols, axis=-1).reshape(b, -1)
-            init = layers.fc_init_params(self.fc_init_F, self.fc_parametrization, w, h) if self.fc_init_F else None
-            head = layers.FCHead(tuple(self.fc_hidden), self.fc_parametrization, init, name="fc_head")
-            F = layers.fc_head_to_pixels(head(fc_in), w, h, self.fc_parametrization)
+            init = fc_init_params(self.fc_init_F, self.fc_parametrization, w, h) if self.fc_init_F else None
+            head = FCHead(tuple(self.fc_hidden), self.fc_parametrization, init, name="fc_head")
+            F = fc_head_to_pixels(head(fc_in), w, h, self.fc_parametrization)
             weights_final = weights
         else:
             F, weights_final = self.w8pt_head(pts1, pts2, weights, width=w, height=h)
