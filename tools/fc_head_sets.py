@@ -137,7 +137,7 @@ def virtual_points(pair: Pair, rng: np.random.Generator, grid: tuple[int, int] =
 
 
 def to_unit(size: Sequence[int]) -> np.ndarray:
-    """``T`` of ``models.layers.normalization_matrix``: pixels of a ``(W, H)`` image onto [-1, 1]² (float64)."""
+    """``T`` of ``models.coords.normalization_matrix``: pixels of a ``(W, H)`` image onto [-1, 1]² (float64)."""
     sx, sy = 2.0 / size[0], 2.0 / size[1]
     return np.array([[sx, 0.0, 0.5 * sx - 1.0], [0.0, sy, 0.5 * sy - 1.0], [0.0, 0.0, 1.0]])
 
