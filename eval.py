@@ -7,7 +7,7 @@
 Writes ``results.md``, ``results.json`` (every pair's metrics) and ``pictures/`` to ``--out``
 (default ``<workdir>/eval_<split or manifest name>``) and prints the tables. ``--workdir``
 defaults to ``runs/<config file name>``, as for train.py; a workdir without a checkpoint is
-evaluated with the non-learned rows only. See ``fmat_jax/evaluation.py`` for the rows and metrics.
+evaluated with the non-learned rows only. See ``fmat_jax/evaluation/`` for the rows and metrics.
 """
 
 from __future__ import annotations

@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         rows = []
         for pair, S1, S2, p1, p2, w, F_trained in cache:
             F = pred._to_original(np.asarray(fn(p1, p2, w, F_trained), np.float64), S1, S2)
-            rows.append(E.pair_metrics(E._checked(F, "", 0.0), pair, num_points))
+            rows.append(E.pair_metrics(E.checked_estimate(F, "", 0.0), pair, num_points))
         return E.aggregate_rows(rows)
 
     results = []

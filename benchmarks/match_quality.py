@@ -122,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
             r = baselines.estimate_from_matches(method, a, b, bc)
             ests[name] = (r.F if r.ok else None, r.reason)
         for name, (F, reason) in ests.items():
-            rows[name].append(E.pair_metrics(E._checked(F, reason, 0.0), pair, num_points))
+            rows[name].append(E.pair_metrics(E.checked_estimate(F, reason, 0.0), pair, num_points))
         if (i + 1) % 10 == 0:
             print(f"  {i + 1} pairs, {time.perf_counter() - t0:.0f} s", flush=True)
 

@@ -116,10 +116,10 @@ def main(argv: list[str] | None = None) -> int:
         inputs, S1, S2 = plain._inputs([pair.image1], [pair.image2])
         out = plain.forward(inputs)
         F = plain._to_original(out["F"][0], S1[0], S2[0])
-        rows[names[0]].append(E.pair_metrics(E._checked(F, "", 0.0), pair, num_points))
+        rows[names[0]].append(E.pair_metrics(E.checked_estimate(F, "", 0.0), pair, num_points))
         for name, pred in zip(names[1:], refined):
             F = pred._refined(out, 0, S1[0], S2[0], pair.image1, pair.image2)["F"]
-            rows[name].append(E.pair_metrics(E._checked(F, "", 0.0), pair, num_points))
+            rows[name].append(E.pair_metrics(E.checked_estimate(F, "", 0.0), pair, num_points))
         if args.control:
             p1, p2, _ = sift_matches(pair.image1, pair.image2, ratio=bc.ratio, max_features=bc.max_features,
                                      mutual=bc.mutual)
@@ -137,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
             for method in ("sift_ransac", "sift_magsac"):
                 for suffix, (a, b) in (("", (p1, p2)), ("+sub", (q1, q2))):
                     res = baselines.estimate_from_matches(method, a, b, bc)
-                    rows[method + suffix].append(E.pair_metrics(E._checked(res.F if res.ok else None, res.reason, 0.0),
+                    rows[method + suffix].append(E.pair_metrics(E.checked_estimate(res.F if res.ok else None, res.reason, 0.0),
                                                                 pair, num_points))
         if (i + 1) % 20 == 0:
             print(f"  {i + 1} pairs, {time.perf_counter() - t0:.0f} s", flush=True)

@@ -11,6 +11,7 @@ import os
 
 import ml_collections
 
+from fmat_jax.evaluation.settings import EVAL_DEFAULTS
 from fmat_jax.losses import LOSS_FIELDS
 from fmat_jax.models import default_model_config
 
@@ -148,40 +149,8 @@ def get_config(model: str = "e2e") -> ml_collections.ConfigDict:
     # show a progress bar
     t.progress = True
 
-    e = c.eval = ml_collections.ConfigDict()
-    # classical rows of the table (fmat_jax.baselines.METHODS)
-    e.classical = ("sift_8point", "sift_ransac", "sift_magsac", "poselib")
-    # extra trained runs to evaluate beside --workdir: "name=path" entries, or "name=path@HxW" to run
-    # a size-free model (E2E w8pt, SIFT+PointCN) at input HxW instead of its training size
-    e.checkpoints = ()
-    # split to evaluate ("test" by default)
-    e.split = "test"
-    # pairs to evaluate (0 = all of the split)
-    e.num_pairs = 0
-    # pairs drawn with epipolar-line pictures
-    e.num_pictures = 4
-    # RANSAC-family settings of the classical rows
-    e.ransac_threshold = 1.0
-    e.max_iters = 10000
-    # resolutions of the tables: "native" (images as stored) and/or "input" (resized to data.image_size)
-    e.resolutions = ("native", "input")
-    # add a "<run>+MAGSAC" row: the network's matches (weight > net_min_weight) fed to MAGSAC++
-    e.net_magsac = True
-    e.net_min_weight = 1e-3
-    # learned rows: batched throughput measured on stacks of up to this many same-size pairs
-    e.throughput_batch = 32
-    # ... capped per row: at most this many MiB of its largest per-pair tensor (an E2E model's match
-    # logits: 32 pairs on a stride-4 keypoint grid at 384x512 would need 4.5 GiB), and a stack its
-    # four timed calls run through in about this many seconds at its batch-1 latency (<= 0: no cap)
-    e.throughput_memory_mb = 4096
-    e.throughput_seconds = 60.0
-    # an interrupted evaluation continues from out_dir/partial.jsonl when run again unchanged
-    e.resume = True
-    # results.md / results.json: every method paired against this row on the same pairs (bootstrap
-    # intervals of each target column's difference and the fraction of resamples it wins;
-    # fmat_jax.compare); "" or 0 resamples: none
-    e.paired_reference = "sift_ransac"
-    e.paired_resamples = 2000
+    # every eval field with its default and a comment on it: fmat_jax/evaluation/settings.py
+    c.eval = ml_collections.ConfigDict(dict(EVAL_DEFAULTS))
     return c
 
 

@@ -25,12 +25,12 @@ def get_config():
     c.eval.checkpoints = (
         # the network alone: its own stride-8 keypoints and weighted 8-point head, then the card's
         # setting (stride-4 keypoint grid, consensus head)
-        "e2e_kitti_real=kitti?keypoint_stride=0&consensus_hypotheses=0",
-        "e2e_kitti_real_kp4+cons=kitti",
-        "sift_pointcn_kitti_real=kitti_sift_pointcn?consensus_hypotheses=0",
-        "sift_pointcn_kitti_real+cons=kitti_sift_pointcn",
+        {"name": "e2e_kitti_real", "path": "kitti", "options": {"keypoint_stride": 0, "consensus_hypotheses": 0}},
+        {"name": "e2e_kitti_real_kp4+cons", "path": "kitti"},
+        {"name": "sift_pointcn_kitti_real", "path": "kitti_sift_pointcn", "options": {"consensus_hypotheses": 0}},
+        {"name": "sift_pointcn_kitti_real+cons", "path": "kitti_sift_pointcn"},
         # trained on the synthetic world only: what real training adds
-        "quickstart_synthetic_only=quickstart",
+        {"name": "quickstart_synthetic_only", "path": "quickstart"},
     )
     # the test-time sub-pixel refinement row (classical ZNCC matching after the network, ~6 s a pair
     # here) is a second evaluation, configs/table_kitti_real_sub.py

@@ -12,13 +12,13 @@ refinement and 0.126 for SIFT + MAGSAC++).
 
 from configs import table_kitti_real
 
-SUBPIX = ("subpix_radius=7&subpix_search=3&subpix_min_score=0.7&subpix_min_matches=16&subpix_levels=-1"
-          "&subpix_threshold_px=1&subpix_min_sv_ratio=0.4")
+SUBPIX = {"subpix_radius": 7, "subpix_search": 3, "subpix_min_score": 0.7, "subpix_min_matches": 16,
+          "subpix_levels": -1, "subpix_threshold_px": 1, "subpix_min_sv_ratio": 0.4}
 
 
 def get_config():
     c = table_kitti_real.get_config()
-    c.eval.checkpoints = (f"e2e_kitti_real_kp4+cons+sub=kitti?{SUBPIX}",)
+    c.eval.checkpoints = ({"name": "e2e_kitti_real_kp4+cons+sub", "path": "kitti", "options": SUBPIX},)
     c.eval.classical = ("sift_ransac", "sift_magsac")
     c.eval.net_magsac = False
     c.eval.throughput_batch = 1

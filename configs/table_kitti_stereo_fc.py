@@ -35,7 +35,8 @@ RUNS = (
 def get_config():
     c = quickstart.get_config()
     # the w8pt network whose matcher and PointCN the E2E rows share
-    c.eval.checkpoints = tuple(f"{name}={path}" for name, path in RUNS) + ("e2e_w8pt_quickstart=quickstart",)
+    c.eval.checkpoints = tuple({"name": name, "path": path}
+                               for name, path in RUNS + (("e2e_w8pt_quickstart", "quickstart"),))
     c.eval.classical = ("sift_8point", "sift_ransac", "sift_magsac", "poselib")
     c.eval.resolutions = ("native",)
     c.eval.net_magsac = False

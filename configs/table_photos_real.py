@@ -20,10 +20,10 @@ def get_config():
     c.data.manifest_test = f"{r}/pairs.jsonl"
     c.data.image_size = (240, 320)
     c.eval.checkpoints = (
-        "e2e_photo_real_kp4+cons=photo",
-        "e2e_tum_real_kp4+cons=tum",
-        "kitti_sift_pointcn=kitti_sift_pointcn",
-        "quickstart_synthetic_only=quickstart",
+        {"name": "e2e_photo_real_kp4+cons", "path": "photo"},
+        {"name": "e2e_tum_real_kp4+cons", "path": "tum"},
+        {"name": "kitti_sift_pointcn", "path": "kitti_sift_pointcn"},
+        {"name": "quickstart_synthetic_only", "path": "quickstart"},
     )
     c.eval.resolutions = ("native",)
     c.eval.num_pictures = 3

@@ -18,10 +18,10 @@ def get_config():
     c.data.image_size = (240, 320)
     # shipped models by name; their cards' inference options (chosen on val) unless a row overrides them
     c.eval.checkpoints = (
-        "e2e_tum_real=tum?keypoint_stride=0&consensus_hypotheses=0",
-        "e2e_tum_real_kp4+cons=tum",
-        "kitti_sift_pointcn=kitti_sift_pointcn",
-        "quickstart_synthetic_only=quickstart",
+        {"name": "e2e_tum_real", "path": "tum", "options": {"keypoint_stride": 0, "consensus_hypotheses": 0}},
+        {"name": "e2e_tum_real_kp4+cons", "path": "tum"},
+        {"name": "kitti_sift_pointcn", "path": "kitti_sift_pointcn"},
+        {"name": "quickstart_synthetic_only", "path": "quickstart"},
     )
     c.eval.num_pictures = 3
     return c

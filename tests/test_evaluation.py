@@ -12,6 +12,9 @@ import numpy as np
 import pytest
 
 from fmat_jax import baselines, evaluation
+from fmat_jax.evaluation import prior as eval_prior
+from fmat_jax.evaluation import report
+from fmat_jax.evaluation.runs import RunEntry
 from fmat_jax.checkpoint import CheckpointStore
 from fmat_jax.data.manifest import PairRecord, write_manifest
 from fmat_jax.data.sources import load_splits
@@ -132,10 +135,10 @@ def test_prior_uses_the_train_split_only(monkeypatch, tiny_cache):
     splits = load_splits(c.data)
     base = evaluation.build_prior(c).F
     other_test = {**splits, "test": splits["train"][:2]}
-    monkeypatch.setattr(evaluation, "load_splits", lambda data_cfg: other_test)
+    monkeypatch.setattr(eval_prior, "load_splits", lambda data_cfg: other_test)
     np.testing.assert_array_equal(evaluation.build_prior(c).F, base)  # test split: no influence
     other_train = {**splits, "train": splits["test"]}  # other drives, other calibration
-    monkeypatch.setattr(evaluation, "load_splits", lambda data_cfg: other_train)
+    monkeypatch.setattr(eval_prior, "load_splits", lambda data_cfg: other_train)
     changed = evaluation.build_prior(c).F
     assert not np.allclose(changed, base, atol=1e-6)
 
@@ -283,7 +286,7 @@ def test_table_format_and_ablation_tables():
 def test_only_checkpoint_rows_without_a_workdir(tiny_run, tiny_cache, tmp_path):
     """eval.py --only_checkpoints: the rows come from eval.checkpoints alone (how scripts/paper.py builds a table)."""
     c = make_tiny_config(tiny_cache)
-    c.eval.checkpoints = (f"first={tiny_run}", f"second={tiny_run}")
+    c.eval.checkpoints = ({"name": "first", "path": str(tiny_run)}, {"name": "second", "path": str(tiny_run)})
     c.eval.classical = ()
     c.eval.net_magsac = False
     c.eval.num_pictures = 0
@@ -309,23 +312,51 @@ def test_eval_cli_only_checkpoints_needs_out():
 
 def test_checkpoint_entries_may_name_an_input_size(tiny_run, tiny_cache):
     c = make_tiny_config(tiny_cache)
-    c.eval.checkpoints = (f"own={tiny_run}", f"big={tiny_run}@64x192")
+    c.eval.checkpoints = ({"name": "own", "path": str(tiny_run)},
+                          {"name": "big", "path": str(tiny_run), "image_size": (64, 192)})
     runs, _ = evaluation.load_runs(c, None)
     assert [(n, p) for n, p, _ in runs] == [("own", str(tiny_run)), ("big", str(tiny_run))]
-    assert runs[0][2].image_size == tuple(c.data.image_size) and runs[1][2].image_size == (64, 192)
-    c.eval.checkpoints = (f"odd={tiny_run}@60x190",)
+    assert runs[0].predictor.image_size == tuple(c.data.image_size) and runs[1].predictor.image_size == (64, 192)
+    c.eval.checkpoints = ({"name": "odd", "path": str(tiny_run), "image_size": (60, 190)},)
+    with pytest.raises(ValueError, match=r"eval.checkpoints\[0\] \('odd'\) field 'image_size': .*multiples of 8"):
+        evaluation.load_runs(c, None)
+    c.eval.checkpoints = (f"odd={tiny_run}@60x190",)  # the text form: the same check
     with pytest.raises(ValueError, match="multiples of 8"):
         evaluation.load_runs(c, None)
 
 
 def test_checkpoint_entries_may_set_head_fields(tiny_run, tiny_cache):
     c = make_tiny_config(tiny_cache)
-    c.eval.checkpoints = (f"cons={tiny_run}@64x192?consensus_hypotheses=32&consensus_threshold_px=1.5",)
+    c.eval.checkpoints = ({"name": "cons", "path": str(tiny_run), "image_size": (64, 192),
+                           "options": {"consensus_hypotheses": 32, "consensus_threshold_px": 1.5}},)
     (name, path, pred), = evaluation.load_runs(c, None)[0]
     assert (name, path, pred.image_size) == ("cons", str(tiny_run), (64, 192))
     assert pred.model.consensus_hypotheses == 32 and pred.model.consensus_threshold_px == 1.5
+    assert pred.overrides == {"consensus_hypotheses": 32, "consensus_threshold_px": 1.5}
+    # the text form of the same entry loads the same run
+    c.eval.checkpoints = (f"cons={tiny_run}@64x192?consensus_hypotheses=32&consensus_threshold_px=1.5",)
+    (name2, path2, pred2), = evaluation.load_runs(c, None)[0]
+    assert (name2, path2, pred2.image_size, pred2.overrides) == (name, path, pred.image_size, pred.overrides)
+    c.eval.checkpoints = ({"name": "bad", "path": str(tiny_run), "options": {"descriptor_dim": 8}},)
+    with pytest.raises(ValueError, match=r"\('bad'\) field 'options': 'descriptor_dim' cannot be changed after training"):
+        evaluation.load_runs(c, None)
     c.eval.checkpoints = (f"bad={tiny_run}?descriptor_dim=8",)
-    with pytest.raises(ValueError, match="entry 'bad=.*'descriptor_dim' cannot be changed after training"):
+    with pytest.raises(ValueError, match="eval.checkpoints\\[0\\] 'bad=.*'descriptor_dim' cannot be changed after training"):
+        evaluation.load_runs(c, None)
+
+
+def test_a_bad_entry_fails_before_any_checkpoint_loads(tiny_cache, tmp_path):
+    """Every entry is checked before the first one loads: a bad last entry names itself, not a
+    missing checkpoint of the first."""
+    c = make_tiny_config(tiny_cache)
+    c.eval.checkpoints = ({"name": "a", "path": str(tmp_path / "missing")}, {"name": "b", "paht": "x"})
+    with pytest.raises(ValueError, match=r"eval.checkpoints\[1\] \('b'\): unknown field\(s\) \['paht'\]"):
+        evaluation.load_runs(c, None)
+    c.eval.checkpoints = ({"name": "a", "path": str(tmp_path / "missing")}, {"name": "a", "path": "quickstart"})
+    with pytest.raises(ValueError, match=r"run names must be unique, found \['a'\] more than once"):
+        evaluation.load_runs(c, None)
+    c.eval.checkpoints = ({"name": "a", "path": str(tmp_path / "missing")},)
+    with pytest.raises(FileNotFoundError):
         evaluation.load_runs(c, None)
 
 
@@ -356,7 +387,7 @@ def test_throughput_batch_is_capped_by_time(tiny_run, tiny_cache, tmp_path):
     """A row whose batch-1 latency would make the batched timing long is timed on a smaller stack,
     and the results say which (the default stack is all 4 same-size pairs: see the first test)."""
     c = make_tiny_config(tiny_cache)
-    c.eval.checkpoints = (f"tiny={tiny_run}",)
+    c.eval.checkpoints = ({"name": "tiny", "path": str(tiny_run)},)
     c.eval.classical = ()
     c.eval.net_magsac = False
     c.eval.num_pictures = 0
@@ -369,7 +400,7 @@ def test_throughput_batch_is_capped_by_time(tiny_run, tiny_cache, tmp_path):
 
 def _resume_config(tiny_run, tiny_cache):
     c = make_tiny_config(tiny_cache)
-    c.eval.checkpoints = (f"tiny={tiny_run}",)
+    c.eval.checkpoints = ({"name": "tiny", "path": str(tiny_run)},)
     c.eval.classical = ("sift_ransac",)
     c.eval.num_pictures = 0
     return c
@@ -380,7 +411,7 @@ def _without_times(results):
                   for name, m in r["methods"].items()} for res, r in results["resolutions"].items()}
 
 
-_LEARNED_RUN = evaluation._Learned.run  # before any test patches it
+_LEARNED_RUN = evaluation.LearnedMethod.run  # before any test patches it
 
 
 def _patch_learned_run(monkeypatch, stop_at=None):
@@ -394,7 +425,7 @@ def _patch_learned_run(monkeypatch, stop_at=None):
         computed.append(pair.index)
         return _LEARNED_RUN(self, pair)
 
-    monkeypatch.setattr(evaluation._Learned, "run", patched)
+    monkeypatch.setattr(evaluation.LearnedMethod, "run", patched)
     return computed
 
 
@@ -438,3 +469,130 @@ def test_a_changed_evaluation_does_not_resume(tiny_run, tiny_cache, tmp_path, mo
     computed = _patch_learned_run(monkeypatch)
     evaluation.evaluate(c, None, out_dir=tmp_path, progress=False, verbose=False)
     assert sorted(set(computed)) == [0, 1, 2, 3]
+
+
+# ----------------------------------------------------------------------------- run entries
+
+
+def test_run_entry_from_a_dict_and_from_its_text_form_agree():
+    text = RunEntry.parse("e2e@2x=runs/x@256x832?consensus_hypotheses=512&consensus_threshold_px=2&subpix_levels=-1")
+    entry = RunEntry.from_config({"name": "e2e@2x", "path": "runs/x", "image_size": (256, 832),
+                                  "options": {"consensus_hypotheses": 512, "consensus_threshold_px": 2,
+                                              "subpix_levels": -1}})
+    assert text == entry and entry.image_size == (256, 832) and entry.path == "runs/x"
+    assert RunEntry.from_config({"name": "a", "path": "p", "image_size": "64x96"}).image_size == (64, 96)
+    plain = RunEntry.from_config({"name": "a", "path": "p"})
+    assert (plain.image_size, plain.options) == (None, {}) and RunEntry.parse(" a = p ") == plain
+    assert RunEntry.from_config(plain) is plain
+    # a path with '@' but no size keeps it; the options are a copy, not the caller's dict
+    assert RunEntry.parse("a=runs/x@y").path == "runs/x@y"
+    options = {"keypoint_stride": 4}
+    entry = RunEntry("a", "p", options=options)
+    options["keypoint_stride"] = 2
+    assert entry.options == {"keypoint_stride": 4}
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        entry.name = "b"
+
+
+@pytest.mark.parametrize("value, message", [
+    ({"name": "a", "path": "p", "size": (64, 96)}, r"eval.checkpoints\[3\] \('a'\): unknown field\(s\) \['size'\]"),
+    ({"path": "p"}, r"eval.checkpoints\[3\]: missing field\(s\) \['name'\]"),
+    ({"name": "a"}, r"\('a'\): missing field\(s\) \['path'\]"),
+    ({"name": "", "path": "p"}, r"eval.checkpoints\[3\] field 'name': expected a non-empty string, found ''"),
+    ({"name": "a", "path": ""}, r"\('a'\) field 'path'"),
+    ({"name": "a", "path": "p", "image_size": (64, 90)}, r"\('a'\) field 'image_size': H and W must be .*64x90"),
+    ({"name": "a", "path": "p", "image_size": "big"}, r"\('a'\) field 'image_size': expected \(H, W\) or 'HxW'"),
+    ({"name": "a", "path": "p", "options": {"head": "fc"}}, r"\('a'\) field 'options': 'head' cannot be changed"),
+    ({"name": "a", "path": "p", "options": {"keypoint_stride": "4"}},
+     r"\('a'\) field 'options': keypoint_stride='4' is not a number or true/false"),
+    ({"name": "a", "path": "p", "options": "keypoint_stride=4"}, r"\('a'\) field 'options': expected a dict"),
+    (("a", "p"), r"eval.checkpoints\[3\]: expected a dict with fields \['name', 'path', 'image_size', 'options'\]"),
+    ("a", r"eval.checkpoints\[3\]: expected a dict or the text 'name=path'.*found 'a'"),
+    ("name", r"found 'name' \(on the command line, one dict entry needs a trailing comma"),
+    ("a=p?keypoint_stride", r"eval.checkpoints\[3\] 'a=p\?keypoint_stride': expected 'field=value' items"),
+])
+def test_bad_run_entries_are_refused_naming_the_entry_and_the_field(value, message):
+    with pytest.raises(ValueError, match=message):
+        RunEntry.from_config(value, "eval.checkpoints[3]")
+
+
+def test_run_entries_of_a_config(tiny_cache):
+    c = make_tiny_config(tiny_cache)
+    c.eval.checkpoints = ({"name": "a", "path": "p"}, "b=q@64x96")
+    assert evaluation.run_entries(c) == (RunEntry("a", "p"), RunEntry("b", "q", (64, 96)))
+    c.eval.checkpoints = ({"name": "a", "path": "p"}, "a=q")
+    with pytest.raises(ValueError, match=r"run names must be unique, found \['a'\] more than once"):
+        evaluation.run_entries(c)
+
+
+def test_the_command_line_carries_entries_as_dicts_or_text(tmp_path):
+    """``--config.eval.checkpoints=`` takes a tuple of dicts (ml_collections parses it with
+    ``ast.literal_eval``) and the text form; both give the same entries."""
+    from absl import flags
+    from ml_collections import config_flags
+
+    from conftest import ROOT
+
+    def parse(value):
+        fv = flags.FlagValues()
+        argv = ["eval.py", f"--config={ROOT / 'configs' / 'tiny.py'}", f"--config.eval.checkpoints={value}"]
+        # the override flags are defined from the command line being parsed (sys.argv unless given)
+        config_flags.DEFINE_config_file("config", None, flag_values=fv, lock_config=True, sys_argv=argv)
+        fv(argv)
+        return evaluation.run_entries(fv.config)
+
+    as_dicts = parse("({'name': 'a', 'path': 'runs/x', 'image_size': (64, 96), 'options': {'keypoint_stride': 4}},"
+                     "{'name': 'b', 'path': 'kitti'})")
+    assert as_dicts == (RunEntry("a", "runs/x", (64, 96), {"keypoint_stride": 4}), RunEntry("b", "kitti"))
+    assert parse("('a=runs/x@64x96?keypoint_stride=4','b=kitti')") == as_dicts
+    assert parse("()") == ()
+
+
+def test_every_config_declares_valid_entries_and_only_known_eval_fields():
+    """``configs/base.py`` builds ``eval`` from :data:`EVAL_DEFAULTS`; a field a config adds there
+    would be read by nothing, and a table config's entries must be valid before any run loads."""
+    import importlib
+
+    from conftest import ROOT
+
+    for path in sorted((ROOT / "configs").glob("*.py")):
+        if path.stem == "__init__":
+            continue
+        c = importlib.import_module(f"configs.{path.stem}").get_config()
+        assert set(c.eval) == set(evaluation.EVAL_DEFAULTS), path.name
+        entries = evaluation.run_entries(c)
+        if path.stem.startswith("table_"):
+            assert entries and all(isinstance(v, dict) for v in c.eval.checkpoints), path.name
+
+
+# ----------------------------------------------------------------------------- report
+
+
+def test_report_functions_are_pure(monkeypatch):
+    """``report`` reads nothing but its arguments: no file, no clock; it leaves its input as it
+    was and gives the same text for the same results."""
+    import builtins
+    import copy
+    import time
+
+    results = _fake_results(["sift_ransac", "e2e_kitti", "e2e_no_le", "PriorF", "GroundTruth"])
+    results["resolutions"]["native"]["margins"] = report.prior_margins(results["resolutions"]["native"]["methods"],
+                                                                        "PriorF")
+    before = copy.deepcopy(results)
+    first = report.format_tables(results)
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("report did I/O or read the clock")
+
+    for obj, name in ((builtins, "open"), (time, "time"), (time, "gmtime"), (time, "strftime"),
+                      (time, "perf_counter")):
+        monkeypatch.setattr(obj, name, refuse)
+    assert report.format_tables(results) == first
+    assert report.resolution_header("native", [((10, 10), (10, 10))] * 2, (96, 32)).startswith(
+        "images as stored: 10x10 (2 pairs)")
+    assert report.sizes_header([((4, 3), (4, 3)), ((4, 3), (8, 6))]) == "4x3 (1 pairs), 4x3 / 8x6 (1 pairs)"
+    margins = report.prior_margins(results["resolutions"]["native"]["methods"], "PriorF")
+    monkeypatch.undo()
+    assert results == before
+    assert set(margins) == {"e2e_kitti", "e2e_no_le"}  # the learned rows only
+    assert margins["e2e_kitti"]["delta_M_ED_median"] == 0.0
