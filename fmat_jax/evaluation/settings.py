@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import types
 from typing import Any
 
 import ml_collections
@@ -14,9 +15,9 @@ __all__ = ["RESOLUTIONS", "EVAL_DEFAULTS", "ROW_FREE_SETTINGS", "eval_settings",
 
 RESOLUTIONS = ("native", "input")
 
-#: every ``config.eval`` field with its default (``configs/base.py``: ``c.eval`` is built from it;
-#: a config that lacks a field gets its default here too)
-EVAL_DEFAULTS = {
+#: every ``config.eval`` field with its default, read-only (``configs/base.py``: ``c.eval`` is built
+#: from it; a config that lacks a field gets its default here too)
+EVAL_DEFAULTS = types.MappingProxyType({
     # classical rows of the table (fmat_jax.baselines.METHODS)
     "classical": ("sift_8point", "sift_ransac", "sift_magsac", "poselib"),
     # extra trained runs to evaluate beside --workdir: entries {"name": ..., "path": ...} with optional
@@ -52,7 +53,7 @@ EVAL_DEFAULTS = {
     # fmat_jax.compare); "" or 0 resamples: none
     "paired_reference": "sift_ransac",
     "paired_resamples": 2000,
-}
+})
 
 #: settings that change no per-pair row: a resumed evaluation may differ in them
 ROW_FREE_SETTINGS = ("num_pictures", "throughput_batch", "throughput_memory_mb", "throughput_seconds", "resume",
