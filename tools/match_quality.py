@@ -89,7 +89,7 @@ def score_pair(pred, pair, bc, num_points: int) -> tuple[dict[str, dict], dict[s
         r = baselines.estimate_from_matches(method, a, b, bc)
         ests[name] = (r.F if r.ok else None, r.reason)
     for name, (F, reason) in ests.items():
-        rows[name] = E.pair_metrics(E._checked(F, reason, 0.0), pair, num_points)
+        rows[name] = E.pair_metrics(E.checked_estimate(F, reason, 0.0), pair, num_points)
     return stats, rows
 
 

@@ -96,7 +96,7 @@ def sift_control_rows(pair, bc, s0: dict, refine_jit, num_points: int) -> dict[s
     for method in ("sift_ransac", "sift_magsac"):
         for suffix, (a, b) in (("", (p1, p2)), ("+sub", (q1, q2))):
             res = baselines.estimate_from_matches(method, a, b, bc)
-            rows[method + suffix] = E.pair_metrics(E._checked(res.F if res.ok else None, res.reason, 0.0),
+            rows[method + suffix] = E.pair_metrics(E.checked_estimate(res.F if res.ok else None, res.reason, 0.0),
                                                    pair, num_points)
     return rows
 
@@ -145,10 +145,10 @@ def main(argv: list[str] | None = None) -> int:
         inputs, S1, S2 = plain._inputs([pair.image1], [pair.image2])
         out = plain.forward(inputs)
         F = plain._to_original(out["F"][0], S1[0], S2[0])
-        rows[names[0]].append(E.pair_metrics(E._checked(F, "", 0.0), pair, num_points))
+        rows[names[0]].append(E.pair_metrics(E.checked_estimate(F, "", 0.0), pair, num_points))
         for name, pred in zip(names[1:], refined):
             F = pred._refined(out, 0, S1[0], S2[0], pair.image1, pair.image2)["F"]
-            rows[name].append(E.pair_metrics(E._checked(F, "", 0.0), pair, num_points))
+            rows[name].append(E.pair_metrics(E.checked_estimate(F, "", 0.0), pair, num_points))
         if args.control:
             for name, row in sift_control_rows(pair, bc, settings[0], refine_jit, num_points).items():
                 rows[name].append(row)
