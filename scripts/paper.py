@@ -87,6 +87,20 @@ def evaluated_rows(results_json: Path) -> set[str]:
         return set()
 
 
+def py_literal(value) -> str:
+    """``value`` (dicts, tuples, lists, strings, numbers, bools) as a Python literal with double-quoted
+    strings, so that a shell-quoted command line stays readable (``ast.literal_eval`` reads it back)."""
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{py_literal(k)}: {py_literal(v)}" for k, v in value.items()) + "}"
+    if isinstance(value, (tuple, list)):
+        inner = ", ".join(py_literal(v) for v in value)
+        return f"({inner},)" if isinstance(value, tuple) and len(value) == 1 else (
+            f"({inner})" if isinstance(value, tuple) else f"[{inner}]")
+    return repr(value)
+
+
 class Runner:
     """Runs (or, ``dry_run``, prints) the ``train.py`` / ``eval.py`` commands of the tables; ``log``
     keeps each command's time."""
@@ -114,7 +128,7 @@ class Runner:
                  *_flags(TABLES[table].train_overrides(row))])
         return wd
 
-    def evaluate(self, config: str, out: Path, checkpoints: list[tuple[str, Path]], overrides: dict,
+    def evaluate(self, config: str, out: Path, checkpoints: list[tuple[str, Path | dict]], overrides: dict,
                  manifest: Path | None = None, classical: bool = True) -> None:
         rj = ROOT / out / "results.json"
         if rj.is_file() and not self.reeval:
@@ -124,7 +138,8 @@ class Runner:
                 print(f"[paper] {out}: evaluated already (--reeval to redo)", flush=True)
                 return
             print(f"[paper] {out}: rows {missing} are not in its results.json: evaluating again", flush=True)
-        ck = "(" + ",".join(f"'{n}={p}'" for n, p in checkpoints) + ",)"
+        # eval.checkpoints entries as dicts (ml_collections reads the tuple with ast.literal_eval)
+        ck = py_literal(tuple({"name": n, **(e if isinstance(e, dict) else {"path": str(e)})} for n, e in checkpoints))
         if not checkpoints:
             print(f"[paper] {out}: no trained run to evaluate, skipped", flush=True)
             return

@@ -98,8 +98,8 @@ def test_rows_trains_only_what_the_rows_need(paper, capsys, monkeypatch, tmp_pat
     assert trained == ["runs/paper/tum/e2e_w8pt", "runs/paper/tum/deepf"]
     (evaluation,) = [line for line in out.splitlines() if " eval.py " in line]
     assert "--out=runs/paper/tum/eval_rows" in evaluation and "eval.classical" not in evaluation
-    assert "'e2e_w8pt+cons=runs/paper/tum/e2e_w8pt?consensus_hypotheses=512" in evaluation
-    assert "'deepf=runs/paper/tum/deepf'" in evaluation and "'e2e_w8pt=" not in evaluation
+    assert '{"name": "e2e_w8pt+cons", "path": "runs/paper/tum/e2e_w8pt", "options": {"consensus_hypotheses": 512' in evaluation
+    assert '{"name": "deepf", "path": "runs/paper/tum/deepf"}' in evaluation and '"name": "e2e_w8pt",' not in evaluation
     for bad in (["tum", "--rows", "e2e_w8pt_ft3x"], ["tum", "report", "--rows", "e2e"], ["tum", "--rows", ","]):
         with pytest.raises(SystemExit):
             paper.main([*bad, "--dry_run"])
@@ -224,10 +224,10 @@ def test_report_from_a_finished_eval(paper, tmp_path):
 def test_eval_rows_follow_their_run_and_parse_as_eval_entries(paper):
     """Every eval-only row of every table follows its trained row, names that row's run (at the
     scaled input size for a size factor) and carries its head fields as eval.py reads them."""
-    from fmat_jax.predict import parse_overrides
+    from fmat_jax.evaluation import RunEntry
 
     rows = dict(paper.TABLES["stereo"].eval_rows())
-    assert rows["e2e_w8pt@2x"] == "runs/paper/stereo/e2e_w8pt@256x832"
+    assert rows["e2e_w8pt@2x"] == {"path": "runs/paper/stereo/e2e_w8pt", "image_size": (256, 832)}
     assert list(rows)[:4] == ["e2e_w8pt", "e2e_w8pt@2x", "e2e_w8pt+cons", "e2e_w8pt_ft2x"]
     for name, table in paper.TABLES.items():
         names = [n for n, _ in table.eval_rows()]
@@ -235,13 +235,14 @@ def test_eval_rows_follow_their_run_and_parse_as_eval_entries(paper):
         for row, entry in table.eval_rows():
             src = table.source_row(row)
             assert names.index(src) <= names.index(row) and table.rows_needed([row])[-1] == src
-            path, _, query = entry.partition("?")
+            parsed = RunEntry.from_config({"name": row, **entry})
             if row in table.steps:
-                assert entry == f"runs/paper/{name}/{row}"
+                assert entry == {"path": f"runs/paper/{name}/{row}"}
                 continue
             spec = table.test_time_rows[row]
-            size = "" if spec.factor == 1 else "@{}x{}".format(*table.input_size(spec.factor))
-            assert path == f"runs/paper/{name}/{src}{size}" and parse_overrides(query) == spec.head, (name, row)
+            size = None if spec.factor == 1 else tuple(table.input_size(spec.factor))
+            assert parsed.path == f"runs/paper/{name}/{src}" and parsed.image_size == size, (name, row)
+            assert dict(parsed.options) == spec.head, (name, row)
     assert paper.TABLES["tum"].source_row("e2e_w8pt_long_ft2x_cons_kp4+sub_tau1_sv") == "e2e_w8pt_long_ft2x_cons"
     assert paper.TABLES["tum"].source_row("deepf") == "deepf"
 

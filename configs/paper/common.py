@@ -243,19 +243,20 @@ class Table:
         rows = self.test_time_rows
         return rows[name].source if name in rows else name
 
-    def eval_rows(self) -> list[tuple[str, str]]:
-        """``(name, checkpoint entry)`` of every learned row (test-time rows after their run)."""
+    def eval_rows(self) -> list[tuple[str, dict]]:
+        """``(name, entry)`` of every learned row (test-time rows after their run): ``entry`` is an
+        ``eval.checkpoints`` entry without its name (``path``, and ``image_size`` / ``options``
+        where a test-time row sets them)."""
         rows = []
         for row in self.steps:
-            rows.append((row, str(run_dir(self.name, row))))
+            rows.append((row, {"path": str(run_dir(self.name, row))}))
             for name, tt in self.test_time_rows.items():
                 if tt.source == row:
-                    entry = str(run_dir(self.name, row))
+                    entry = {"path": str(run_dir(self.name, row))}
                     if tt.factor != 1:
-                        h, w = self.input_size(tt.factor)
-                        entry += f"@{h}x{w}"
+                        entry["image_size"] = tuple(self.input_size(tt.factor))
                     if tt.head:
-                        entry += "?" + "&".join(f"{k}={v}" for k, v in tt.head.items())
+                        entry["options"] = dict(tt.head)
                     rows.append((name, entry))
         return rows
 
