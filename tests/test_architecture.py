@@ -124,6 +124,27 @@ def test_the_tables_cover_the_package_scripts_and_benchmarks():
     assert {"train.py", "eval.py"} <= set(rows)
 
 
+def imports_of(root: Path, relpath: str, top: str) -> bool:
+    """Whether the file imports the top-level package ``top`` (``import top.x``, ``from top import x``)."""
+    tree = ast.parse((root / relpath).read_text(), filename=relpath)
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import) and any(a.name.split(".")[0] == top for a in node.names):
+            return True
+        if isinstance(node, ast.ImportFrom) and not node.level and (node.module or "").split(".")[0] == top:
+            return True
+    return False
+
+
+def test_orbax_is_imported_by_one_module_only():
+    assert sorted(p for p in tree_modules(ROOT) if imports_of(ROOT, p, "orbax")) == ["fmat_jax/checkpoint/orbax_io.py"]
+
+
+def test_the_import_finder_sees_both_forms(tmp_path):
+    _write(tmp_path, {"a.py": "def f():\n    import orbax.checkpoint as ocp\n", "b.py": "from orbax import checkpoint\n",
+                      "c.py": "from . import orbax\nimport orbaxish\n"})
+    assert [imports_of(tmp_path, f, "orbax") for f in ("a.py", "b.py", "c.py")] == [True, True, False]
+
+
 # ---------------------------------------------------------------------------- the checker itself
 
 
