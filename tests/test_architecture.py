@@ -136,11 +136,13 @@ def imports_of(root: Path, relpath: str, top: str) -> bool:
 
 
 def test_orbax_is_imported_by_one_module_only():
-    assert sorted(p for p in tree_modules(ROOT) if imports_of(ROOT, p, "orbax")) == ["fmat_jax/checkpoint/orbax_io.py"]
+    importers = sorted(p for p in tree_modules(ROOT) if imports_of(ROOT, p, "orbax"))
+    assert importers == ["fmat_jax/checkpoint/orbax_io.py"]
 
 
 def test_the_import_finder_sees_both_forms(tmp_path):
-    _write(tmp_path, {"a.py": "def f():\n    import orbax.checkpoint as ocp\n", "b.py": "from orbax import checkpoint\n",
+    _write(tmp_path, {"a.py": "def f():\n    import orbax.checkpoint as ocp\n",
+                      "b.py": "from orbax import checkpoint\n",
                       "c.py": "from . import orbax\nimport orbaxish\n"})
     assert [imports_of(tmp_path, f, "orbax") for f in ("a.py", "b.py", "c.py")] == [True, True, False]
 

@@ -25,7 +25,7 @@ from conftest import make_tiny_config
 from fmat_jax import train_lib
 from fmat_jax.checkpoint import CheckpointError, restore_for_inference
 from fmat_jax.data.sources import load_splits
-from fmat_jax.models import build_model, tiny_model_config
+from fmat_jax.models import build_model, init_params, tiny_model_config
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -219,7 +219,7 @@ def test_a_second_writer_is_refused_and_a_stale_lock_taken_over(tmp_path, tiny_c
         assert sorted(p.name for p in workdir.iterdir()) == ["train.lock"]  # nothing else written
     assert not (workdir / "train.lock").exists()
     # a holder killed with SIGKILL leaves its lock file behind: stale, taken over
-    code = ("import sys, time; from fmat_jax.train_lib import WorkdirLock\n"
+    code = ("import sys, time; from fmat_jax.workdir import WorkdirLock\n"
             "WorkdirLock(sys.argv[1]).acquire(); print('HELD', flush=True); time.sleep(120)")
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT))
     proc = subprocess.Popen([sys.executable, "-c", code, str(workdir)], stdout=subprocess.PIPE, text=True, env=env)
@@ -404,7 +404,7 @@ def test_trainable_names_checked_and_init_from_fills_the_trainable_head(tmp_path
     with pytest.raises(ValueError, match=r"train.trainable: \['fc_haed'\].*fc_head"):
         train_lib.check_config(bad)
     model = build_model(fc.model)
-    like = jax.device_get(train_lib.init_params(model, jax.random.PRNGKey(1), tuple(fc.data.image_size)))
+    like = jax.device_get(init_params(model, jax.random.PRNGKey(1), tuple(fc.data.image_size)))
     # without the head among the trainable modules, the w8pt run does not fit an fc model
     with pytest.raises(ValueError, match="init_from.*do not fit"):
         train_lib.init_params_from(str(w8pt), like)
