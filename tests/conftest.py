@@ -1,8 +1,15 @@
-"""Shared fixtures: a tiny rendered synthetic dataset and the tiny config pointing at it."""
+"""Shared fixtures (a tiny rendered synthetic dataset, the tiny config pointing at it, one tiny
+trained run) and the one place that marks integration tests.
+
+A test is an ``integration`` test when it starts a subprocess, trains, or runs a whole evaluation
+(see :data:`INTEGRATION_CALLS` and :data:`INTEGRATION_FIXTURES`): ``pytest -m "not integration"``
+is the quick loop over the units, the plain ``pytest`` (CI) runs both.
+"""
 
 from __future__ import annotations
 
 import importlib.util
+import inspect
 import sys
 from pathlib import Path
 
@@ -40,3 +47,36 @@ def load_script(relpath: str, name: str):
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+# calls in a test's body, and fixtures it uses, that make it an integration test
+INTEGRATION_CALLS = ("subprocess.run(", "subprocess.Popen(", "train_and_evaluate(", "evaluation.evaluate(",
+                     "paper.main(")
+INTEGRATION_FIXTURES = ("tiny_trained_run", "evaluated")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Mark the integration tests (see the module docstring), from each test's source and fixtures."""
+    for item in items:
+        fn = getattr(item, "function", None)
+        try:
+            src = inspect.getsource(fn) if fn is not None else ""
+        except (OSError, TypeError):
+            src = ""
+        if any(c in src for c in INTEGRATION_CALLS) or set(getattr(item, "fixturenames", ())) & set(INTEGRATION_FIXTURES):
+            item.add_marker(pytest.mark.integration)
+
+
+@pytest.fixture(scope="session")
+def tiny_trained_run(tmp_path_factory, tiny_cache):
+    """``(workdir, config)`` of one tiny training run (2 steps), shared by every test that needs a
+    trained run on disk (one per test worker)."""
+    from fmat_jax import train_lib
+
+    c = make_tiny_config(tiny_cache)
+    c.train.num_steps = 2
+    c.train.eval_every = 2
+    c.train.checkpoint_every = 2
+    workdir = tmp_path_factory.mktemp("trained_run")
+    train_lib.train_and_evaluate(c, workdir)
+    return workdir, c

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import ast
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -221,3 +223,19 @@ def test_malformed_rows_are_refused_with_their_line():
         module_rows(_doc("| `a.py` | x | – |", "| a.py | x | – |"), where="doc.md")
     with pytest.raises(ValueError, match=r"doc.md:7: a.py is named twice \(first on line 5\)"):
         module_rows(_doc("| `a.py` | x | – |", "| `b.py` | x | – |", "| `a.py` | y | – |"), where="doc.md")
+
+
+def test_integration_marker_follows_the_tests_source(tmp_path):
+    """conftest marks a test ``integration`` when its body starts a subprocess or trains, or it
+    uses a trained-run fixture; other tests stay in the quick loop (``-m "not integration"``)."""
+    (tmp_path / "conftest.py").write_text((ROOT / "tests" / "conftest.py").read_text())
+    (tmp_path / "test_fake.py").write_text(
+        "import subprocess, sys\n\n"
+        "def test_unit():\n    assert 1 + 1 == 2\n\n"
+        "def test_runs_a_process():\n    subprocess.run([sys.executable, '-c', 'pass'], check=True)\n\n"
+        "def test_uses_the_trained_run(tiny_trained_run):\n    pass\n")
+    res = subprocess.run([sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", "no:cacheprovider",
+                          "-m", "integration", str(tmp_path)], capture_output=True, text=True, cwd=tmp_path,
+                         timeout=120)
+    found = {line.split("::")[-1] for line in res.stdout.splitlines() if "::" in line}
+    assert found == {"test_runs_a_process", "test_uses_the_trained_run"}, res.stdout + res.stderr
