@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     records = E.load_eval_records(cfg, args.manifest, num_pairs=args.num_pairs)
     num_points = int(cfg.data.num_points)
     bc = E.classical_config(cfg)  # the classical rows' settings, as eval.py runs them
-    refined = pred.subpix["subpix_radius"] > 0
+    refined = pred.options.refines
     where = args.manifest or f"split {args.split!r} of {args.preset} (seed {args.seed})"
     print(f"{args.run} ({'with' if refined else 'without'} the refinement) on {len(records)} pairs of {where}",
           flush=True)
@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
         p2 = transform_points_np(np.linalg.inv(S2[0]), np.asarray(out["pts2"][0], np.float64))
         w_net = np.asarray(out["weights"][0])
         if refined:
-            res = pred._refined(out, 0, S1[0], S2[0], pair.image1, pair.image2)
+            res = pred.estimate(out, 0, S1[0], S2[0], pair.image1, pair.image2)
         else:
             res = {"F": pred._to_original(out["F"][0], S1[0], S2[0]), "pts1": p1, "pts2": p2,
                    "weights": np.asarray(out.get("weights_final", out["weights"])[0], np.float64)}

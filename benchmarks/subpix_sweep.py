@@ -3,7 +3,7 @@
 The refinement (``fmat_jax.subpixel``, predictor overrides ``subpix_*``) has no parameters, so
 its settings can be chosen after training. This script runs the network once per pair, then for
 each setting ``radius:search:min_score`` the predictor's own refinement + F head on those
-outputs (``Predictor._refined``, exactly what ``predict`` does with the overrides), and scores
+outputs (``Predictor.estimate``, exactly what ``predict`` does with the overrides), and scores
 it with ``fmat_jax.evaluation.pair_metrics`` at native size. It prints one row per setting and
 names the one with the lowest median M_ED. Use the ``val`` split: choosing on ``test`` would
 tune on the numbers being reported.
@@ -101,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.control:
         from fmat_jax import subpixel
         from fmat_jax.data.features import sift_matches
-        from fmat_jax.predict import _gray
+        from fmat_jax.predict import gray_image
 
         refine_jit = jax.jit(subpixel.refine_matches, static_argnames=("radius", "search"))
         bc = E.classical_config(cfg)  # the classical rows' settings, as eval.py runs them
@@ -118,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         F = plain._to_original(out["F"][0], S1[0], S2[0])
         rows[names[0]].append(E.pair_metrics(E._checked(F, "", 0.0), pair, num_points))
         for name, pred in zip(names[1:], refined):
-            F = pred._refined(out, 0, S1[0], S2[0], pair.image1, pair.image2)["F"]
+            F = pred.estimate(out, 0, S1[0], S2[0], pair.image1, pair.image2)["F"]
             rows[name].append(E.pair_metrics(E._checked(F, "", 0.0), pair, num_points))
         if args.control:
             p1, p2, _ = sift_matches(pair.image1, pair.image2, ratio=bc.ratio, max_features=bc.max_features,
@@ -128,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
                 k = subpixel.padded_size(n)
                 pad = lambda p: np.float32(np.concatenate([p, np.repeat(p[:1], k - n, axis=0)]))
                 q2, score, valid = (np.asarray(v)[:n] for v in refine_jit(
-                    _gray(pair.image1, "image1"), _gray(pair.image2, "image2"), pad(p1), pad(p2),
+                    gray_image(pair.image1, "image1"), gray_image(pair.image2, "image2"), pad(p1), pad(p2),
                     radius=s0["subpix_radius"], search=s0["subpix_search"]))
                 keep = np.asarray(subpixel.match_gate(score, valid, s0["subpix_min_score"])) > 0
                 q1, q2 = p1[keep], np.asarray(q2, np.float64)[keep]

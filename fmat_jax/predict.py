@@ -8,30 +8,35 @@ Images may be any size, grayscale ``(H, W)`` or colour ``(H, W, 3)`` (BGR, as Op
 them), uint8 or float in ``[0, 1]``. They are converted and resized on the host exactly as in
 training (``cv2.INTER_AREA`` to the model input); the network runs in one jitted function of
 the fixed model input, so it compiles once whatever the image sizes are; the estimate is mapped
-back to the pixels of the images given (``F = S2ᵀ F' S1``) and max-abs normalized.
+back to the pixels of the images given (``F = S2ᵀ F' S1``) and max-abs normalized. How the network
+runs (its F head's parameter-free fields, the keypoint grid, the sub-pixel refinement of
+:func:`fmat_jax.subpixel.reestimate`) is an :class:`fmat_jax.inference.InferenceOptions`.
 """
 
 from __future__ import annotations
 
+import copy
 import logging
-import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
 from fmat_jax.checkpoint import restore_for_inference
-from fmat_jax import geometry, subpixel
+from fmat_jax import subpixel
 from fmat_jax.data.npgeom import normalize_maxabs_np, resize_matrix_np, transform_points_np
+from fmat_jax.inference import (INFERENCE_FIELDS, KEYPOINT_DEFAULTS, SUBPIX_DEFAULTS, InferenceOptions, head_fields,
+                                parse_overrides)
 from fmat_jax.models import build_model, layers
 from fmat_jax.models.e2e import CELL
 
-__all__ = ["Predictor", "load_predictor", "preprocess_image", "INFERENCE_FIELDS", "SUBPIX_DEFAULTS",
-           "KEYPOINT_DEFAULTS", "keypoint_grid", "parse_overrides", "effective_matches", "MIN_EFFECTIVE_MATCHES"]
+# INFERENCE_FIELDS, SUBPIX_DEFAULTS, KEYPOINT_DEFAULTS and parse_overrides: fmat_jax.inference's, named here too
+__all__ = ["Predictor", "load_predictor", "preprocess_image", "gray_image", "InferenceOptions", "INFERENCE_FIELDS",
+           "SUBPIX_DEFAULTS", "KEYPOINT_DEFAULTS", "keypoint_grid", "parse_overrides", "effective_matches",
+           "MIN_EFFECTIVE_MATCHES"]
 
 log = logging.getLogger(__name__)
 
@@ -48,33 +53,6 @@ def effective_matches(weights: Any) -> float:
     w = np.clip(np.asarray(weights, np.float64).reshape(-1), 0.0, None)
     s2 = float(np.sum(w * w))
     return float(np.sum(w) ** 2 / s2) if s2 > 0 else 0.0
-
-# test-time sub-pixel refinement of the matches on the images as given (fmat_jax.subpixel), off by
-# default: ``subpix_radius > 0`` refines every weighted match in a (2r+1)² ZNCC patch within
-# ±``subpix_search`` px, gates the weights by ZNCC > ``subpix_min_score``, and runs the F head again
-# on the refined matches in the images' pixels (E2E with the w8pt head and SIFT + PointCN only).
-# Where fewer than ``subpix_min_matches`` weighted matches pass the gate (e.g. a blurred pair whose
-# patches all correlate poorly) the network's own estimate is kept: an F from fewer than 8
-# matches is arbitrary, and 16 (two minimal sets) leaves the consensus head a choice
-# Images much larger than the network's input are refined coarse to fine: ``subpix_levels`` 2×
-# pyramid levels first (-1: ``subpixel.pyramid_levels`` of the resize, the coarsest level no coarser
-# than the input; 0 for 640×480 at 384×512, 1 for 1536×1024 at 384×512). The F head on the refined
-# matches scores them at ``subpix_threshold_px`` image pixels (0: the model's
-# ``consensus_threshold_px`` times the resize, as for the unrefined matches). A refined F whose
-# ``geometry.singular_value_ratio`` is under ``subpix_min_sv_ratio`` (near rank 1: fitted to matches
-# near one line) also falls back to the network's estimate (0: no such test)
-SUBPIX_DEFAULTS = {"subpix_radius": 0, "subpix_search": 3, "subpix_min_score": 0.7, "subpix_min_matches": 16,
-                   "subpix_levels": -1, "subpix_threshold_px": 0.0, "subpix_min_sv_ratio": 0.0}
-# where the E2E network looks for matches: ``keypoint_stride`` 0 = its own keypoints (the centres of
-# the stride-8 cells, ``H W / 64`` of them); s > 0 = a grid of every s-th pixel at
-# ``(s j + (s - 1)/2, s i + (s - 1)/2)`` of the model input (``keypoint_grid``), given as ``query1`` (the descriptors of
-# image 1 are sampled there; s = 8 is the own grid again, s = 4 four times as many matches). Only for
-# e2e with the w8pt head (the fc head's flatten fixes the count to the grid's).
-KEYPOINT_DEFAULTS = {"keypoint_stride": 0}
-# fields that change only parameter-free inference steps, so a trained checkpoint can be run with
-# other values (``load_predictor(overrides=...)``, eval entries ``name=path?field=value``): the
-# w8pt / consensus F head's model fields, the keypoint grid and the sub-pixel refinement above
-INFERENCE_FIELDS = layers.W8PT_HEAD_FIELDS + tuple(KEYPOINT_DEFAULTS) + tuple(SUBPIX_DEFAULTS)
 
 
 def _as_image(img: Any, name: str) -> np.ndarray:
@@ -94,8 +72,13 @@ def _as_image(img: Any, name: str) -> np.ndarray:
     return a
 
 
-def _gray(img: Any, name: str) -> np.ndarray:
-    """Gray float32 ``(H, W)`` in [0, 1] at the image's own size."""
+def gray_image(img: Any, name: str = "image") -> np.ndarray:
+    """Gray float32 ``(H, W)`` in [0, 1] at the image's own size (an image as :class:`Predictor` takes it).
+
+    Raises:
+      ValueError: not an image of 1, 3 or 4 channels, empty, or pixels outside uint8, uint16 or float
+        in ``[0, 1]``, naming ``name``.
+    """
     import cv2
 
     from fmat_jax.data.features import to_float_gray
@@ -115,7 +98,7 @@ def preprocess_image(img: Any, image_size: Sequence[int], name: str = "image") -
     from fmat_jax.data.features import resize_gray
 
     H, W = (int(v) for v in image_size)
-    f = _gray(img, name)
+    f = gray_image(img, name)
     size = (f.shape[1], f.shape[0])
     return resize_gray(f, W, H), resize_matrix_np(size, (W, H))
 
@@ -127,13 +110,30 @@ class Predictor:
       config: the run's config (``ConfigDict``).
       image_size: model input ``(H, W)``.
       step: the checkpoint step.
-      overrides: the head fields set at load time (``load_predictor(overrides=...)``), else ``{}``.
+      options: the :class:`~fmat_jax.inference.InferenceOptions` it runs with.
+      overrides: the options set at load time as given (``load_predictor(overrides=...)``; for an
+        ``InferenceOptions``, its :meth:`~fmat_jax.inference.InferenceOptions.as_overrides`), else ``{}``.
     """
 
     def __init__(self, params: Any, config: ml_collections.ConfigDict, step: int | None = None,
-                 overrides: dict[str, Any] | None = None):
+                 overrides: Mapping[str, Any] | InferenceOptions | None = None, *, where: str = "Predictor"):
+        """``config``'s model runs with the head fields of ``overrides`` (a copy of ``config`` is changed).
+
+        Raises:
+          ValueError: bad ``overrides`` (:meth:`InferenceOptions.from_overrides`) or options the
+            model cannot run (:meth:`InferenceOptions.check_model`), naming ``where``.
+        """
+        if isinstance(overrides, InferenceOptions):
+            self.options, self.overrides = overrides, overrides.as_overrides()
+        else:
+            self.overrides = dict(overrides or {})
+            self.options = InferenceOptions.from_overrides(self.overrides, where)
+        self.options.check_model(config.model, config.data.image_size, where)
+        if self.options.head_overrides():
+            config = copy.deepcopy(config)
+            for key, value in self.options.head_overrides().items():
+                config.model[key] = value
         self.config = config
-        self.overrides = dict(overrides or {})
         self.params = params
         self.step = step
         self.model = build_model(config.model)
@@ -141,16 +141,16 @@ class Predictor:
         self.image_size = tuple(int(v) for v in config.data.image_size)
         self.num_sift = int(config.data.num_sift)
         self._forward = jax.jit(lambda p, inputs: self.model.apply({"params": p}, inputs))
-        self.subpix = {k: self.overrides.get(k, v) for k, v in SUBPIX_DEFAULTS.items()}
-        _check_subpix(self.subpix, config.model)
-        self._query1 = _check_keypoint_stride(self.overrides.get("keypoint_stride", KEYPOINT_DEFAULTS["keypoint_stride"]),
-                                              config.model, self.image_size)
-        self._refined_head = jax.jit(self._refined_head_fn, static_argnames=("width", "height", "threshold", "levels"))
+        self._input_shapes: set[tuple] = set()  # what _forward was called with: one compile each
+        stride = self.options.keypoint_stride
+        self._query1 = keypoint_grid(*self.image_size, stride) if stride else None
 
     # -- the network on model-input tensors ---------------------------------------------------
 
     def forward(self, inputs: dict[str, Any]) -> dict[str, np.ndarray]:
         """Raw model outputs (model-input pixels) for a batch dict of model inputs."""
+        self._input_shapes.add(tuple((k, np.shape(v), str(v.dtype if hasattr(v, "dtype") else np.asarray(v).dtype))
+                                     for k, v in sorted(inputs.items())))
         return jax.device_get(self._forward(self.params, inputs))
 
     def match_bytes_per_pair(self) -> int:
@@ -166,8 +166,9 @@ class Predictor:
         return 4 * n * cells
 
     def compiled_sizes(self) -> int:
-        """How many distinct input shapes the network has been compiled for (tests: no recompiles)."""
-        return self._forward._cache_size()
+        """How many distinct input shapes (and dtypes) the jitted network has been compiled for: those
+        :meth:`forward` was called with (tests and the evaluation: no recompiles)."""
+        return len(self._input_shapes)
 
     # -- images of any size -------------------------------------------------------------------
 
@@ -220,8 +221,8 @@ class Predictor:
         inputs, S1, S2 = self._inputs(imgs1, imgs2)
         out = self.forward(inputs)
         self._warn_degenerate(out)
-        if self.subpix["subpix_radius"] > 0:
-            return np.stack([self._refined(out, i, S1[i], S2[i], imgs1[i], imgs2[i])["F"] for i in range(len(S1))])
+        if self.options.refines:
+            return np.stack([self.estimate(out, i, S1[i], S2[i], imgs1[i], imgs2[i])["F"] for i in range(len(S1))])
         return np.stack([self._to_original(out["F"][i], S1[i], S2[i]) for i in range(len(S1))])
 
     def predict_with_matches(self, img1: Any, img2: Any) -> dict[str, np.ndarray]:
@@ -238,18 +239,29 @@ class Predictor:
         inputs, S1, S2 = self._inputs([img1], [img2])
         out = self.forward(inputs)
         self._warn_degenerate(out)
-        if self.subpix["subpix_radius"] > 0:
-            res = self._refined(out, 0, S1[0], S2[0], img1, img2)
-        else:
-            res = {"F": self._to_original(out["F"][0], S1[0], S2[0])}
-            if "pts1" in out:
-                res["pts1"] = transform_points_np(np.linalg.inv(S1[0]), np.asarray(out["pts1"][0], np.float64))
-                res["pts2"] = transform_points_np(np.linalg.inv(S2[0]), np.asarray(out["pts2"][0], np.float64))
-                res["weights"] = np.asarray(out.get("weights_final", out["weights"])[0], np.float64)
+        res = self.estimate(out, 0, S1[0], S2[0], img1, img2)
         if "weights" in res:
             res["effective_matches"] = effective_matches(res["weights"])
             res["degenerate"] = res["effective_matches"] < MIN_EFFECTIVE_MATCHES
         return res
+
+    def estimate(self, out: Mapping[str, np.ndarray], i: int, S1: np.ndarray, S2: np.ndarray, img1: Any,
+                 img2: Any) -> dict[str, np.ndarray]:
+        """Pair ``i`` of a forward pass (``out``; resize maps ``S1``, ``S2`` of ``img1``, ``img2``) in
+        the pixels of ``img1`` / ``img2``: ``F`` and, for correspondence models, ``pts1``, ``pts2``
+        ``(N, 2)`` and ``weights`` ``(N,)`` (of the F head's last estimate); re-estimated on the
+        matches refined on the images (:func:`fmat_jax.subpixel.reestimate`) when the options refine.
+        """
+        res = {"F": self._to_original(out["F"][i], S1, S2)}
+        if "pts1" in out:
+            res["pts1"] = transform_points_np(np.linalg.inv(S1), np.asarray(out["pts1"][i], np.float64))
+            res["pts2"] = transform_points_np(np.linalg.inv(S2), np.asarray(out["pts2"][i], np.float64))
+            res["weights"] = np.asarray(out.get("weights_final", out["weights"])[i], np.float64)
+        if not self.options.refines:
+            return res
+        return subpixel.reestimate(gray_image(img1, f"img1[{i}]"), gray_image(img2, f"img2[{i}]"), res,
+                                   np.asarray(out["weights"][i], np.float32), scale1=_resize_scale(S1),
+                                   scale2=_resize_scale(S2), options=self.options, head=head_fields(self.config.model))
 
     def _warn_degenerate(self, out: dict) -> None:
         """Log the pairs of a forward pass whose estimate rests on too few effective matches."""
@@ -261,59 +273,6 @@ class Predictor:
             if n < MIN_EFFECTIVE_MATCHES:
                 log.warning("pair %d: the F estimate rests on %.1f effective weighted matches (fewer than %g, "
                             "the eight-point minimum): it is not meaningful", i, n, MIN_EFFECTIVE_MATCHES)
-
-    # -- sub-pixel refinement on the images as given (SUBPIX_DEFAULTS) ------------------------
-    def _refined_head_fn(self, image1, image2, pts1, pts2, weights, idx, *, width: int, height: int,
-                         threshold: float, levels: int):
-        """Refine matches ``idx`` (the weighted ones, padded to a bucket size), gate their weights,
-        and run the F head on all ``N`` (the others keep weight 0 and their position)."""
-        p2k, score, valid = subpixel.refine_matches_pyramid(
-            image1, image2, pts1[idx], pts2[idx], levels=levels, radius=int(self.subpix["subpix_radius"]),
-            search=int(self.subpix["subpix_search"]))
-        gate = subpixel.match_gate(score, valid, float(self.subpix["subpix_min_score"]))
-        pts2r = pts2.at[idx].set(jnp.where(weights[idx, None] > 0, p2k, pts2[idx]))  # padding: unmoved
-        w = jnp.zeros_like(weights).at[idx].set(weights[idx] * gate)
-        head = {name: self.config.model.get(name, layers.W8PT_HEAD_DEFAULTS[name]) for name in layers.W8PT_HEAD_FIELDS}
-        head["consensus_threshold_px"] = threshold
-        F, _ = layers.weighted_eight_point_head(pts1[None], pts2r[None], w[None], width=width, height=height, **head)
-        return F[0], pts2r, w
-
-    def _refined(self, out: dict, i: int, S1: np.ndarray, S2: np.ndarray, img1: Any, img2: Any) -> dict[str, np.ndarray]:
-        """Pair ``i`` of a forward pass: matches mapped to the images' pixels, refined there
-        (:func:`fmat_jax.subpixel.refine_matches`), and the F head run again on them with the
-        network's (PointCN) weights times the gate; its MSAC threshold scaled by the resize (or
-        ``subpix_threshold_px``), the matches refined coarse to fine where ``subpix_levels`` says. Only
-        matches with a non-zero weight are refined (the others keep the network's position); with
-        fewer than ``subpix_min_matches`` gated matches, or a refined F whose singular-value ratio
-        is under ``subpix_min_sv_ratio``: the unrefined result (as without refinement)."""
-        g1, g2 = _gray(img1, f"img1[{i}]"), _gray(img2, f"img2[{i}]")
-        p1 = transform_points_np(np.linalg.inv(S1), np.asarray(out["pts1"][i], np.float64))
-        p2 = transform_points_np(np.linalg.inv(S2), np.asarray(out["pts2"][i], np.float64))
-        scale = _resize_scale(S2)  # image-2 px per input px
-        thr = float(self.subpix["subpix_threshold_px"]) or float(self.config.model.consensus_threshold_px) * scale
-        levels = int(self.subpix["subpix_levels"])
-        if levels < 0:  # from the resize of the smaller-scaled image
-            levels = subpixel.pyramid_levels(min(scale, _resize_scale(S1)), min_side=min(*g1.shape, *g2.shape),
-                                             radius=int(self.subpix["subpix_radius"]))
-        w_net = np.asarray(out["weights"][i], np.float32)
-        nmin = int(self.subpix["subpix_min_matches"])
-        nz = int(np.count_nonzero(w_net > 0))
-        fallback = nz < nmin  # the gate cannot leave enough: skip the refinement
-        if not fallback:
-            # only the weighted matches are refined (a zero weight stays zero after the gate, and the
-            # head ignores zero-weight matches), padded to a power of two so few sizes compile
-            idx = np.argsort(-w_net, kind="stable")[:subpixel.padded_size(nz, cap=w_net.size)].astype(np.int32)
-            F, p2r, w = jax.device_get(self._refined_head(
-                g1, g2, np.asarray(p1, np.float32), np.asarray(p2, np.float32), w_net, idx,
-                width=int(g1.shape[1]), height=int(g1.shape[0]), threshold=thr, levels=levels))
-            svr = float(self.subpix["subpix_min_sv_ratio"])
-            fallback = np.count_nonzero(w) < nmin or (svr > 0 and float(geometry.singular_value_ratio(
-                np.asarray(F, np.float32), (g1.shape[1], g1.shape[0]), (g2.shape[1], g2.shape[0]))) < svr)
-        if fallback:  # too few pass, or the refined F is near rank 1: the network's own estimate
-            return {"F": self._to_original(out["F"][i], S1, S2), "pts1": p1, "pts2": p2,
-                    "weights": np.asarray(out.get("weights_final", out["weights"])[i], np.float64)}
-        return {"F": normalize_maxabs_np(F), "pts1": p1, "pts2": np.asarray(p2r, np.float64),
-                "weights": np.asarray(w, np.float64)}
 
 
 def parse_image_size(value: Any, name: str = "image_size") -> tuple[int, int]:
@@ -334,36 +293,8 @@ def parse_image_size(value: Any, name: str = "image_size") -> tuple[int, int]:
     return h, w
 
 
-def _check_inference_field(key: str, where: str) -> None:
-    if key not in INFERENCE_FIELDS:
-        raise ValueError(f"{where}: {key!r} cannot be changed after training; expected one of {list(INFERENCE_FIELDS)}")
-
-
-def parse_overrides(text: str, name: str = "overrides") -> dict[str, Any]:
-    """``"field=value&field=value"`` → dict of :data:`INFERENCE_FIELDS` values (int, float or bool).
-
-    Raises:
-      ValueError: a malformed item, a field outside :data:`INFERENCE_FIELDS`, or a bad value, naming ``name``.
-    """
-    out: dict[str, Any] = {}
-    for item in filter(None, str(text).split("&")):
-        key, sep, value = item.partition("=")
-        key, value = key.strip(), value.strip()
-        if not sep or not key or not value:
-            raise ValueError(f"{name}: expected 'field=value' items joined by '&', found {item!r}")
-        _check_inference_field(key, name)
-        if value.lower() in ("true", "false"):
-            out[key] = value.lower() == "true"
-            continue
-        try:
-            out[key] = int(value) if value.lstrip("+-").isdigit() else float(value)
-        except ValueError:
-            raise ValueError(f"{name}: {key}={value!r} is not a number or true/false") from None
-    return out
-
-
 def load_predictor(path: str | Path, which: str = "auto", image_size: Any = None,
-                   overrides: dict[str, Any] | None = None) -> Predictor:
+                   overrides: Mapping[str, Any] | InferenceOptions | None = None) -> Predictor:
     """Restore a run, or a model shipped with the package, for inference (no optimizer state needed).
 
     Args:
@@ -379,19 +310,23 @@ def load_predictor(path: str | Path, which: str = "auto", image_size: Any = None
         (e.g. ``{"consensus_hypotheses": 512}``: the consensus F head of
         ``geometry.consensus_eight_point`` on the network's own matches and weights), the keypoint
         grid of :data:`KEYPOINT_DEFAULTS` (e.g. ``{"keypoint_stride": 4}``: four times the matches), and
-        the test-time sub-pixel refinement of :data:`SUBPIX_DEFAULTS` (e.g. ``{"subpix_radius": 5}``).
+        the test-time sub-pixel refinement of :data:`SUBPIX_DEFAULTS` (e.g. ``{"subpix_radius": 5}``);
+        or an :class:`~fmat_jax.inference.InferenceOptions`: the whole set of options (a shipped
+        model's card options are not put under it).
     Raises:
       FileNotFoundError: the path does not exist or holds no checkpoint.
       ValueError: not a checkpoint nor a shipped model's name (the message lists the shipped ones),
         its parameters do not fit the model of its config, a bad ``image_size``, or an
-        ``image_size`` that the model's parameters cannot run at.
+        ``image_size`` that the model's parameters cannot run at, bad ``overrides`` or ones the
+        model cannot run (:class:`~fmat_jax.inference.InferenceOptions`).
     """
     from fmat_jax import pretrained
 
     if isinstance(path, str) and pretrained.is_name(path):
         name = path
         path = pretrained.path(name)  # ValueError listing the shipped models
-        overrides = {**pretrained.card(name).get("inference", {}), **dict(overrides or {})}
+        if not isinstance(overrides, InferenceOptions):
+            overrides = {**pretrained.card(name).get("inference", {}), **dict(overrides or {})}
     params, meta = restore_for_inference(path, which=which)
     if "config" not in meta:
         raise ValueError(f"{path}: checkpoint metadata has no 'config'; was it written by fmat_jax.train_lib?")
@@ -400,18 +335,7 @@ def load_predictor(path: str | Path, which: str = "auto", image_size: Any = None
     if image_size is not None:
         size = parse_image_size(image_size)
         config.data.image_size = list(size)
-    if overrides:
-        from fmat_jax.models import default_model_config
-
-        fields = default_model_config(config.model.name)
-        for key, value in overrides.items():
-            _check_inference_field(key, f"{path}: override")
-            if key in SUBPIX_DEFAULTS or key in KEYPOINT_DEFAULTS:
-                continue  # a predictor setting (Predictor.subpix, .keypoint_stride), not a model field
-            if key not in fields:
-                raise ValueError(f"{path}: the {config.model.name} model has no field {key!r} to override")
-            config.model[key] = value
-    predictor = Predictor(params, config, meta.get("step"), overrides)
+    predictor = Predictor(params, config, meta.get("step"), overrides, where=f"{path}: override")
     try:
         _check_params(predictor, path)
     except ValueError as e:
@@ -429,34 +353,6 @@ def _resize_scale(S: np.ndarray) -> float:
     return float(np.sqrt(abs(np.linalg.det(np.linalg.inv(S)[:2, :2]))))
 
 
-def _check_subpix(subpix: dict[str, Any], model_cfg: Any) -> None:
-    """Raise ``ValueError`` for bad :data:`SUBPIX_DEFAULTS` values, or refinement on a model without matches."""
-    r, search, smin = subpix["subpix_radius"], subpix["subpix_search"], subpix["subpix_min_score"]
-    nmin, levels = subpix["subpix_min_matches"], subpix["subpix_levels"]
-    thr, svr = subpix["subpix_threshold_px"], subpix["subpix_min_sv_ratio"]
-    if isinstance(svr, bool) or not isinstance(svr, (int, float)) or not 0.0 <= float(svr) < 1.0:
-        raise ValueError(f"subpix_min_sv_ratio: expected a singular-value ratio in [0, 1) (0: no degeneracy "
-                         f"test), got {svr!r}")
-    if isinstance(thr, bool) or not isinstance(thr, (int, float)) or not (float(thr) >= 0 and math.isfinite(thr)):
-        raise ValueError(f"subpix_threshold_px: expected a threshold >= 0 in image pixels (0: the model's "
-                         f"consensus_threshold_px times the resize), got {thr!r}")
-    if isinstance(levels, bool) or not isinstance(levels, int) or levels < -1:
-        raise ValueError(f"subpix_levels: expected an integer >= 0 (coarse pyramid levels) or -1 (from the resize), "
-                         f"got {levels!r}")
-    if isinstance(nmin, bool) or not isinstance(nmin, int) or nmin < 8:
-        raise ValueError(f"subpix_min_matches: expected an integer >= 8 (an 8-point needs 8 matches), got {nmin!r}")
-    if isinstance(r, bool) or not isinstance(r, int) or r < 0:
-        raise ValueError(f"subpix_radius: expected an integer >= 0 (0: off), got {r!r}")
-    if isinstance(search, bool) or not isinstance(search, int) or search < 1:
-        raise ValueError(f"subpix_search: expected an integer >= 1 (pixels), got {search!r}")
-    if isinstance(smin, bool) or not isinstance(smin, (int, float)) or not -1.0 <= float(smin) < 1.0:
-        raise ValueError(f"subpix_min_score: expected a ZNCC threshold in [-1, 1), got {smin!r}")
-    if r > 0 and (model_cfg.name not in ("e2e", "sift_pointcn") or model_cfg.get("head", "w8pt") != "w8pt"):
-        raise ValueError(f"subpix_radius: sub-pixel refinement needs a model with matches and the w8pt head "
-                         f"(e2e with head='w8pt', sift_pointcn), got {model_cfg.name!r} "
-                         f"with head={model_cfg.get('head', None)!r}")
-
-
 def keypoint_grid(height: int, width: int, stride: int) -> np.ndarray:
     """The centres ``(s j + (s - 1)/2, s i + (s - 1)/2)`` of the whole ``s × s`` blocks of a
     ``height × width`` input, ``s = stride`` (a partial block at the right or bottom edge has none).
@@ -466,24 +362,6 @@ def keypoint_grid(height: int, width: int, stride: int) -> np.ndarray:
       keypoints (its stride-8 cell centres, ``layers.feature_positions``).
     """
     return np.asarray(layers.feature_positions(height // stride, width // stride, stride), np.float32)
-
-
-def _check_keypoint_stride(stride: Any, model_cfg: Any, image_size: Sequence[int]) -> np.ndarray | None:
-    """Validate ``keypoint_stride``; the ``query1`` grid it asks for, or None for the model's own."""
-    if isinstance(stride, bool) or not isinstance(stride, int) or stride < 0:
-        raise ValueError(f"keypoint_stride: expected an integer >= 0 (0: the model's own stride-8 keypoints), "
-                         f"got {stride!r}")
-    if stride == 0:
-        return None
-    if model_cfg.name != "e2e" or model_cfg.get("head", "w8pt") != "w8pt":
-        raise ValueError(f"keypoint_stride: a keypoint grid needs the e2e model with the w8pt head (the fc head "
-                         f"fixes the number of matches), got {model_cfg.name!r} with head="
-                         f"{model_cfg.get('head', None)!r}")
-    h, w = (int(v) for v in image_size)
-    if stride > min(h, w):
-        raise ValueError(f"keypoint_stride: {stride} leaves fewer than one keypoint per row or column of the "
-                         f"{h}x{w} input; expected at most {min(h, w)}")
-    return keypoint_grid(h, w, stride)
 
 
 def _check_params(predictor: Predictor, path: Any) -> None:

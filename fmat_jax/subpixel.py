@@ -13,23 +13,33 @@ than the search covers: :func:`refine_matches_pyramid` runs the same search coar
 image pyramid (Szeliski §9.1.1, hierarchical motion estimation), its coarsest level chosen by
 :func:`pyramid_levels` no coarser than the network's input.
 
-Pure ``jnp`` functions of one pair, jit-compiled and vmapped at the call site. Used by
-:class:`fmat_jax.predict.Predictor` when a run is loaded with ``subpix_radius > 0``
-(eval entries ``name=path?subpix_radius=5&subpix_search=3&subpix_min_score=0.7``), where the F head
-then runs again on the refined matches with the network's weights times the gate.
+Pure ``jnp`` functions of one pair, jit-compiled and vmapped at the call site. The refinement
+stage of inference is :func:`reestimate`: a network's matches of one pair refined on the images
+as given and the F head run again on them with the network's weights times the gate
+(:func:`refine_and_fit`), or the network's own estimate where too few matches pass or the refined F
+is near rank 1. :class:`fmat_jax.predict.Predictor` calls it when a run is loaded with
+``subpix_radius > 0`` (:class:`fmat_jax.inference.InferenceOptions`; eval entries
+``name=path?subpix_radius=5&subpix_search=3&subpix_min_score=0.7``).
 """
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Mapping
+from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from fmat_jax import geometry
+from fmat_jax.data.npgeom import normalize_maxabs_np
+from fmat_jax.inference import InferenceOptions
 from fmat_jax.models import layers
 
 __all__ = ["sample_image", "refine_matches", "refine_matches_pyramid", "downsample2", "pyramid_levels",
-           "match_gate", "padded_size"]
+           "match_gate", "padded_size", "refine_and_fit", "reestimate"]
 
 
 def sample_image(image: jax.Array, xy: jax.Array) -> jax.Array:
@@ -232,3 +242,85 @@ def padded_size(n: int, cap: int | None = None) -> int:
     64 and at most ``cap``, so that a jitted refinement compiles for few sizes."""
     k = max(64, 1 << (max(int(n), 1) - 1).bit_length())
     return k if cap is None else min(int(cap), k)
+
+
+@functools.partial(jax.jit, static_argnames=("radius", "search", "min_score", "head", "width", "height", "threshold",
+                                             "levels"))
+def refine_and_fit(image1: jax.Array, image2: jax.Array, pts1: jax.Array, pts2: jax.Array, weights: jax.Array,
+                   idx: jax.Array, *, radius: int, search: int, min_score: float, head: tuple, width: int,
+                   height: int, threshold: float, levels: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Refine matches ``idx`` (:func:`refine_matches_pyramid`), gate their weights (:func:`match_gate`),
+    and run the F head (``layers.weighted_eight_point_head``) on all ``N`` matches.
+
+    Args:
+      image1, image2: ``(H1, W1)``, ``(H2, W2)`` gray images.
+      pts1, pts2: ``(N, 2)`` matches in their pixels; weights: ``(N,)`` the head's input weights.
+      idx: ``(K,)`` int32 the matches to refine (the weighted ones, padded to :func:`padded_size`);
+        the others keep weight 0 and their position, as does a refined match of weight 0.
+      radius, search, min_score, levels: the refinement and its gate (static).
+      head: the head's fields as ``(name, value)`` pairs (static); ``consensus_threshold_px`` is
+        replaced by ``threshold`` (image pixels). width, height: image 1's size (static).
+    Returns:
+      ``(F, pts2_refined, weights_gated)``: ``(3, 3)``, ``(N, 2)``, ``(N,)``.
+    """
+    p2k, score, valid = refine_matches_pyramid(image1, image2, pts1[idx], pts2[idx], levels=levels, radius=radius,
+                                               search=search)
+    gate = match_gate(score, valid, min_score)
+    pts2r = pts2.at[idx].set(jnp.where(weights[idx, None] > 0, p2k, pts2[idx]))  # padding: unmoved
+    w = jnp.zeros_like(weights).at[idx].set(weights[idx] * gate)
+    fields = {**dict(head), "consensus_threshold_px": threshold}
+    F, _ = layers.weighted_eight_point_head(pts1[None], pts2r[None], w[None], width=width, height=height, **fields)
+    return F[0], pts2r, w
+
+
+def reestimate(image1: np.ndarray, image2: np.ndarray, unrefined: Mapping[str, np.ndarray], weights: np.ndarray, *,
+               scale1: float, scale2: float, options: InferenceOptions,
+               head: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    """One pair's network estimate re-estimated on its matches refined on the images as given.
+
+    Only matches with a non-zero network weight are refined (the others keep the network's
+    position), coarse to fine where ``options.subpix_levels`` says (-1: :func:`pyramid_levels` of
+    the smaller-scaled resize); the F head runs again on them (:func:`refine_and_fit`) with the
+    network's weights times the gate, its MSAC threshold ``options.subpix_threshold_px`` or else
+    the model's ``consensus_threshold_px`` times ``scale2``. With fewer than
+    ``options.subpix_min_matches`` weighted (or gated) matches, or a refined F whose
+    ``geometry.singular_value_ratio`` is under ``options.subpix_min_sv_ratio`` (when > 0):
+    ``unrefined``, as without refinement.
+
+    Args:
+      image1, image2: gray float32 ``(H1, W1)``, ``(H2, W2)`` images as given (not resized).
+      unrefined: the network's estimate in these images' pixels: ``F`` ``(3, 3)``, ``pts1``,
+        ``pts2`` ``(N, 2)`` float64 and ``weights`` ``(N,)`` (its head's last weights).
+      weights: ``(N,)`` the network's (PointCN) weights, the F head's input.
+      scale1, scale2: image pixels per model-input pixel of each image's resize.
+      options: the ``subpix_*`` fields are read (``options.subpix_radius > 0``).
+      head: the F head's fields as the model runs them (``inference.head_fields``).
+    Returns:
+      ``F`` ``(3, 3)`` max-abs normalized, ``pts1``, ``pts2`` ``(N, 2)``, ``weights`` ``(N,)``
+      float64: the refined result, or ``unrefined`` itself.
+    """
+    g1, g2 = image1, image2
+    p1, p2 = unrefined["pts1"], unrefined["pts2"]
+    radius = int(options.subpix_radius)
+    thr = float(options.subpix_threshold_px) or float(head["consensus_threshold_px"]) * scale2
+    levels = int(options.subpix_levels)
+    if levels < 0:  # from the resize of the smaller-scaled image
+        levels = pyramid_levels(min(scale2, scale1), min_side=min(*g1.shape, *g2.shape), radius=radius)
+    w_net = np.asarray(weights, np.float32)
+    nmin = int(options.subpix_min_matches)
+    nz = int(np.count_nonzero(w_net > 0))
+    if nz < nmin:  # the gate cannot leave enough: skip the refinement
+        return unrefined
+    # only the weighted matches are refined (a zero weight stays zero after the gate, and the head
+    # ignores zero-weight matches), padded to a power of two so few sizes compile
+    idx = np.argsort(-w_net, kind="stable")[:padded_size(nz, cap=w_net.size)].astype(np.int32)
+    F, p2r, w = jax.device_get(refine_and_fit(
+        g1, g2, np.asarray(p1, np.float32), np.asarray(p2, np.float32), w_net, idx, radius=radius,
+        search=int(options.subpix_search), min_score=float(options.subpix_min_score), head=tuple(head.items()),
+        width=int(g1.shape[1]), height=int(g1.shape[0]), threshold=thr, levels=levels))
+    svr = float(options.subpix_min_sv_ratio)
+    if np.count_nonzero(w) < nmin or (svr > 0 and float(geometry.singular_value_ratio(
+            np.asarray(F, np.float32), (g1.shape[1], g1.shape[0]), (g2.shape[1], g2.shape[0]))) < svr):
+        return unrefined  # too few pass, or the refined F is near rank 1: the network's own estimate
+    return {"F": normalize_maxabs_np(F), "pts1": p1, "pts2": np.asarray(p2r, np.float64),
+            "weights": np.asarray(w, np.float64)}

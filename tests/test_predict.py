@@ -14,6 +14,7 @@ from fmat_jax.data.pipeline import load_native
 from fmat_jax.data.sources import load_splits
 from fmat_jax.data.synthetic import pair_geometry
 from fmat_jax.models import build_model
+from fmat_jax.inference import SUBPIX_DEFAULTS, InferenceOptions
 from fmat_jax.predict import Predictor, load_predictor, preprocess_image
 from conftest import make_tiny_config
 
@@ -165,6 +166,16 @@ def test_compiles_once_whatever_the_image_sizes(predictor):
     assert predictor.compiled_sizes() == 1
 
 
+def test_compiled_sizes_counts_the_input_shapes_as_the_jit_cache_does(trained_run, test_pair):
+    fresh = load_predictor(trained_run[0])
+    assert fresh.compiled_sizes() == 0
+    img1, img2 = test_pair["image1"], test_pair["image2"]
+    fresh.predict(img1, img2)
+    fresh.predict_batch([img1, img2], [img2, img1])  # batch 2: another shape
+    fresh.predict(img2, img1)
+    assert fresh.compiled_sizes() == 2 == fresh._forward._cache_size()
+
+
 def test_missing_path_raises_file_not_found(tmp_path):
     with pytest.raises(FileNotFoundError, match="does not exist"):
         load_predictor(tmp_path / "nope")
@@ -279,6 +290,28 @@ def test_overrides_switch_on_the_consensus_head(trained_run, test_pair):
     assert plain.config.model.get("consensus_hypotheses", 0) == 0  # the saved config is untouched
 
 
+def test_overrides_as_inference_options(trained_run, test_pair, tiny_cache):
+    """``load_predictor`` and ``Predictor`` take an ``InferenceOptions`` as well as a dict: the same
+    network, the same estimates; ``predictor.options`` runs the same again; the caller's config is kept."""
+    workdir, c = trained_run
+    img1, img2 = test_pair["image1"], test_pair["image2"]
+    head = {"consensus_hypotheses": 16, "consensus_top": 2, "consensus_refine_iters": 1, "consensus_threshold_px": 3}
+    sub = {**head, "subpix_radius": 4, "subpix_min_score": -1.0, "subpix_min_matches": 8}
+    by_dict = load_predictor(workdir, overrides=sub)
+    by_options = load_predictor(workdir, overrides=InferenceOptions.from_overrides(sub))
+    assert by_dict.overrides == sub and by_dict.options == by_options.options
+    assert by_options.overrides == {**sub, "consensus_threshold_px": 3.0}
+    assert by_options.model.consensus_hypotheses == 16 and by_options.config.model.consensus_threshold_px == 3.0
+    F = by_dict.predict(img1, img2)
+    np.testing.assert_array_equal(by_options.predict(img1, img2), F)
+    np.testing.assert_array_equal(load_predictor(workdir, overrides=by_dict.options).predict(img1, img2), F)
+    cfg = make_tiny_config(tiny_cache)
+    direct = Predictor(None, cfg, overrides=InferenceOptions(consensus_hypotheses=16))
+    assert direct.config.model.consensus_hypotheses == 16 and cfg.model.get("consensus_hypotheses", 0) == 0
+    with pytest.raises(ValueError, match="^here: subpix_search: expected an integer >= 1"):
+        Predictor(None, cfg, overrides={"subpix_search": 0}, where="here")
+
+
 def test_consensus_seed_override_and_checkpoints_without_it(trained_run, test_pair):
     """``consensus_seed`` is an inference field (the head's draw); a checkpoint whose saved config
     predates the field runs with seed 0, with and without the refinement."""
@@ -344,8 +377,9 @@ def test_subpix_refines_the_matches_in_the_original_pixels(trained_run, test_pai
     workdir, _ = trained_run
     sub = load_predictor(workdir, overrides={**head, "subpix_radius": 4, "subpix_search": 3, "subpix_min_score": 0.5,
                                              "subpix_min_matches": 8, "subpix_levels": levels})
-    assert sub.subpix == {"subpix_radius": 4, "subpix_search": 3, "subpix_min_score": 0.5, "subpix_min_matches": 8,
-                          "subpix_levels": levels, "subpix_threshold_px": 0.0, "subpix_min_sv_ratio": 0.0}
+    assert {k: getattr(sub.options, k) for k in SUBPIX_DEFAULTS} == {
+        "subpix_radius": 4, "subpix_search": 3, "subpix_min_score": 0.5, "subpix_min_matches": 8,
+        "subpix_levels": levels, "subpix_threshold_px": 0.0, "subpix_min_sv_ratio": 0.0}
     img1, img2 = test_pair["image1"], test_pair["image2"]
     _, S1 = preprocess_image(img1, sub.image_size)
     _, S2 = preprocess_image(img2, sub.image_size)
@@ -356,7 +390,7 @@ def test_subpix_refines_the_matches_in_the_original_pixels(trained_run, test_pai
     w_net = np.float32(rng.uniform(0.2, 1.0, n) * (rng.uniform(size=n) > 0.6 if sparse else 1.0))
     out = {"pts1": transform_points_np(S1, q1)[None], "pts2": transform_points_np(S2, guess)[None],
            "weights": w_net[None], "weights_final": w_net[None], "F": np.eye(3)[None]}
-    got = sub._refined(out, 0, S1, S2, img1, img2)
+    got = sub.estimate(out, 0, S1, S2, img1, img2)
     np.testing.assert_allclose(got["pts1"], q1, atol=1e-3)
     valid = got["weights"] > 0
     assert not np.any(valid & (w_net == 0))
@@ -390,18 +424,19 @@ def test_subpix_threshold_px_is_the_heads_threshold_in_image_pixels(trained_run,
     """The F head on the refined matches scores them at ``subpix_threshold_px`` image pixels when it
     is set, else at the model's ``consensus_threshold_px`` times the resize (spied on at trace time:
     a near-tie between hypotheses makes F itself too fragile to compare across thresholds)."""
-    from fmat_jax import predict as P
+    from fmat_jax import subpixel
 
     workdir, _ = trained_run
     img1, img2 = test_pair["image1"], test_pair["image2"]
     seen = []
-    head = P.layers.weighted_eight_point_head
+    head = subpixel.layers.weighted_eight_point_head
+    subpixel.refine_and_fit.clear_cache()  # traced afresh here, whatever ran before
 
     def spy(*args, **kwargs):
         seen.append(kwargs["consensus_threshold_px"])
         return head(*args, **kwargs)
 
-    monkeypatch.setattr(P.layers, "weighted_eight_point_head", spy)
+    monkeypatch.setattr(subpixel.layers, "weighted_eight_point_head", spy)
     cons = {"consensus_hypotheses": 64, "consensus_top": 4, "consensus_refine_iters": 2, "subpix_radius": 4,
             "subpix_search": 3, "subpix_min_score": -1.0, "subpix_min_matches": 8}
     base = load_predictor(workdir, overrides=cons)
@@ -432,7 +467,7 @@ def test_subpix_min_sv_ratio_falls_back_on_near_rank_1_estimates(trained_run, te
     result stands. Network outputs made up as in the test above (GT matches 1-2 px off, network
     F = I, so the two paths differ); the ratio is spied on (F and the image sizes it gets), then
     stubbed."""
-    from fmat_jax import predict as P
+    from fmat_jax import subpixel
 
     workdir, _ = trained_run
     img1, img2 = test_pair["image1"], test_pair["image2"]
@@ -445,20 +480,20 @@ def test_subpix_min_sv_ratio_falls_back_on_near_rank_1_estimates(trained_run, te
     w_net = np.float32(np.random.default_rng(1).uniform(0.2, 1.0, len(q1)))
     out = {"pts1": transform_points_np(S1, q1)[None], "pts2": transform_points_np(S2, guess)[None],
            "weights": w_net[None], "weights_final": w_net[None], "F": np.eye(3)[None]}
-    run = lambda pred: pred._refined(out, 0, S1, S2, img1, img2)
+    run = lambda pred: pred.estimate(out, 0, S1, S2, img1, img2)
     refined = run(base)
     F_net = base._to_original(np.eye(3), S1, S2)
     assert min(np.abs(refined["F"] - F_net).max(), np.abs(refined["F"] + F_net).max()) > 1e-3
     fallback = {"F": F_net, "pts1": refined["pts1"], "pts2": guess, "weights": w_net}
     calls = []
-    ratio = P.geometry.singular_value_ratio
+    ratio = subpixel.geometry.singular_value_ratio
     stub = None
 
     def spy(F, size1, size2):
         calls.append((np.asarray(F, np.float64), tuple(size1), tuple(size2)))
         return ratio(F, size1, size2) if stub is None else stub
 
-    monkeypatch.setattr(P.geometry, "singular_value_ratio", spy)
+    monkeypatch.setattr(subpixel.geometry, "singular_value_ratio", spy)
     run(base)
     assert not calls  # 0: no test
     run(load_predictor(workdir, overrides={**sub, "subpix_min_sv_ratio": 1e-9}))

@@ -3,6 +3,8 @@ recovered, jit == eager, vmap == loop, degenerate input finite, bad input raisin
 
 from __future__ import annotations
 
+import dataclasses
+
 import cv2
 import jax
 import jax.numpy as jnp
@@ -245,3 +247,48 @@ def test_pyramid_bad_input_raises():
 def test_padded_size():
     assert [subpixel.padded_size(n) for n in (1, 63, 64, 65, 232, 978, 3072)] == [64, 64, 64, 128, 256, 1024, 4096]
     assert subpixel.padded_size(978, cap=700) == 700 and subpixel.padded_size(3072, cap=3072) == 3072
+
+
+def test_reestimate_refines_the_weighted_matches_or_keeps_the_network_estimate():
+    """The refinement stage of inference on made-up network outputs: image 2 is image 1 moved by a
+    known shift and the network's matches are 1 px off. The weighted matches come back to the
+    truth, the others keep their position, the weights are the network's times the gate and F is
+    :func:`refine_and_fit`'s; with too few weighted or gated matches the network's own estimate
+    (the very dict given) is returned."""
+    from fmat_jax.inference import InferenceOptions, head_fields
+    from fmat_jax.models import default_model_config
+
+    img1 = np.float32(_texture(96, 128, seed=3))
+    dx, dy = 1.3, -0.6
+    img2 = np.float32(_shifted(np.float64(img1), dx, dy))
+    rng = np.random.default_rng(4)
+    n = 80
+    p1 = np.stack([rng.uniform(16, 112, n), rng.uniform(16, 80, n)], -1)
+    truth = p1 + [dx, dy]
+    guess = truth + rng.uniform(-1.0, 1.0, truth.shape)
+    w_net = np.float32(rng.uniform(0.2, 1.0, n) * (rng.uniform(size=n) > 0.4))
+    unrefined = {"F": np.eye(3), "pts1": p1, "pts2": guess, "weights": np.float64(w_net)}
+    head = head_fields(default_model_config("sift_pointcn"))
+    opts = InferenceOptions(subpix_radius=4, subpix_search=3, subpix_min_score=0.5, subpix_min_matches=8,
+                            subpix_levels=0)
+    got = subpixel.reestimate(img1, img2, unrefined, w_net, scale1=1.0, scale2=1.0, options=opts, head=head)
+    assert got is not unrefined and set(got) == {"F", "pts1", "pts2", "weights"}
+    weighted = w_net > 0
+    np.testing.assert_array_equal(got["pts1"], p1)
+    np.testing.assert_array_equal(got["pts2"][~weighted], np.float32(guess)[~weighted])  # run in float32
+    kept = got["weights"] > 0
+    assert not np.any(kept & ~weighted) and kept.sum() > 0.9 * weighted.sum()
+    err = np.linalg.norm(got["pts2"][kept] - truth[kept], axis=1)
+    assert np.median(err) < 0.05 and err.max() < 0.15, err
+    _, score, valid = jax.device_get(subpixel.refine_matches(img1, img2, p1, guess, radius=4, search=3))
+    np.testing.assert_allclose(got["weights"], w_net * (valid & (score > 0.5)), atol=1e-6)
+    idx = np.argsort(-w_net, kind="stable")[:subpixel.padded_size(int(weighted.sum()), cap=n)].astype(np.int32)
+    F, _, _ = subpixel.refine_and_fit(img1, img2, np.float32(p1), np.float32(guess), w_net, idx, radius=4, search=3,
+                                      min_score=0.5, head=tuple(head.items()), width=128, height=96,
+                                      threshold=float(head["consensus_threshold_px"]), levels=0)
+    np.testing.assert_allclose(got["F"], np.float64(F) / np.abs(np.float64(F)).max(), atol=1e-6)
+    # fallbacks: fewer weighted matches than subpix_min_matches, or fewer passing the gate
+    for fewer in (dict(subpix_min_matches=int(weighted.sum()) + 1), dict(subpix_min_score=0.9999)):
+        same = subpixel.reestimate(img1, img2, unrefined, w_net, scale1=1.0, scale2=1.0,
+                                   options=dataclasses.replace(opts, **fewer), head=head)
+        assert same is unrefined, fewer

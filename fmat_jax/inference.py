@@ -1,0 +1,241 @@
+"""Inference options: the settings a trained checkpoint can run with (no parameter depends on them).
+
+    from fmat_jax.inference import InferenceOptions
+    opts = InferenceOptions.parse("consensus_hypotheses=512&subpix_radius=5")
+    predictor = load_predictor("runs/quickstart", overrides=opts)
+
+Three groups, all validated here (type and range, naming the field):
+
+* the w8pt / consensus F head's model fields (``models.layers.W8PT_HEAD_FIELDS``: reweighting,
+  rank-2, the consensus head of ``geometry.consensus_eight_point``); ``None`` runs the value the
+  checkpoint was trained with.
+* ``keypoint_stride``: where the E2E network looks for matches. 0 = its own keypoints (the centres
+  of the stride-8 cells, ``H W / 64`` of them); s > 0 = a grid of every s-th pixel at
+  ``(s j + (s - 1)/2, s i + (s - 1)/2)`` of the model input (``predict.keypoint_grid``), given as
+  ``query1`` (s = 8 is the own grid again, s = 4 four times as many matches). Only for e2e with the
+  w8pt head (the fc head's flatten fixes the count to the grid's).
+* ``subpix_*``: test-time sub-pixel refinement of the matches on the images as given
+  (:func:`fmat_jax.subpixel.reestimate`), off by default. ``subpix_radius > 0`` refines every
+  weighted match in a (2r+1)² ZNCC patch within ±``subpix_search`` px, gates the weights by
+  ZNCC > ``subpix_min_score``, and runs the F head again on the refined matches in the images'
+  pixels (E2E with the w8pt head and SIFT + PointCN only). Where fewer than ``subpix_min_matches``
+  weighted matches pass the gate (e.g. a blurred pair whose patches all correlate poorly) the
+  network's own estimate is kept: an F from fewer than 8 matches is arbitrary, and 16 (two minimal
+  sets) leaves the consensus head a choice. Images much larger than the network's input are
+  refined coarse to fine: ``subpix_levels`` 2× pyramid levels first (-1: ``subpixel.pyramid_levels``
+  of the resize, the coarsest level no coarser than the input; 0 for 640×480 at 384×512, 1 for
+  1536×1024 at 384×512). The F head on the refined matches scores them at ``subpix_threshold_px``
+  image pixels (0: the model's ``consensus_threshold_px`` times the resize, as for the unrefined
+  matches). A refined F whose ``geometry.singular_value_ratio`` is under ``subpix_min_sv_ratio``
+  (near rank 1: fitted to matches near one line) also falls back to the network's estimate (0: no
+  such test).
+
+The defaults are the dataclass's; :data:`SUBPIX_DEFAULTS`, :data:`KEYPOINT_DEFAULTS` and
+:data:`INFERENCE_FIELDS` are derived from it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from fmat_jax.models import default_model_config, layers
+
+__all__ = ["InferenceOptions", "INFERENCE_FIELDS", "SUBPIX_DEFAULTS", "KEYPOINT_DEFAULTS", "parse_overrides",
+           "head_fields"]
+
+
+@dataclasses.dataclass(frozen=True)
+class InferenceOptions:
+    """How to run a trained network: F head fields, keypoint grid, sub-pixel refinement (module docstring).
+
+    Construction validates every field (``ValueError`` naming the field, what it expected and what
+    it found); ints given for float fields are stored as floats.
+    """
+
+    # the F head's model fields (layers.W8PT_HEAD_FIELDS); None: as trained
+    reweight_iters: int | None = None
+    reweight_sigma: float | None = None
+    rank2: bool | None = None
+    consensus_hypotheses: int | None = None
+    consensus_threshold_px: float | None = None
+    consensus_top: int | None = None
+    consensus_refine_iters: int | None = None
+    consensus_seed: int | None = None
+    # the keypoint grid (0: the model's own keypoints)
+    keypoint_stride: int = 0
+    # the sub-pixel refinement (subpix_radius 0: off)
+    subpix_radius: int = 0
+    subpix_search: int = 3
+    subpix_min_score: float = 0.7
+    subpix_min_matches: int = 16
+    subpix_levels: int = -1
+    subpix_threshold_px: float = 0.0
+    subpix_min_sv_ratio: float = 0.0
+
+    def __post_init__(self):
+        for name, value in _validated({f.name: getattr(self, f.name) for f in dataclasses.fields(self)},
+                                      "InferenceOptions").items():
+            object.__setattr__(self, name, value)
+
+    @classmethod
+    def from_overrides(cls, overrides: Mapping[str, Any] | None, where: str = "overrides") -> InferenceOptions:
+        """The options with ``overrides`` (field → value) set over the defaults.
+
+        Raises:
+          ValueError: a field outside :data:`INFERENCE_FIELDS` or a bad value, naming ``where``.
+        """
+        values = dict(overrides or {})
+        for key in values:
+            if key not in INFERENCE_FIELDS:
+                raise ValueError(f"{where}: {key!r} cannot be changed after training; expected one of "
+                                 f"{list(INFERENCE_FIELDS)}")
+        return cls(**_validated(values, where))
+
+    @classmethod
+    def parse(cls, text: str, where: str = "overrides") -> InferenceOptions:
+        """The options of ``"field=value&field=value"`` (values int, float or ``true`` / ``false``).
+
+        Raises:
+          ValueError: a malformed item, an unknown field or a bad value, naming ``where``.
+        """
+        return cls.from_overrides(_parse_items(text, where), where)
+
+    def as_overrides(self) -> dict[str, Any]:
+        """The fields that differ from ``InferenceOptions()`` (the head fields that are set):
+        ``from_overrides(o.as_overrides()) == o``."""
+        default = InferenceOptions()
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                if getattr(self, f.name) != getattr(default, f.name)}
+
+    def head_overrides(self) -> dict[str, Any]:
+        """The F head's model fields that are set (not ``None``), to run instead of the trained values."""
+        return {name: getattr(self, name) for name in layers.W8PT_HEAD_FIELDS if getattr(self, name) is not None}
+
+    @property
+    def refines(self) -> bool:
+        """Whether the matches are refined on the images (``subpix_radius > 0``)."""
+        return self.subpix_radius > 0
+
+    def check_model(self, model_cfg: Any, image_size: Sequence[int], where: str = "InferenceOptions") -> None:
+        """Raise ``ValueError`` for options that the model of ``model_cfg`` at input ``image_size``
+        ``(H, W)`` cannot run: a head field it does not have, refinement or a keypoint grid on a
+        model without matches or the w8pt head, a keypoint stride beyond the input."""
+        name, head = model_cfg.name, model_cfg.get("head", "w8pt")
+        fields = default_model_config(name)
+        for key in self.head_overrides():
+            if key not in fields:
+                raise ValueError(f"{where}: the {name} model has no field {key!r} to override")
+        if self.refines and (name not in ("e2e", "sift_pointcn") or head != "w8pt"):
+            raise ValueError(f"{where}: subpix_radius: sub-pixel refinement needs a model with matches and the w8pt "
+                             f"head (e2e with head='w8pt', sift_pointcn), got {name!r} with "
+                             f"head={model_cfg.get('head', None)!r}")
+        stride = self.keypoint_stride
+        if stride == 0:
+            return
+        if name != "e2e" or head != "w8pt":
+            raise ValueError(f"{where}: keypoint_stride: a keypoint grid needs the e2e model with the w8pt head (the "
+                             f"fc head fixes the number of matches), got {name!r} with "
+                             f"head={model_cfg.get('head', None)!r}")
+        h, w = (int(v) for v in image_size)
+        if stride > min(h, w):
+            raise ValueError(f"{where}: keypoint_stride: {stride} leaves fewer than one keypoint per row or column "
+                             f"of the {h}x{w} input; expected at most {min(h, w)}")
+
+
+def head_fields(model_cfg: Any) -> dict[str, Any]:
+    """The F head's fields as the model of ``model_cfg`` runs them (``layers.W8PT_HEAD_DEFAULTS`` for
+    a field its saved config lacks)."""
+    return {name: model_cfg.get(name, layers.W8PT_HEAD_DEFAULTS[name]) for name in layers.W8PT_HEAD_FIELDS}
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+# field -> (kind, range test, what is expected); kind "int", "float" (int or float, finite) or "bool"
+_SPEC: dict[str, tuple[str, Any, str]] = {
+    "reweight_iters": ("int", lambda v: v >= 0, "an integer >= 0 (rounds of Sampson reweighting)"),
+    "reweight_sigma": ("float", lambda v: v > 0, "a number > 0 (the reweighting kernel's scale)"),
+    "rank2": ("bool", None, "true or false (the rank-2 projection inside the 8-point)"),
+    "consensus_hypotheses": ("int", lambda v: v >= 0, "an integer >= 0 (0: the weighted 8-point head)"),
+    "consensus_threshold_px": ("float", lambda v: v > 0, "a threshold > 0 in model-input pixels"),
+    "consensus_top": ("int", lambda v: v >= 1, "an integer >= 1 (hypotheses refined)"),
+    "consensus_refine_iters": ("int", lambda v: v >= 0, "an integer >= 0 (refinement rounds)"),
+    "consensus_seed": ("int", lambda v: v >= 0, "an integer >= 0 (the consensus head's sampling seed)"),
+    "keypoint_stride": ("int", lambda v: v >= 0, "an integer >= 0 (0: the model's own stride-8 keypoints)"),
+    "subpix_radius": ("int", lambda v: v >= 0, "an integer >= 0 (0: off)"),
+    "subpix_search": ("int", lambda v: v >= 1, "an integer >= 1 (pixels)"),
+    "subpix_min_score": ("float", lambda v: -1.0 <= v < 1.0, "a ZNCC threshold in [-1, 1)"),
+    "subpix_min_matches": ("int", lambda v: v >= 8, "an integer >= 8 (an 8-point needs 8 matches)"),
+    "subpix_levels": ("int", lambda v: v >= -1, "an integer >= 0 (coarse pyramid levels) or -1 (from the resize)"),
+    "subpix_threshold_px": ("float", lambda v: v >= 0, "a threshold >= 0 in image pixels (0: the model's "
+                            "consensus_threshold_px times the resize)"),
+    "subpix_min_sv_ratio": ("float", lambda v: 0.0 <= v < 1.0, "a singular-value ratio in [0, 1) (0: no "
+                            "degeneracy test)"),
+}
+
+
+def _validated(values: Mapping[str, Any], where: str) -> dict[str, Any]:
+    """``values`` checked against ``_SPEC`` (``None`` allowed for the head fields), ints of float
+    fields as floats."""
+    out = {}
+    for name, value in values.items():
+        kind, in_range, expected = _SPEC[name]
+        if value is None and name in layers.W8PT_HEAD_FIELDS:
+            out[name] = None
+            continue
+        ok = {"int": _is_int, "float": _is_number, "bool": lambda v: isinstance(v, bool)}[kind](value)
+        if not ok or (in_range is not None and not in_range(value)):
+            raise ValueError(f"{where}: {name}: expected {expected}, found {value!r}")
+        out[name] = float(value) if kind == "float" else value
+    return out
+
+
+def _parse_items(text: str, where: str) -> dict[str, Any]:
+    """``"field=value&..."`` → dict of int, float or bool values, in the order given (no field checks)."""
+    out: dict[str, Any] = {}
+    for item in filter(None, str(text).split("&")):
+        key, sep, value = item.partition("=")
+        key, value = key.strip(), value.strip()
+        if not sep or not key or not value:
+            raise ValueError(f"{where}: expected 'field=value' items joined by '&', found {item!r}")
+        if key not in INFERENCE_FIELDS:
+            raise ValueError(f"{where}: {key!r} cannot be changed after training; expected one of "
+                             f"{list(INFERENCE_FIELDS)}")
+        if value.lower() in ("true", "false"):
+            out[key] = value.lower() == "true"
+            continue
+        try:
+            out[key] = int(value) if value.lstrip("+-").isdigit() else float(value)
+        except ValueError:
+            raise ValueError(f"{where}: {key}={value!r} is not a number or true/false") from None
+    return out
+
+
+def parse_overrides(text: str, name: str = "overrides") -> dict[str, Any]:
+    """``"field=value&field=value"`` → dict of :data:`INFERENCE_FIELDS` values (int, float or bool) as
+    written, validated as :meth:`InferenceOptions.parse` does (the dict form of the options, e.g. to
+    merge over a model card's defaults).
+
+    Raises:
+      ValueError: a malformed item, a field outside :data:`INFERENCE_FIELDS`, or a bad value, naming ``name``.
+    """
+    out = _parse_items(text, name)
+    InferenceOptions.from_overrides(out, name)
+    return out
+
+
+_DEFAULTS = {f.name: f.default for f in dataclasses.fields(InferenceOptions)}
+#: the sub-pixel refinement's fields and defaults
+SUBPIX_DEFAULTS = {k: v for k, v in _DEFAULTS.items() if k.startswith("subpix_")}
+#: the keypoint grid's field and default
+KEYPOINT_DEFAULTS = {"keypoint_stride": _DEFAULTS["keypoint_stride"]}
+#: every field of :class:`InferenceOptions`: the F head's model fields, the keypoint grid, the refinement
+INFERENCE_FIELDS = tuple(_DEFAULTS)
