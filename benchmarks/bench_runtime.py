@@ -121,7 +121,7 @@ def _time_size(predictor: Predictor, rendered: list[dict], w: int, h: int, metho
     x2, S2 = preprocess_image(pairs[0][1], predictor.image_size)
     inputs = {"image1": x1[None], "image2": x2[None]}
     if predictor.name == "sift_pointcn":  # its SIFT inputs, computed once outside the timing
-        inputs.update(predictor._sift_inputs([pairs[0][0]], [pairs[0][1]], [S1], [S2]))
+        inputs.update(predictor.sift_inputs([pairs[0][0]], [pairs[0][1]], [S1], [S2]))
     predictor.forward(inputs)
     add("predictor forward only", _median_ms(lambda: predictor.forward(inputs), repeats * len(pairs)))
     # batched

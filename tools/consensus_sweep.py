@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     for i, rec in enumerate(records):
         pair = E.native_pair(rec, i, num_points)
-        inputs, S1, S2 = pred._inputs([pair.image1], [pair.image2])
+        inputs, S1, S2 = pred.prepare([pair.image1], [pair.image2])
         out = pred.forward(inputs)
         cache.append((pair, S1[0], S2[0], out["pts1"], out["pts2"], out["weights"], out["F"][0]))
     print(f"network: {time.perf_counter() - t0:.0f} s", flush=True)
@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     def score(fn) -> dict:
         rows = []
         for pair, S1, S2, p1, p2, w, F_trained in cache:
-            F = pred._to_original(np.asarray(fn(p1, p2, w, F_trained), np.float64), S1, S2)
+            F = pred.to_original(np.asarray(fn(p1, p2, w, F_trained), np.float64), S1, S2)
             rows.append(E.pair_metrics(E.checked_estimate(F, "", 0.0), pair, num_points))
         return E.aggregate_rows(rows)
 
