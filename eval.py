@@ -22,7 +22,9 @@ from ml_collections import config_flags
 from fmat_jax import evaluation
 
 FLAGS = flags.FLAGS
-config_flags.DEFINE_config_file("config", "configs/quickstart.py", "Path of a configs/<name>.py file.", lock_config=True)
+config_flags.DEFINE_config_file(
+    "config", "configs/quickstart.py", "Path of a configs/<name>.py file.", lock_config=True
+)
 flags.DEFINE_string("workdir", None, "Run directory to evaluate; default runs/<config name>.")
 flags.DEFINE_string("manifest", None, "Evaluate the pairs of this pairs.jsonl instead of the config's split.")
 flags.DEFINE_string("out", None, "Output folder; default <workdir>/eval_<split or manifest name>.")

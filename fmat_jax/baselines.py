@@ -98,7 +98,7 @@ class ClassicalConfig:
             raise ValueError(f"ClassicalConfig.seed: expected an integer >= 0, found {self.seed!r}")
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any] | Any) -> "ClassicalConfig":
+    def from_dict(cls, d: Mapping[str, Any] | Any) -> ClassicalConfig:
         """Builds a config from a dict or an ``ml_collections.ConfigDict``.
 
         Missing keys take the defaults; an unknown key (a typo) raises ``ValueError`` naming it and
@@ -115,7 +115,6 @@ class ClassicalConfig:
         kwargs: dict[str, Any] = {}
         for f in dataclasses.fields(cls):
             if f.name in d:
-                value = d[f.name]
                 kwargs[f.name] = _coerce(f.name, str(f.type), d[f.name])
         return cls(**kwargs)
 

@@ -68,7 +68,8 @@ def read_pair_list(path: str | os.PathLike[str]) -> list[tuple[int, Path, Path]]
             continue
         parts = text.split()
         if len(parts) != 2:
-            raise UsageError(f"{p}:{n}: expected two image paths 'image1 image2', found {len(parts)} field(s): {line!r}")
+            raise UsageError(f"{p}:{n}: expected two image paths 'image1 image2', found {len(parts)} field(s): "
+                             f"{line!r}")
         out.append((n, *(Path(x) if Path(x).is_absolute() else p.parent / x for x in parts)))
     if not out:
         raise UsageError(f"{p}: no pairs (expected lines 'image1 image2')")
@@ -243,7 +244,8 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
         return _cmd_pairs(args, predictor)
     record, res = _estimate(predictor, img1, img2)
     if args.draw:
-        _draw(args.draw, img1, img2, res, f"fmat estimate --model {args.model}: epipolar lines of the best-weighted matches")
+        _draw(args.draw, img1, img2, res,
+              f"fmat estimate --model {args.model}: epipolar lines of the best-weighted matches")
     if args.json:
         print(json.dumps({"image1": args.images[0], "image2": args.images[1], "model": args.model, **record}))
     else:

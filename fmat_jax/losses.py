@@ -145,7 +145,8 @@ def inlier_bce(logits: jax.Array, labels: jax.Array, mask: jax.Array) -> jax.Arr
     neg = (1.0 - labels) * mask
     lp = -jax.nn.log_sigmoid(logits)
     ln = -jax.nn.log_sigmoid(-logits)
-    return 0.5 * (jnp.sum(lp * pos) / jnp.maximum(jnp.sum(pos), 1.0) + jnp.sum(ln * neg) / jnp.maximum(jnp.sum(neg), 1.0))
+    return 0.5 * (jnp.sum(lp * pos) / jnp.maximum(jnp.sum(pos), 1.0)
+                  + jnp.sum(ln * neg) / jnp.maximum(jnp.sum(neg), 1.0))
 
 
 def _pair_terms(out: Mapping[str, jax.Array], ex: Mapping[str, jax.Array], cfg: Mapping[str, float], dense: bool):

@@ -100,7 +100,8 @@ def symmetric_epipolar_distance_per_point(F: jax.Array, pts1: jax.Array, pts2: j
     return r**2 * (1.0 / d2 + 1.0 / d1)
 
 
-def symmetric_epipolar_distance(F: jax.Array, pts1: jax.Array, pts2: jax.Array, mask: jax.Array | None = None) -> jax.Array:
+def symmetric_epipolar_distance(F: jax.Array, pts1: jax.Array, pts2: jax.Array,
+                                mask: jax.Array | None = None) -> jax.Array:
     """M_ED: masked mean of :func:`symmetric_epipolar_distance_per_point`, px². Scalar."""
     F, pts1, pts2, mask = _points(F, pts1, pts2, mask)
     return _masked_mean(symmetric_epipolar_distance_per_point(F, pts1, pts2), mask)
@@ -270,7 +271,8 @@ def recall(nsgd_values: jax.Array, threshold: float = 0.05) -> jax.Array:
     return jnp.mean(hit.astype(jnp.result_type(float)))
 
 
-def aggregate(per_pair: Mapping[str, np.ndarray], recall_thresholds: Sequence[float] = (0.01, 0.02, 0.05)) -> dict[str, float]:
+def aggregate(per_pair: Mapping[str, np.ndarray],
+              recall_thresholds: Sequence[float] = (0.01, 0.02, 0.05)) -> dict[str, float]:
     """Reduce per-pair metrics to the table values, as the protocol says.
 
     Args:

@@ -25,11 +25,17 @@ import jax
 import ml_collections
 import numpy as np
 
-from fmat_jax.checkpoint import restore_for_inference
 from fmat_jax import subpixel
+from fmat_jax.checkpoint import restore_for_inference
 from fmat_jax.data.npgeom import normalize_maxabs_np, resize_matrix_np, transform_points_np
-from fmat_jax.inference import (INFERENCE_FIELDS, KEYPOINT_DEFAULTS, SUBPIX_DEFAULTS, InferenceOptions, head_fields,
-                                parse_overrides)
+from fmat_jax.inference import (
+    INFERENCE_FIELDS,
+    KEYPOINT_DEFAULTS,
+    SUBPIX_DEFAULTS,
+    InferenceOptions,
+    head_fields,
+    parse_overrides,
+)
 from fmat_jax.models import build_model, coords
 from fmat_jax.models.e2e import CELL
 

@@ -95,7 +95,8 @@ def refine_matches(image1: jax.Array, image2: jax.Array, pts1: jax.Array, pts2: 
         ``valid``), as the coarse levels of :func:`refine_matches_pyramid` do.
     Returns:
       ``(pts2_refined, score, valid)``: ``(N, 2)`` refined positions in image 2 (``pts2`` where a
-      match is not valid, or where its patches leave the images with ``edge_moves``), ``(N,)`` the best ZNCC found, in ``[-1, 1]``, and ``(N,)`` bool: the
+      match is not valid, or where its patches leave the images with ``edge_moves``), ``(N,)`` the
+      best ZNCC found, in ``[-1, 1]``, and ``(N,)`` bool: the
       whole-pixel peak is inside the shift grid (not on its edge, where the true peak may lie
       beyond it) and both patches lie inside their images.
     Raises:
@@ -106,7 +107,8 @@ def refine_matches(image1: jax.Array, image2: jax.Array, pts1: jax.Array, pts2: 
     if image1.ndim != 2 or image2.ndim != 2:
         raise ValueError(f"refine_matches: expected gray images (H, W), got {image1.shape} and {image2.shape}")
     if pts1.ndim != 2 or pts1.shape[-1] != 2 or pts1.shape != pts2.shape:
-        raise ValueError(f"refine_matches: expected pts1, pts2 of the same shape (N, 2), got {pts1.shape} and {pts2.shape}")
+        raise ValueError(f"refine_matches: expected pts1, pts2 of the same shape (N, 2), "
+                         f"got {pts1.shape} and {pts2.shape}")
     radius, search, fine_step = int(radius), int(search), float(fine_step)
     if radius < 1 or search < 1:
         raise ValueError(f"refine_matches: radius and search must be >= 1, got radius={radius}, search={search}")

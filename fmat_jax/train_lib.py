@@ -38,7 +38,8 @@ from typing import Any
 import jax
 import ml_collections
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from fmat_jax import metrics as M
 from fmat_jax.checkpoint import CheckpointStore
@@ -47,10 +48,24 @@ from fmat_jax.data.examples import ExampleCache
 from fmat_jax.data.sources import load_splits
 from fmat_jax.io import atomic_write_json, atomic_write_text, to_jsonable
 from fmat_jax.models import build_model
-from fmat_jax.train_config import (RESUMABLE_FIELDS, best_metric_mode, check_config, check_resume_config,
-                                   validation_metric_names)
-from fmat_jax.train_state import (create_train_state, init_params_from, make_eval_step, make_mesh, make_optimizer,
-                                  make_train_step, model_inputs, num_query, trainable_modules)
+from fmat_jax.train_config import (
+    RESUMABLE_FIELDS,
+    best_metric_mode,
+    check_config,
+    check_resume_config,
+    validation_metric_names,
+)
+from fmat_jax.train_state import (
+    create_train_state,
+    init_params_from,
+    make_eval_step,
+    make_mesh,
+    make_optimizer,
+    make_train_step,
+    model_inputs,
+    num_query,
+    trainable_modules,
+)
 from fmat_jax.workdir import WorkdirLock, WorkdirLockedError
 
 log = logging.getLogger("fmat_jax.train")

@@ -71,7 +71,7 @@ def make_optimizer(optim: ml_collections.ConfigDict, num_steps: int,
         keep = frozenset(trainable)
         tx = optax.multi_transform(
             {"train": tx, "frozen": optax.set_to_zero()},
-            lambda params: {k: jax.tree.map(lambda _: "train" if k in keep else "frozen", v)
+            lambda params: {k: jax.tree.map(lambda _, k=k: "train" if k in keep else "frozen", v)
                             for k, v in params.items()},
         )
     # a step whose gradient is not finite is skipped (its loss still stops the run if non-finite)
@@ -93,7 +93,8 @@ def num_query(config: ml_collections.ConfigDict) -> int:
     return int(config.data.num_query) if config.model.name == "e2e" else 0
 
 
-def create_train_state(config: ml_collections.ConfigDict, model: Any, tx: optax.GradientTransformation) -> dict[str, Any]:
+def create_train_state(config: ml_collections.ConfigDict, model: Any,
+                       tx: optax.GradientTransformation) -> dict[str, Any]:
     """``{"params", "opt_state", "step"}`` initialized from ``config.seed``."""
     params = init_params(
         model,

@@ -32,6 +32,8 @@ training steps (hours of 2-core CPU in all; see docs/RESULTS.md for the times) a
 ``get_config(row)``; ``configs/paper/__init__.py`` explains the row names.
 """
 
+# about 540 lines: the runner (train, evaluate, resume) and the report (targets, tables, figures)
+# of every table; the experiments themselves are configs/paper/
 from __future__ import annotations
 
 import argparse

@@ -63,7 +63,8 @@ def pytest_collection_modifyitems(config, items):
             src = inspect.getsource(fn) if fn is not None else ""
         except (OSError, TypeError):
             src = ""
-        if any(c in src for c in INTEGRATION_CALLS) or set(getattr(item, "fixturenames", ())) & set(INTEGRATION_FIXTURES):
+        if (any(c in src for c in INTEGRATION_CALLS)
+                or set(getattr(item, "fixturenames", ())) & set(INTEGRATION_FIXTURES)):
             item.add_marker(pytest.mark.integration)
 
 

@@ -112,7 +112,8 @@ def problems(root: Path, doc: Path = DOC) -> list[str]:
         if listed != actual:
             extra, missing = sorted(listed - actual), sorted(actual - listed)
             out.append(f"{doc}:{line}: {path} imports {sorted(actual) or '–'}; the table lists "
-                       f"{sorted(listed) or '–'} (not imported: {extra or '–'}; imported, not listed: {missing or '–'})")
+                       f"{sorted(listed) or '–'} (not imported: {extra or '–'}; "
+                       f"imported, not listed: {missing or '–'})")
     return out
 
 

@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 import pytest
+
 from conftest import load_script
 
 

@@ -50,7 +50,7 @@ def _train_state(seed: int) -> dict:
     tx = optax.adamw(1e-3)
     opt_state = tx.init(params)
     for i in range(seed + 1):
-        grads = jax.tree.map(lambda p: jnp.full_like(p, 0.1 * (i + 1)), params)
+        grads = jax.tree.map(lambda p, i=i: jnp.full_like(p, 0.1 * (i + 1)), params)
         updates, opt_state = tx.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
     rng = jax.random.fold_in(jax.random.PRNGKey(0), seed)

@@ -7,8 +7,8 @@ import math
 
 import numpy as np
 import pytest
-from conftest import load_script
 
+from conftest import load_script
 from fmat_jax import compare, evaluation
 
 

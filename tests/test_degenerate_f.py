@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from conftest import load_script
 
 
@@ -32,7 +33,10 @@ def test_singular_ratio_matches_a_hand_computation(deg):
 def test_ratio_lines_lists_the_lowest_pairs(deg):
     good = (_T(64, 48).T @ np.diag([1.0, 0.9, 0.0]) @ _T(64, 48)).tolist()
     bad = np.outer([0.0, 0.0, 1.0], [0.0, 0.1, -1.0]).tolist()
-    pair = lambda i, F, med: {"index": i, "F": F, "size1": [64, 48], "size2": [64, 48], "M_ED": med}
+
+    def pair(i, F, med):
+        return {"index": i, "F": F, "size1": [64, 48], "size2": [64, 48], "M_ED": med}
+
     methods = {"net": {"pairs": [pair(0, good, 1.0), pair(1, bad, 1e9), pair(2, None, None)]},
                "empty": {"pairs": []}}
     lines = deg.ratio_lines(methods, lowest=2)

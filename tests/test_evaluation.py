@@ -11,15 +11,15 @@ import jax
 import numpy as np
 import pytest
 
+from conftest import make_tiny_config
 from fmat_jax import baselines, evaluation
-from fmat_jax.evaluation import prior as eval_prior
-from fmat_jax.evaluation import report
-from fmat_jax.evaluation.runs import RunEntry
 from fmat_jax.checkpoint import CheckpointStore
 from fmat_jax.data.manifest import PairRecord, write_manifest
 from fmat_jax.data.sources import load_splits
+from fmat_jax.evaluation import prior as eval_prior
+from fmat_jax.evaluation import report
+from fmat_jax.evaluation.runs import RunEntry
 from fmat_jax.models import build_model, init_params
-from conftest import make_tiny_config
 
 
 @pytest.fixture(scope="module")
@@ -93,7 +93,7 @@ def test_writes_tables_json_and_pictures_with_every_row(evaluated):
     import datetime
 
     written = datetime.datetime.strptime(saved["written_utc"], "%Y-%m-%dT%H:%M:%SZ")
-    assert abs((datetime.datetime.now(datetime.timezone.utc).replace(tzinfo=None) - written).total_seconds()) < 3600
+    assert abs((datetime.datetime.now(datetime.UTC).replace(tzinfo=None) - written).total_seconds()) < 3600
     assert saved["machine"]["backend"] == "cpu" and saved["machine"]["devices"] == jax.device_count()
     assert isinstance(saved["machine"]["cpu"], str)
 
@@ -155,7 +155,8 @@ def test_prior_candidates(tiny_cache):
     np.testing.assert_allclose(prior.F * np.sign(np.sum(prior.F * F0)), F0, atol=1e-12)
     # candidate A: identical poses give F = K2^-T [t]x R K1^-1 of that pose
     r0 = splits["train"][0]
-    same_pose = [dataclasses.replace(r, K1=r0.K1, K2=r0.K2, R=r0.R, t=r0.t * (i + 1)) for i, r in enumerate(splits["train"])]
+    same_pose = [dataclasses.replace(r, K1=r0.K1, K2=r0.K2, R=r0.R, t=r0.t * (i + 1))
+                 for i, r in enumerate(splits["train"])]
     pa = evaluation.compute_prior(same_pose, splits["val"], 16).candidates["mean_pose"]
     np.testing.assert_allclose(pa * np.sign(np.sum(pa * F0)), F0, atol=1e-9)
     # the chordal mean of rotations by +a and -a about one axis is the identity
@@ -338,10 +339,12 @@ def test_checkpoint_entries_may_set_head_fields(tiny_run, tiny_cache):
     (name2, path2, pred2), = evaluation.load_runs(c, None)[0]
     assert (name2, path2, pred2.image_size, pred2.overrides) == (name, path, pred.image_size, pred.overrides)
     c.eval.checkpoints = ({"name": "bad", "path": str(tiny_run), "options": {"descriptor_dim": 8}},)
-    with pytest.raises(ValueError, match=r"\('bad'\) field 'options': 'descriptor_dim' cannot be changed after training"):
+    with pytest.raises(ValueError,
+                       match=r"\('bad'\) field 'options': 'descriptor_dim' cannot be changed after training"):
         evaluation.load_runs(c, None)
     c.eval.checkpoints = (f"bad={tiny_run}?descriptor_dim=8",)
-    with pytest.raises(ValueError, match="eval.checkpoints\\[0\\] 'bad=.*'descriptor_dim' cannot be changed after training"):
+    with pytest.raises(ValueError,
+                       match="eval.checkpoints\\[0\\] 'bad=.*'descriptor_dim' cannot be changed after training"):
         evaluation.load_runs(c, None)
 
 
@@ -506,6 +509,7 @@ def test_run_entry_from_a_dict_and_from_its_text_form_agree():
     ({"name": "a", "path": "p", "options": {"keypoint_stride": "4"}},
      r"\('a'\) field 'options': keypoint_stride='4' is not a number or true/false"),
     ({"name": "a", "path": "p", "options": "keypoint_stride=4"}, r"\('a'\) field 'options': expected a dict"),
+    ({"name": "a", "path": "p", "options": {"subpix_min_score": 2.0}}, r"\('a'\) field 'options': subpix_min_score"),
     (("a", "p"), r"eval.checkpoints\[3\]: expected a dict with fields \['name', 'path', 'image_size', 'options'\]"),
     ("a", r"eval.checkpoints\[3\]: expected a dict or the text 'name=path'.*found 'a'"),
     ("name", r"found 'name' \(on the command line, one dict entry needs a trailing comma"),

@@ -420,9 +420,15 @@ class TestWeightedEightPoint:
         K1, K2, R, t = random_camera_pair(rng)
         p1, p2, _ = project_scene(rng, K1, K2, R, t, n=16, noise=0.5)
         w = rng.uniform(0.2, 1.0, 16)
-        f = lambda w_: g.weighted_eight_point(jnp.asarray(p1), jnp.asarray(p2), w_)
+
+        def f(w_):
+            return g.weighted_eight_point(jnp.asarray(p1), jnp.asarray(p2), w_)
+
         check_grads(f, (jnp.asarray(w),), order=1, modes=("fwd", "rev"), atol=1e-4, rtol=1e-4)
-        f2 = lambda q: g.weighted_eight_point(jnp.asarray(p1), q, jnp.asarray(w))
+
+        def f2(q):
+            return g.weighted_eight_point(jnp.asarray(p1), q, jnp.asarray(w))
+
         check_grads(f2, (jnp.asarray(p2),), order=1, modes=("fwd", "rev"), atol=1e-4, rtol=1e-4)
 
     @pytest.mark.parametrize("case", ["zero_weights", "few_weights", "collinear", "duplicated", "single_point"])
@@ -546,7 +552,10 @@ class TestConsensusEightPoint:
         P1, P2 = (np.stack(x) for x in zip(*data))
         W = rng.uniform(0.2, 1.0, (3, 64))
         keys = jax.random.split(jax.random.PRNGKey(3), 3)
-        f = lambda a, b, w, k: g.consensus_eight_point(a, b, w, k, hypotheses=16, top=2, refine_iters=1)[0]
+
+        def f(a, b, w, k):
+            return g.consensus_eight_point(a, b, w, k, hypotheses=16, top=2, refine_iters=1)[0]
+
         batched = np.asarray(jax.vmap(f)(P1, P2, W, keys))
         jitted = jax.jit(f)
         eager = np.asarray(f(P1[0], P2[0], W[0], keys[0]))  # op by op: slow, once

@@ -17,7 +17,8 @@ from fmat_jax.models import default_model_config, w8pt_head
 
 def test_defaults_are_the_documented_ones():
     assert SUBPIX_DEFAULTS == {"subpix_radius": 0, "subpix_search": 3, "subpix_min_score": 0.7,
-                               "subpix_min_matches": 16, "subpix_levels": -1, "subpix_threshold_px": 0.0, "subpix_min_sv_ratio": 0.0}
+                               "subpix_min_matches": 16, "subpix_levels": -1, "subpix_threshold_px": 0.0,
+                               "subpix_min_sv_ratio": 0.0}
     assert KEYPOINT_DEFAULTS == {"keypoint_stride": 0}
     assert INFERENCE_FIELDS == w8pt_head.W8PT_HEAD_FIELDS + ("keypoint_stride",) + tuple(SUBPIX_DEFAULTS)
     opts = InferenceOptions()

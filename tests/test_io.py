@@ -21,7 +21,7 @@ class TestAtomicWrite:
         fio.atomic_write_bytes(tmp_path / "sub" / "a.bin", b"\x00\x01")  # the folder is created
         assert (tmp_path / "sub" / "a.bin").read_bytes() == b"\x00\x01"
         fio.atomic_write_text(tmp_path / "b.txt", "é\nx")
-        assert (tmp_path / "b.txt").read_bytes() == "é\nx".encode("utf-8")  # as given: no newline added
+        assert (tmp_path / "b.txt").read_bytes() == "é\nx".encode()  # as given: no newline added
         obj = {"b": [1, 2.5], "a": None}
         fio.atomic_write_json(tmp_path / "c.json", obj, indent=1)
         assert (tmp_path / "c.json").read_text() == json.dumps(obj, indent=1)
@@ -79,7 +79,8 @@ class TestToJsonable:
     def test_unknown_objects(self):
         thing = object()
         assert fio.to_jsonable({"o": thing})["o"] is thing  # left for json's default=
-        with pytest.raises(ValueError, match=r"^meta\.o: expected a JSON value .* found object .*not JSON-serializable"):
+        with pytest.raises(ValueError,
+                           match=r"^meta\.o: expected a JSON value .* found object .*not JSON-serializable"):
             fio.to_jsonable({"o": thing}, strict=True, where="meta")
         cfg = ml_collections.ConfigDict({"lr": 1e-3, "size": (2, 3)})
         assert fio.to_jsonable({"c": cfg, "j": jnp.arange(3.0)}, strict=True) == {"c": {"lr": 1e-3, "size": [2, 3]},

@@ -17,11 +17,21 @@ from fmat_jax.data.npgeom import symmetric_epipolar_sq
 # reproduced from memory: plausible values of the right structure, P2/P3 with the non-zero second
 # and third entries of the last column that make the colour cameras' offsets not purely along x)
 CALIB = """\
-P0: 7.188560000000e+02 0.000000000000e+00 6.071928000000e+02 0.000000000000e+00 0.000000000000e+00 7.188560000000e+02 1.852157000000e+02 0.000000000000e+00 0.000000000000e+00 0.000000000000e+00 1.000000000000e+00 0.000000000000e+00
-P1: 7.188560000000e+02 0.000000000000e+00 6.071928000000e+02 -3.861448000000e+02 0.000000000000e+00 7.188560000000e+02 1.852157000000e+02 0.000000000000e+00 0.000000000000e+00 0.000000000000e+00 1.000000000000e+00 0.000000000000e+00
-P2: 7.188560000000e+02 0.000000000000e+00 6.071928000000e+02 4.538225000000e+01 0.000000000000e+00 7.188560000000e+02 1.852157000000e+02 -1.130887000000e-01 0.000000000000e+00 0.000000000000e+00 1.000000000000e+00 3.779761000000e-03
-P3: 7.188560000000e+02 0.000000000000e+00 6.071928000000e+02 -3.372877000000e+02 0.000000000000e+00 7.188560000000e+02 1.852157000000e+02 2.369057000000e+00 0.000000000000e+00 0.000000000000e+00 1.000000000000e+00 4.915215000000e-03
-Tr: 4.276802385584e-04 -9.999672484946e-01 -8.084491683471e-03 -1.198459927713e-02 -7.210626507497e-03 8.081198471645e-03 -9.999413164504e-01 -5.403984729748e-02 9.999738645903e-01 4.859485810390e-04 -7.206933692422e-03 -2.921968648686e-01
+P0: 7.188560000000e+02 0.000000000000e+00 6.071928000000e+02 0.000000000000e+00 \
+0.000000000000e+00 7.188560000000e+02 1.852157000000e+02 0.000000000000e+00 \
+0.000000000000e+00 0.000000000000e+00 1.000000000000e+00 0.000000000000e+00
+P1: 7.188560000000e+02 0.000000000000e+00 6.071928000000e+02 -3.861448000000e+02 \
+0.000000000000e+00 7.188560000000e+02 1.852157000000e+02 0.000000000000e+00 \
+0.000000000000e+00 0.000000000000e+00 1.000000000000e+00 0.000000000000e+00
+P2: 7.188560000000e+02 0.000000000000e+00 6.071928000000e+02 4.538225000000e+01 \
+0.000000000000e+00 7.188560000000e+02 1.852157000000e+02 -1.130887000000e-01 \
+0.000000000000e+00 0.000000000000e+00 1.000000000000e+00 3.779761000000e-03
+P3: 7.188560000000e+02 0.000000000000e+00 6.071928000000e+02 -3.372877000000e+02 \
+0.000000000000e+00 7.188560000000e+02 1.852157000000e+02 2.369057000000e+00 \
+0.000000000000e+00 0.000000000000e+00 1.000000000000e+00 4.915215000000e-03
+Tr: 4.276802385584e-04 -9.999672484946e-01 -8.084491683471e-03 -1.198459927713e-02 \
+-7.210626507497e-03 8.081198471645e-03 -9.999413164504e-01 -5.403984729748e-02 \
+9.999738645903e-01 4.859485810390e-04 -7.206933692422e-03 -2.921968648686e-01
 """
 FX = 718.856
 BASELINE = 386.1448 / FX  # 0.537166 m
@@ -56,7 +66,8 @@ POSES = [_T(_roty(h) @ _rotx(p), c) for h, p, c in TRAJ]
 TIMES = [0.0, 0.103, 0.207, 0.311, 0.415]
 
 
-def _write_sequence(root: Path, seq: str = "01", poses=POSES, times=TIMES, calib: str = CALIB, cams=(0, 1, 2, 3)) -> Path:
+def _write_sequence(root: Path, seq: str = "01", poses=POSES, times=TIMES, calib: str = CALIB,
+                    cams=(0, 1, 2, 3)) -> Path:
     s = root / "sequences" / seq
     rng = np.random.default_rng(int(seq) if seq.isdigit() else 0)
     for c in cams:
@@ -67,7 +78,8 @@ def _write_sequence(root: Path, seq: str = "01", poses=POSES, times=TIMES, calib
     (s / "calib.txt").write_text(calib)
     (s / "times.txt").write_text("".join(f"{t:e}\n" for t in times))  # KITTI writes e.g. 1.036900e-01
     (root / "poses").mkdir(parents=True, exist_ok=True)
-    (root / "poses" / f"{seq}.txt").write_text("".join(" ".join(repr(float(v)) for v in T[:3].ravel()) + "\n" for T in poses))
+    (root / "poses" / f"{seq}.txt").write_text(
+        "".join(" ".join(repr(float(v)) for v in T[:3].ravel()) + "\n" for T in poses))
     return s
 
 
@@ -102,8 +114,10 @@ class TestFiles:
         np.testing.assert_allclose(K2 @ b2, _P(2)[:, 3], atol=1e-12)
 
     @pytest.mark.parametrize("text, match", [
-        (CALIB.replace("P1: 7.188560000000e+02 ", "P1: "), r"calib.txt line 2: field 'P1': expected 12 numbers, got 11"),
-        (CALIB.replace("P1: 7.188560000000e+02 0.0", "P1: 7.188560000000e+02 x.0"), r"line 2: field 'P1' value 2: expected a number, got 'x.000000000000e\+00'"),
+        (CALIB.replace("P1: 7.188560000000e+02 ", "P1: "),
+         r"calib.txt line 2: field 'P1': expected 12 numbers, got 11"),
+        (CALIB.replace("P1: 7.188560000000e+02 0.0", "P1: 7.188560000000e+02 x.0"),
+         r"line 2: field 'P1' value 2: expected a number, got 'x.000000000000e\+00'"),
         (CALIB.replace("P2:", "P2"), r"line 3: expected 'KEY: 12 numbers'"),
         (CALIB + CALIB.splitlines()[0] + "\n", r"line 6: field 'P0': repeated key"),
         ("\n".join(l for l in CALIB.splitlines() if not l.startswith("P1")), r"calib.txt: missing key\(s\) \['P1'\]"),
@@ -138,9 +152,9 @@ class TestFiles:
 
 
 class TestPairs:
-    @pytest.mark.parametrize("mode, cam, cams", [("temporal", 0, (0, 1)), ("temporal", 1, (0, 1)), ("temporal", 2, (0, 1)),
-                                                 ("cross", 0, (0, 1)), ("cross", 0, (2, 3)), ("stereo", 0, (0, 1)),
-                                                 ("stereo", 0, (2, 3)), ("cross", 0, (1, 0))])
+    @pytest.mark.parametrize("mode, cam, cams", [("temporal", 0, (0, 1)), ("temporal", 1, (0, 1)),
+                                                 ("temporal", 2, (0, 1)), ("cross", 0, (0, 1)), ("cross", 0, (2, 3)),
+                                                 ("stereo", 0, (0, 1)), ("stereo", 0, (2, 3)), ("cross", 0, (1, 0))])
     def test_projection_consistency(self, root, mode, cam, cams):
         """World points projected with the raw P matrices and poses satisfy F and (R, t) of every pair."""
         recs = ko.kitti_odometry_pairs(root, 1, modes=(mode,), gaps=(1, 2), cam=cam, cams=cams, min_baseline=0.0)
@@ -230,7 +244,8 @@ class TestPairs:
             ko.kitti_odometry_pairs(tmp_path, 6, cam=2)
 
     def test_bad_arguments(self, root):
-        with pytest.raises(ValueError, match=r"modes: expected a non-empty subset of \['temporal', 'cross', 'stereo'\]"):
+        with pytest.raises(ValueError,
+                           match=r"modes: expected a non-empty subset of \['temporal', 'cross', 'stereo'\]"):
             ko.kitti_odometry_pairs(root, 1, modes=("forward",))
         with pytest.raises(ValueError, match=r"gaps: expected frame gaps >= 1, got \[0\]"):
             ko.kitti_odometry_pairs(root, 1, gaps=(0,))
@@ -261,7 +276,8 @@ def test_source_whole_sequences(tmp_path):
     assert s["train"] == [] and [(r.extra["frame"], r.extra["frame2"]) for r in s["val"]] == [(0, 2), (1, 3), (2, 4)]
     with pytest.raises(ValueError, match=r"data.sequences and data.sequences_<split>: expected one of the two"):
         load_splits(_cfg(tmp_path, sequences=("00",), sequences_val=("02",)))
-    with pytest.raises(ValueError, match=r"data.mode: expected distinct modes among \['temporal', 'cross', 'stereo'\] joined by '\+', got 'temporal\+forward'"):
+    with pytest.raises(ValueError, match=r"data.mode: expected distinct modes among \['temporal', 'cross', 'stereo'\] "
+                                         r"joined by '\+', got 'temporal\+forward'"):
         load_splits(_cfg(tmp_path, sequences=("00",), mode="temporal+forward"))
 
 
@@ -274,7 +290,8 @@ def test_source_split_by_time(tmp_path):
     cfg = _cfg(tmp_path, sequences=(3,), split_fractions=(0.6, 0.2, 0.2), frame_gaps=(1,))
     s = load_splits(cfg)
     # cuts at 0.54 s and 0.72 s: frames 0–5 train, 6–7 val, 8–9 test
-    assert {k: [r.extra["frame"] for r in v] for k, v in s.items()} == {"train": [0, 1, 2, 3, 4], "val": [6], "test": [8]}
+    assert ({k: [r.extra["frame"] for r in v] for k, v in s.items()}
+            == {"train": [0, 1, 2, 3, 4], "val": [6], "test": [8]})
     cfg.split_margin_s = 0.1  # frames 6 (0.06 s after the cut) and 8 (0.08 s) belong to no split
     s = load_splits(cfg)
     assert {k: [r.extra["frame"] for r in v] for k, v in s.items()} == {"train": [0, 1, 2, 3, 4], "val": [], "test": []}

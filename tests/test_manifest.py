@@ -133,7 +133,8 @@ class TestReadErrors:
             (_line(R=np.eye(3).tolist()), ValueError, r"line 2: field R and t: expected both or neither"),
             (_line(image1=""), ValueError, r"line 2: field 'image1': expected a non-empty path"),
             (_line(image2=3), ValueError, r"line 2: field 'image2'"),
-            (_line(image1="img/missing.png"), FileNotFoundError, r"line 2: field 'image1': file not found: .*missing.png"),
+            (_line(image1="img/missing.png"), FileNotFoundError,
+             r"line 2: field 'image1': file not found: .*missing.png"),
             (_line(matches="img/none.npz"), FileNotFoundError, r"line 2: field 'matches': file not found: .*none.npz"),
         ],
     )
@@ -175,12 +176,15 @@ class TestLoadMatches:
         "arrays, pattern",
         [
             ({"points1": np.zeros((3, 2))}, r"missing array\(s\) \['points2'\]"),
-            ({"points1": np.zeros((3, 3)), "points2": np.zeros((3, 2))}, r"'points1': expected shape \(N, 2\), got \(3, 3\)"),
+            ({"points1": np.zeros((3, 3)), "points2": np.zeros((3, 2))},
+             r"'points1': expected shape \(N, 2\), got \(3, 3\)"),
             ({"points1": np.zeros((3, 2)), "points2": np.zeros((4, 2))}, r"same length, got 3 and 4"),
             ({"points1": np.zeros((3, 2), int), "points2": np.zeros((3, 2))}, r"'points1': expected a float array"),
             ({"points1": np.full((1, 2), np.inf), "points2": np.zeros((1, 2))}, r"'points1': expected finite"),
-            ({"points1": np.zeros((3, 2)), "points2": np.zeros((3, 2)), "depth1": np.zeros(2)}, r"'depth1': expected shape \(3,\)"),
-            ({"points1": np.zeros((3, 2)), "points2": np.zeros((3, 2)), "query1": np.zeros((4, 2))}, r"expected all of query1"),
+            ({"points1": np.zeros((3, 2)), "points2": np.zeros((3, 2)), "depth1": np.zeros(2)},
+             r"'depth1': expected shape \(3,\)"),
+            ({"points1": np.zeros((3, 2)), "points2": np.zeros((3, 2)), "query1": np.zeros((4, 2))},
+             r"expected all of query1"),
             ({"points1": np.zeros((3, 2)), "points2": np.zeros((3, 2)), "query1": np.zeros((4, 2)),
               "query2": np.zeros((4, 2)), "query_visible": np.zeros(5)}, r"'query_visible': expected shape \(4,\)"),
         ],
@@ -302,7 +306,8 @@ def test_realdata_manifest_loads():
     assert all(r.has_pose and r.image1.is_file() and r.image2.is_file() for r in recs)
     assert {r.extra["set"] for r in recs} == {"strecha_fountain_p11", "middlebury_temple_sr"}
     for r in recs:  # the stored F is the one of the stored pose (up to scale and sign)
-        Fp = np.linalg.inv(r.K2).T @ np.array([[0, -r.t[2], r.t[1]], [r.t[2], 0, -r.t[0]], [-r.t[1], r.t[0], 0]]) @ r.R @ np.linalg.inv(r.K1)
+        t_x = np.array([[0, -r.t[2], r.t[1]], [r.t[2], 0, -r.t[0]], [-r.t[1], r.t[0], 0]])
+        Fp = np.linalg.inv(r.K2).T @ t_x @ r.R @ np.linalg.inv(r.K1)
         a, b = r.F / np.linalg.norm(r.F), Fp / np.linalg.norm(Fp)
         assert min(np.abs(a - b).max(), np.abs(a + b).max()) < 1e-4
     assert os.path.isabs(recs[0].image1)

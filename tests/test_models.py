@@ -569,7 +569,8 @@ def test_untrained_model_outputs_fc_init_F(name, overrides):
     """The untrained network (small last-layer kernel, real inputs) starts within 0.1 of fc_init_F."""
     inputs = _inputs(name)
     for par in ("svd", "pivot1"):
-        cfg = models.tiny_model_config(name, fc_parametrization=par, fc_init_F=tuple(F_NEAR_STEREO.ravel()), **overrides)
+        cfg = models.tiny_model_config(name, fc_parametrization=par, fc_init_F=tuple(F_NEAR_STEREO.ravel()),
+                                       **overrides)
         model = models.build_model(cfg)
         params = models.init_params(model, _key(), (H, W), compiler_options=FAST_COMPILE)
         F = np.asarray(_jit(model.apply)({"params": params}, inputs)["F"])
@@ -585,7 +586,8 @@ def test_fc_options_bad_values():
     stereo = (0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 1.0, 0.0)  # exactly rectified: epipoles at infinity
     with pytest.raises(ValueError, match=r"model.fc_init_F: the 'paper' reconstruction layer cannot start at this F"):
         init_shape(fc_init_F=stereo)
-    assert init_shape(fc_init_F=stereo, fc_parametrization="svd")["params"]["fc_head"]["params_out"]["bias"].shape == (13,)
+    shapes = init_shape(fc_init_F=stereo, fc_parametrization="svd")
+    assert shapes["params"]["fc_head"]["params_out"]["bias"].shape == (13,)
     with pytest.raises(ValueError, match=r"model.fc_init_F: expected \(\) or 9 numbers"):
         init_shape(fc_init_F=(1.0,) * 8)
     with pytest.raises(ValueError, match=r"model.fc_init_F: expected 9 finite numbers, not all zero"):
@@ -735,7 +737,8 @@ def test_prior_residuals_against_numpy():
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
     assert np.any(np.abs(want) == 10) and np.any(np.abs(want) < 10)  # both sides of the clip exercised
     # scale and sign of F0 do not change the distances' magnitudes
-    neg = np.asarray(e2e.prior_residuals(tuple((-3.0 * F0).ravel()), jnp.asarray(p1, jnp.float32), jnp.asarray(p2, jnp.float32)))
+    neg = np.asarray(e2e.prior_residuals(tuple((-3.0 * F0).ravel()), jnp.asarray(p1, jnp.float32),
+                                         jnp.asarray(p2, jnp.float32)))
     np.testing.assert_allclose(np.abs(neg), np.abs(got), rtol=1e-4, atol=1e-4)
 
 

@@ -88,7 +88,8 @@ def test_rows_trains_only_what_the_rows_need(paper, capsys, monkeypatch, tmp_pat
     tum = paper.TABLES["tum"]
     assert tum.rows_needed(["e2e_w8pt_long_ft2x+cons"]) == ["e2e_w8pt", "e2e_w8pt_long", "e2e_w8pt_long_ft2x"]
     assert tum.rows_needed(["e2e_w8pt_native_cons_low", "deepf"]) == [
-        "e2e_w8pt", "e2e_w8pt_long", "e2e_w8pt_long_ft2x", "e2e_w8pt_long_ft2x_cons", "e2e_w8pt_native_cons_low", "deepf"]
+        "e2e_w8pt", "e2e_w8pt_long", "e2e_w8pt_long_ft2x", "e2e_w8pt_long_ft2x_cons", "e2e_w8pt_native_cons_low",
+        "deepf"]
     with pytest.raises(ValueError, match=r"\['e2e_w8pt_ft3x'\] not rows of table 'tum'"):
         tum.rows_needed(["e2e_w8pt_ft3x"])
     monkeypatch.setattr(paper, "ROOT", tmp_path)  # no run is trained or evaluated there
@@ -98,7 +99,8 @@ def test_rows_trains_only_what_the_rows_need(paper, capsys, monkeypatch, tmp_pat
     assert trained == ["runs/paper/tum/e2e_w8pt", "runs/paper/tum/deepf"]
     (evaluation,) = [line for line in out.splitlines() if " eval.py " in line]
     assert "--out=runs/paper/tum/eval_rows" in evaluation and "eval.classical" not in evaluation
-    assert '{"name": "e2e_w8pt+cons", "path": "runs/paper/tum/e2e_w8pt", "options": {"consensus_hypotheses": 512' in evaluation
+    assert ('{"name": "e2e_w8pt+cons", "path": "runs/paper/tum/e2e_w8pt", "options": {"consensus_hypotheses": 512'
+            in evaluation)
     assert '{"name": "deepf", "path": "runs/paper/tum/deepf"}' in evaluation and '"name": "e2e_w8pt",' not in evaluation
     for bad in (["tum", "--rows", "e2e_w8pt_ft3x"], ["tum", "report", "--rows", "e2e"], ["tum", "--rows", ","]):
         with pytest.raises(SystemExit):
@@ -253,7 +255,8 @@ def test_fine_tune_overrides_start_from_the_source_run_at_the_scaled_size(paper)
     assert cons["train.init_from"] == "runs/paper/tum/e2e_w8pt_long_ft2x" and cons["data.image_size"] == (384, 512)
     # the native-size row: 2.5x tum's 192x256 is its native 480x640, trained with the eval-time head
     native = tum.train_overrides("e2e_w8pt_native_cons")
-    assert native["data.image_size"] == (480, 640) and native["train.init_from"] == "runs/paper/tum/e2e_w8pt_long_ft2x_cons"
+    assert native["data.image_size"] == (480, 640)
+    assert native["train.init_from"] == "runs/paper/tum/e2e_w8pt_long_ft2x_cons"
     assert {k: native[f"model.{k}"] for k in common.CONSENSUS} == common.CONSENSUS
     ft = odometry.train_overrides("e2e_w8pt_ft2x")
     assert ft["train.init_from"] == "runs/paper/odometry/e2e_w8pt"
@@ -384,9 +387,11 @@ def test_best_e2e_ignores_baselines_and_the_le_ablation(paper):
         return {"kind": kind, "aggregate": {"M_ED_median": med}}
 
     methods = {"sift_ransac": m("classical", 0.1), "e2e_no_le": m("learned", 0.2), "deepf": m("learned", 0.3),
-               "e2e_w8pt": m("learned", 5.0), "e2e_w8pt+cons": m("learned", 2.0), "e2e_w8pt+MAGSAC": m("learned+magsac", 1.0)}
+               "e2e_w8pt": m("learned", 5.0), "e2e_w8pt+cons": m("learned", 2.0),
+               "e2e_w8pt+MAGSAC": m("learned+magsac", 1.0)}
     assert paper.best_e2e(methods) == "e2e_w8pt+cons"
-    assert paper.best_e2e({"tum/e2e_w8pt": m("learned", 3.0), "walkaround/e2e_w8pt": m("learned", 1.0)}) == "walkaround/e2e_w8pt"
+    assert paper.best_e2e({"tum/e2e_w8pt": m("learned", 3.0),
+                           "walkaround/e2e_w8pt": m("learned", 1.0)}) == "walkaround/e2e_w8pt"
     assert paper.best_e2e({"sift_ransac": m("classical", 0.1)}) is None
     # the +sub rows (network + classical sub-pixel refinement) are kept apart from the network's own
     methods["e2e_w8pt+sub"] = m("learned", 0.5)
@@ -409,7 +414,8 @@ def test_target_lines_check_the_subpix_row_on_its_own_line(paper):
 def test_subpix_and_keypoint_rows_are_told_apart(paper):
     """``+sub`` rows (the network + the classical refinement) are kept apart from the network's own
     rows; a ``_kp4`` row alone (another keypoint grid, the trained head) is a network row."""
-    methods = {n: {"kind": "learned"} for n in ("e2e_w8pt_long_ft2x_cons_kp4", "e2e_w8pt_long_ft2x_cons_kp4+sub_tau1_sv",
+    methods = {n: {"kind": "learned"} for n in ("e2e_w8pt_long_ft2x_cons_kp4",
+                                                "e2e_w8pt_long_ft2x_cons_kp4+sub_tau1_sv",
                                                 "e2e_w8pt_long_ft2x_cons+sub_tau1_sv")}
     assert paper.e2e_rows(methods) == ["e2e_w8pt_long_ft2x_cons_kp4"]
     assert paper.e2e_rows(methods, subpix=True) == ["e2e_w8pt_long_ft2x_cons_kp4+sub_tau1_sv",

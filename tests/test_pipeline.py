@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from _reference import skew
-from fmat_jax.data import gt_matches as gtm
 from fmat_jax.data import batching, examples
+from fmat_jax.data import gt_matches as gtm
 from fmat_jax.data.features import read_gray, sift_matches, to_uint8_gray
 from fmat_jax.data.manifest import PairRecord, load_matches, read_manifest, write_manifest
 from fmat_jax.data.npgeom import rescale_fundamental_np, resize_matrix_np, symmetric_epipolar_sq
@@ -39,7 +39,9 @@ def _apply_h(H, p):
 
 
 A = np.deg2rad(6.0)
-HOMOG = np.array([[0.95 * np.cos(A), -0.95 * np.sin(A), 20.0], [0.95 * np.sin(A), 0.95 * np.cos(A), -5.0], [1e-5, 2e-5, 1.0]])
+HOMOG = np.array([[0.95 * np.cos(A), -0.95 * np.sin(A), 20.0],
+                  [0.95 * np.sin(A), 0.95 * np.cos(A), -5.0],
+                  [1e-5, 2e-5, 1.0]])
 
 
 def homography_pair(h=180, w=240, outliers=False):
@@ -236,7 +238,8 @@ class TestLoadExample:
     def test_shapes_and_dtypes(self, record):
         ex = examples.load_example(record, image_size=(32, 48), num_points=40, num_query=8, index=7)
         expect = {"image1": (32, 48), "image2": (32, 48), "F": (3, 3), "points1": (40, 2), "points2": (40, 2),
-                  "points_mask": (40,), "query1": (8, 2), "query2": (8, 2), "query_visible": (8,), "query_mask": (8,), "query_known": (8,),
+                  "points_mask": (40,), "query1": (8, 2), "query2": (8, 2), "query_visible": (8,), "query_mask": (8,),
+                  "query_known": (8,),
                   "K1": (3, 3), "K2": (3, 3), "R": (3, 3), "t": (3,), "has_pose": (), "size1": (2,), "size2": (2,),
                   "index": ()}
         assert {k: v.shape for k, v in ex.items()} == expect
@@ -279,7 +282,8 @@ class TestLoadExample:
 
     def test_padding_sampling_and_masks(self, record):
         full = examples.load_example(record, (32, 48), num_points=50, num_query=20)
-        assert full["points_mask"].sum() == 30 and np.all(full["points1"][30:] == 0) and np.all(full["points_mask"][30:] == 0)
+        assert full["points_mask"].sum() == 30 and np.all(full["points1"][30:] == 0)
+        assert np.all(full["points_mask"][30:] == 0)
         assert full["query_mask"].sum() == 12 and full["query_visible"].sum() == 8
         first = examples.load_example(record, (32, 48), num_points=10)
         np.testing.assert_array_equal(first["points1"], full["points1"][:10])  # rng=None: stored order
@@ -525,8 +529,8 @@ class TestRollCamera2:
         rows = [np.flatnonzero((p["points1"] == q).all(1))[0] for q in r["points1"]]
         assert rows == sorted(rows)
         # the image moved with the points: image 2 at the old point = new image 2 at the new point
-        Hm = r["K2"] @ np.array([[np.cos(np.deg2rad(angle)), -np.sin(np.deg2rad(angle)), 0],
-                                 [np.sin(np.deg2rad(angle)), np.cos(np.deg2rad(angle)), 0], [0, 0, 1]]) @ np.linalg.inv(r["K2"])
+        c, s = np.cos(np.deg2rad(angle)), np.sin(np.deg2rad(angle))
+        Hm = r["K2"] @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ np.linalg.inv(r["K2"])
         np.testing.assert_allclose(r["points2"], _apply_h(Hm, p["points2"][rows]), atol=1e-9)
         inner = (x > 2) & (x < 61) & (y > 2) & (y < 45)
         inner &= ((p["points2"][rows] > 2) & (p["points2"][rows] < [61, 45])).all(1)
@@ -584,7 +588,8 @@ class TestRollCamera2:
             assert m.any() and self._sym(rolled["F"][j], rolled["points1"][j][m], rolled["points2"][j][m]).max() < 1e-6
         # a pure function of (seed, step): a second iterator and a resumed one give the same batch
         np.testing.assert_array_equal(_it(split, roll_deg=20.0).batch_at(2)["image2"], rolled["image2"])
-        _assert_batches_equal(_collect(_it(split, roll_deg=20.0), 4)[2:], _collect(_it(split, roll_deg=20.0, start_step=2), 2))
+        _assert_batches_equal(_collect(_it(split, roll_deg=20.0), 4)[2:],
+                              _collect(_it(split, roll_deg=20.0, start_step=2), 2))
         _assert_batches_equal([_it(split, roll_deg=0.0).batch_at(2)], [plain])
         for bad in (-1.0, float("nan"), 181.0):
             with pytest.raises(ValueError, match=r"roll_deg \(data.augment_roll_deg\): expected degrees in \[0, 180\]"):
@@ -615,7 +620,8 @@ class TestSources:
     def test_unknown_source(self):
         from fmat_jax.data.sources import load_splits
 
-        with pytest.raises(ValueError, match=r"expected one of \['synthetic', 'manifest', 'kitti_raw', 'fmbench', 'kitti_odometry', 'tum_rgbd'\], got 'kity'"):
+        with pytest.raises(ValueError, match=r"expected one of \['synthetic', 'manifest', 'kitti_raw', 'fmbench', "
+                                             r"'kitti_odometry', 'tum_rgbd'\], got 'kity'"):
             load_splits({"source": "kity"})
         with pytest.raises(ValueError, match="data.root"):
             load_splits({"source": "kitti_raw"})

@@ -7,16 +7,15 @@ import ml_collections
 import numpy as np
 import pytest
 
-from fmat_jax import train_lib
+from conftest import make_tiny_config
 from fmat_jax.checkpoint import CheckpointStore, restore_for_inference
-from fmat_jax.data.npgeom import fundamental_from_pose_np, symmetric_epipolar_sq, transform_points_np
 from fmat_jax.data.examples import load_native
+from fmat_jax.data.npgeom import fundamental_from_pose_np, symmetric_epipolar_sq, transform_points_np
 from fmat_jax.data.sources import load_splits
 from fmat_jax.data.synthetic import pair_geometry
-from fmat_jax.models import build_model
 from fmat_jax.inference import SUBPIX_DEFAULTS, InferenceOptions
+from fmat_jax.models import build_model
 from fmat_jax.predict import Predictor, load_predictor, preprocess_image
-from conftest import make_tiny_config
 
 
 @pytest.fixture(scope="module")
@@ -474,7 +473,8 @@ def test_subpix_min_sv_ratio_falls_back_on_near_rank_1_estimates(trained_run, te
     w_net = np.float32(np.random.default_rng(1).uniform(0.2, 1.0, len(q1)))
     out = {"pts1": transform_points_np(S1, q1)[None], "pts2": transform_points_np(S2, guess)[None],
            "weights": w_net[None], "weights_final": w_net[None], "F": np.eye(3)[None]}
-    run = lambda pred: pred.estimate(out, 0, S1, S2, img1, img2)
+    def run(pred):
+        return pred.estimate(out, 0, S1, S2, img1, img2)
     refined = run(base)
     F_net = base.to_original(np.eye(3), S1, S2)
     assert min(np.abs(refined["F"] - F_net).max(), np.abs(refined["F"] + F_net).max()) > 1e-3
@@ -501,19 +501,20 @@ def test_subpix_min_sv_ratio_falls_back_on_near_rank_1_estimates(trained_run, te
             np.testing.assert_allclose(got[key], expected[key], atol=1e-5, err_msg=f"ratio {stub}: {key}")
 
 
-@pytest.mark.parametrize("overrides, match", [({"subpix_radius": -1}, "subpix_radius: expected an integer >= 0"),
-                                              ({"subpix_radius": 3, "subpix_min_matches": 4}, "subpix_min_matches"),
-                                              ({"subpix_radius": 2.5}, "subpix_radius: expected an integer"),
-                                              ({"subpix_radius": 3, "subpix_search": 0}, "subpix_search"),
-                                              ({"subpix_radius": 3, "subpix_min_score": 1.0}, "subpix_min_score"),
-                                              ({"subpix_radius": 3, "subpix_levels": -2}, "subpix_levels"),
-                                              ({"subpix_radius": 3, "subpix_levels": 1.5}, "subpix_levels"),
-                                              ({"subpix_radius": 3, "subpix_threshold_px": -1.0}, "subpix_threshold_px"),
-                                              ({"subpix_radius": 3, "subpix_threshold_px": float("nan")},
-                                               "subpix_threshold_px"),
-                                              ({"subpix_radius": 3, "subpix_min_sv_ratio": -0.1}, "subpix_min_sv_ratio"),
-                                              ({"subpix_radius": 3, "subpix_min_sv_ratio": 1.0}, "subpix_min_sv_ratio"),
-                                              ({"subpix_radius": 3, "subpix_min_sv_ratio": True}, "subpix_min_sv_ratio")])
+@pytest.mark.parametrize("overrides, match", [
+    ({"subpix_radius": -1}, "subpix_radius: expected an integer >= 0"),
+    ({"subpix_radius": 3, "subpix_min_matches": 4}, "subpix_min_matches"),
+    ({"subpix_radius": 2.5}, "subpix_radius: expected an integer"),
+    ({"subpix_radius": 3, "subpix_search": 0}, "subpix_search"),
+    ({"subpix_radius": 3, "subpix_min_score": 1.0}, "subpix_min_score"),
+    ({"subpix_radius": 3, "subpix_levels": -2}, "subpix_levels"),
+    ({"subpix_radius": 3, "subpix_levels": 1.5}, "subpix_levels"),
+    ({"subpix_radius": 3, "subpix_threshold_px": -1.0}, "subpix_threshold_px"),
+    ({"subpix_radius": 3, "subpix_threshold_px": float("nan")}, "subpix_threshold_px"),
+    ({"subpix_radius": 3, "subpix_min_sv_ratio": -0.1}, "subpix_min_sv_ratio"),
+    ({"subpix_radius": 3, "subpix_min_sv_ratio": 1.0}, "subpix_min_sv_ratio"),
+    ({"subpix_radius": 3, "subpix_min_sv_ratio": True}, "subpix_min_sv_ratio"),
+])
 def test_bad_subpix_values_raise(trained_run, overrides, match):
     with pytest.raises(ValueError, match=match):
         load_predictor(trained_run[0], overrides=overrides)
@@ -559,8 +560,8 @@ def test_keypoint_stride_runs_the_network_on_a_denser_grid(trained_run, referenc
     ref = reference_apply({"params": params}, {**inputs, "query1": grid[None]})
     res = dense.predict_with_matches(img1, img2)
     np.testing.assert_allclose(res["pts1"], transform_points_np(np.linalg.inv(S1), grid.astype(np.float64)), atol=1e-4)
-    np.testing.assert_allclose(res["pts2"], transform_points_np(np.linalg.inv(S2), np.asarray(ref["pts2"][0], np.float64)),
-                               atol=1e-3)
+    ref_pts2 = transform_points_np(np.linalg.inv(S2), np.asarray(ref["pts2"][0], np.float64))
+    np.testing.assert_allclose(res["pts2"], ref_pts2, atol=1e-3)
     np.testing.assert_allclose(res["weights"], np.asarray(ref["weights_final"][0]), atol=1e-5)
     np.testing.assert_allclose(res["F"], Predictor.to_original(np.asarray(ref["F"][0]), S1, S2), atol=1e-5)
     refined = load_predictor(workdir, overrides={"keypoint_stride": 4, "subpix_radius": 4, "subpix_min_score": -1.0,
@@ -578,7 +579,8 @@ def test_match_bytes_per_pair_is_the_size_of_the_match_logits(trained_run, predi
         logits = reference_apply({"params": params}, inputs)["match_logits"]
         assert logits.dtype == np.float32 and logits.shape[0] == 1
         assert pred.match_bytes_per_pair() == logits.nbytes
-    assert load_predictor(workdir, overrides={"keypoint_stride": 4}).match_bytes_per_pair() == 4 * predictor.match_bytes_per_pair()
+    dense = load_predictor(workdir, overrides={"keypoint_stride": 4})
+    assert dense.match_bytes_per_pair() == 4 * predictor.match_bytes_per_pair()
 
 
 @pytest.mark.parametrize("stride, match", [(-1, "expected an integer >= 0"), (2.5, "expected an integer >= 0"),

@@ -12,8 +12,8 @@ import pytest
 
 from conftest import ROOT, make_tiny_config
 from fmat_jax import losses
-from fmat_jax.data import gt_matches as gtm
 from fmat_jax.data import batching, examples, sources
+from fmat_jax.data import gt_matches as gtm
 from fmat_jax.data.manifest import PairRecord, load_matches, write_manifest
 from fmat_jax.data.npgeom import resize_matrix_np, symmetric_epipolar_sq
 
@@ -139,7 +139,8 @@ class TestPhotometricJitter:
         assert np.abs(a - img).mean() > 1e-3
         np.testing.assert_array_equal(examples.photometric_jitter(img, np.random.default_rng(3), 0.0), img)
         weak = [np.abs(examples.photometric_jitter(img, np.random.default_rng(s), 0.1) - img).mean() for s in range(20)]
-        strong = [np.abs(examples.photometric_jitter(img, np.random.default_rng(s), 1.0) - img).mean() for s in range(20)]
+        strong = [np.abs(examples.photometric_jitter(img, np.random.default_rng(s), 1.0) - img).mean()
+                  for s in range(20)]
         assert np.mean(weak) < np.mean(strong)
         with pytest.raises(ValueError, match="augment_photometric"):
             examples.photometric_jitter(img, np.random.default_rng(0), 2.0)
@@ -173,8 +174,8 @@ class TestManifestSource:
         assert sources.manifest_paths(str(a)) == [str(a)] and sources.manifest_paths("") == []
         with pytest.raises(ValueError, match="joined by"):
             sources.manifest_paths(f"{a}++{b}")
-        cfg = {"source": "manifest", "manifest_train": f"{a}+{b}", "manifest_test": str(a), "cache_dir": str(tmp_path / "c"),
-               "num_query": 16, "progress": False}
+        cfg = {"source": "manifest", "manifest_train": f"{a}+{b}", "manifest_test": str(a),
+               "cache_dir": str(tmp_path / "c"), "num_query": 16, "progress": False}
         s = sources.load_splits(cfg)
         assert len(s["train"]) == 6 and len(s["test"]) == 3 and s["val"] == []
         assert load_matches(s["train"][0])["query1"].shape == (16, 2)

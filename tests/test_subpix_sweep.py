@@ -4,8 +4,8 @@
 from __future__ import annotations
 
 import pytest
-from conftest import load_script
 
+from conftest import load_script
 from fmat_jax.predict import SUBPIX_DEFAULTS
 
 

@@ -74,7 +74,8 @@ def _refine_ref(img1, img2, p1, p2, r, search, fine_step, eps=1e-3, edge_moves=F
             new, score2, _ = peak(t, new, 2, fine_step)
             score = max(score, score2)
         m = r + search
-        inside = r <= a[0] <= w1 - 1 - r and r <= a[1] <= h1 - 1 - r and m <= b[0] <= w2 - 1 - m and m <= b[1] <= h2 - 1 - m
+        inside = (r <= a[0] <= w1 - 1 - r and r <= a[1] <= h1 - 1 - r
+                  and m <= b[0] <= w2 - 1 - m and m <= b[1] <= h2 - 1 - m)
         ok = inside and not edge
         out.append(new if ok or (edge_moves and inside) else b), scores.append(score), valid.append(ok)
     return np.array(out), np.array(scores), np.array(valid)
@@ -125,7 +126,8 @@ def test_jit_equals_eager_and_vmap_equals_loop(scene):
     img1, p1 = scene
     img2 = _shifted(img1, 0.7, 0.4)
     p2 = p1 + 0.5
-    fn = lambda a, b, c, d: subpixel.refine_matches(a, b, c, d, radius=3, search=2)
+    def fn(a, b, c, d):
+        return subpixel.refine_matches(a, b, c, d, radius=3, search=2)
     eager = fn(img1, img2, p1, p2)
     jitted = jax.jit(fn)(img1, img2, p1, p2)
     for e, j in zip(eager, jitted):

@@ -581,7 +581,8 @@ def test_a_scene_with_a_crack_is_drawn_again(monkeypatch):
     np.testing.assert_array_equal(a["F"], geo["F"])
     # with no redraw allowed the error names the pair
     monkeypatch.setattr(SP, "SCENE_ATTEMPTS", 1)
-    with pytest.raises(S.SceneNotClosedError, match=r"tum_indoor seed 10 index 520 is not closed in any of its 1 scene draws"):
+    with pytest.raises(S.SceneNotClosedError,
+                       match=r"tum_indoor seed 10 index 520 is not closed in any of its 1 scene draws"):
         S.render_pair("tum_indoor", seed, index, "train", max_points=50, num_queries=10)
 
 

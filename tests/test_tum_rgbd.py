@@ -106,9 +106,11 @@ class TestFiles:
             tum.read_rgb_list(p)
 
     @pytest.mark.parametrize("body, match", [
-        ("1.0 0 0 0 0 0 0 1\n2.0 0 0 0 0 0 1\n", r"groundtruth.txt line 5: expected 8 fields \(timestamp tx ty tz qx qy qz qw\), got 7"),
+        ("1.0 0 0 0 0 0 0 1\n2.0 0 0 0 0 0 1\n",
+         r"groundtruth.txt line 5: expected 8 fields \(timestamp tx ty tz qx qy qz qw\), got 7"),
         ("1.0 0 0 0 0 0 0 1\n2.0 0 0 z 0 0 0 1\n", r"groundtruth.txt line 5: field 'tz': expected a number, got 'z'"),
-        ("1.0 0 0 0 0 0 0 1\n2.0 0 0 0 0 0 0 0.5\n", r"line 5: fields 'qx qy qz qw': expected a unit quaternion, got norm 0.5"),
+        ("1.0 0 0 0 0 0 0 1\n2.0 0 0 0 0 0 0 0.5\n",
+         r"line 5: fields 'qx qy qz qw': expected a unit quaternion, got norm 0.5"),
         ("1.0 0 0 0 0 0 0 1\n1.0 0 0 0 0 0 0 1\n", r"line 5: field 'timestamp': expected increasing"),
         ("1.0 0 0 0 0 0 0 1\n", r"expected at least 2 ground-truth samples, got 1"),
     ])
@@ -158,7 +160,8 @@ class TestInterpolation:
         d = float(qa @ -qb)
         th = math.acos(d)
         long = (math.sin(0.5 * th) * qa + math.sin(0.5 * th) * -qb) / math.sin(th)
-        assert not np.allclose(tum.quaternion_to_rotation(long), Rotation.from_rotvec([0, 0, 0.4]).as_matrix(), atol=1e-3)
+        assert not np.allclose(tum.quaternion_to_rotation(long), Rotation.from_rotvec([0, 0, 0.4]).as_matrix(),
+                               atol=1e-3)
 
     def test_exact_on_known_trajectory(self, fr3):
         """Linear t and SLERP q are exact for constant (angular) velocity, across hemisphere flips."""
@@ -172,7 +175,8 @@ class TestInterpolation:
                 np.testing.assert_allclose(T, pose(tq), atol=1e-12)
 
     def test_gap_drops_images(self, tmp_path, caplog):
-        seq = write_sequence(tmp_path, "rgbd_dataset_freiburg3_x", image_times(12), gt_times(0.0, 0.4, skip=(0.16, 0.26)))
+        seq = write_sequence(tmp_path, "rgbd_dataset_freiburg3_x", image_times(12),
+                             gt_times(0.0, 0.4, skip=(0.16, 0.26)))
         t, p, q = tum.read_groundtruth(seq / "groundtruth.txt")
         qt = [float(s) for s in image_times(12)]  # 0.02 + k/30: images 5..7 (0.187, 0.22, 0.253) lie in the gap
         valid = tum.interpolate_poses(t, p, q, qt, max_gap=0.05)[1]
@@ -216,7 +220,8 @@ class TestPairs:
     def test_filters(self, fr3, tmp_path):
         def pairs(**kw):
             kw.setdefault("gaps", (1, 2, 5))
-            return [(r.extra["frame"], r.extra["frame2"]) for r in tum.tum_rgbd_pairs(fr3, cache_dir=tmp_path / "c", **kw)]
+            return [(r.extra["frame"], r.extra["frame2"])
+                    for r in tum.tum_rgbd_pairs(fr3, cache_dir=tmp_path / "c", **kw)]
 
         ts = [float(s) for s in image_times(12)]
         every = [(i, j) for i in range(1, 11) for j in (i + 1, i + 2, i + 5) if j <= 10]
@@ -225,7 +230,8 @@ class TestPairs:
         assert pairs(min_baseline=0.0) == every
         assert pairs() == [p for p in every if base[p] >= 0.015]  # the default drops |t| < 1.5 cm: gap 1
         assert pairs(min_baseline=0.0, max_baseline=0.03) == [p for p in every if base[p] <= 0.03]
-        assert pairs(min_baseline=0.0, min_rotation_deg=3.0, max_rotation_deg=6.0) == [p for p in every if 3 <= rot[p] <= 6]
+        assert (pairs(min_baseline=0.0, min_rotation_deg=3.0, max_rotation_deg=6.0)
+                == [p for p in every if 3 <= rot[p] <= 6])
         assert pairs(min_baseline=0.0, frames=[2, 3]) == [(2, 3), (2, 4), (2, 7), (3, 4), (3, 5), (3, 8)]
         with pytest.raises(ValueError, match=r"gaps: expected frame gaps >= 1, got \[0\]"):
             pairs(gaps=(0,))

@@ -104,7 +104,7 @@ def test_epipolar_segments_pass_through_the_corresponding_points():
     segs1 = epipolar_segments(F.T, p2, W, H)  # lines in image 1 of image-2 points
     for seg2, seg1, a, b in zip(segs2, segs1, p1, p2):
         assert seg2 is not None and seg1 is not None
-        for seg, x_other, pt in ((seg2, a, b), (seg1, b, a)):
+        for seg, _, pt in ((seg2, a, b), (seg1, b, a)):
             line = np.cross(np.r_[seg[0], 1.0], np.r_[seg[1], 1.0])
             assert abs(line @ np.r_[pt, 1.0]) / np.hypot(line[0], line[1]) < 1e-6
     assert epipolar_segments(F, np.array([[np.nan, 1.0]]), W, H) == [None]

@@ -32,8 +32,18 @@ from fmat_jax.checkpoint.integrity import (
     recorded_checksums,
     verify_checksum,
 )
-from fmat_jax.checkpoint.layout import (BEST_BY, BEST_DIR, CHECKSUMS, DAMAGED_DIR, LAST_DIR, METADATA, PARAMS,
-                                        RESERVED_METADATA_KEYS, REST, TMP_MARKER)
+from fmat_jax.checkpoint.layout import (
+    BEST_BY,
+    BEST_DIR,
+    CHECKSUMS,
+    DAMAGED_DIR,
+    LAST_DIR,
+    METADATA,
+    PARAMS,
+    RESERVED_METADATA_KEYS,
+    REST,
+    TMP_MARKER,
+)
 from fmat_jax.checkpoint.orbax_io import StepFolder, abstract, default_abstract
 from fmat_jax.io import to_jsonable
 

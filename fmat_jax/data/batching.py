@@ -66,7 +66,8 @@ class ExampleOptions:
         if not (np.isfinite(roll_deg) and 0.0 <= float(roll_deg) <= 180.0):
             raise ValueError(f"roll_deg (data.augment_roll_deg): expected degrees in [0, 180], got {roll_deg}")
         if not (np.isfinite(photometric) and 0.0 <= float(photometric) <= 1.0):
-            raise ValueError(f"photometric (data.augment_photometric): expected a strength in [0, 1], got {photometric}")
+            raise ValueError(f"photometric (data.augment_photometric): expected a strength in [0, 1], "
+                             f"got {photometric}")
         if not (np.isfinite(fraction) and 0.0 <= float(fraction) <= 1.0):
             raise ValueError(f"sparse_query_fraction (data.sparse_query_fraction): expected a fraction in [0, 1], "
                              f"got {fraction}")
@@ -234,7 +235,8 @@ class BatchIterator:
         if batch_size < 1:
             raise ValueError(f"batch_size: expected >= 1, got {batch_size}")
         if process_count < 1 or not 0 <= process_index < process_count:
-            raise ValueError(f"process_index/process_count: expected 0 <= index < count, got {process_index}/{process_count}")
+            raise ValueError(f"process_index/process_count: expected 0 <= index < count, "
+                             f"got {process_index}/{process_count}")
         if batch_size % process_count:
             raise ValueError(f"batch_size {batch_size} must be divisible by process_count {process_count}")
         if drop_remainder and len(self.records) < batch_size:
@@ -338,7 +340,7 @@ class BatchIterator:
             return
         self._put(_END)
 
-    def __iter__(self) -> "BatchIterator":
+    def __iter__(self) -> BatchIterator:
         return self
 
     def __next__(self) -> dict[str, np.ndarray]:
@@ -380,7 +382,7 @@ class BatchIterator:
             self._pool.shutdown(wait=True)
             self._pool = None
 
-    def __enter__(self) -> "BatchIterator":
+    def __enter__(self) -> BatchIterator:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -34,7 +34,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from fmat_jax.data.features import read_gray, resize_gray, sift_matches as _sift_matches, to_uint8_gray
+from fmat_jax.data.features import read_gray, resize_gray, to_uint8_gray
+from fmat_jax.data.features import sift_matches as _sift_matches
 from fmat_jax.data.manifest import PairRecord, load_matches
 from fmat_jax.data.npgeom import normalize_maxabs_np, rescale_fundamental_np, resize_matrix_np, transform_points_np
 
@@ -283,7 +284,8 @@ def finalize_example(
         if not 0.0 <= float(sparse_query_fraction) <= 1.0:
             raise ValueError(f"sparse_query_fraction (data.sparse_query_fraction): expected a fraction in [0, 1], "
                              f"got {sparse_query_fraction}")
-        q1, q2, qvis, qmask, qknown = _sparse_queries(prepared, int(num_query), float(sparse_query_fraction), rng, index)
+        q1, q2, qvis, qmask, qknown = _sparse_queries(prepared, int(num_query), float(sparse_query_fraction),
+                                                      rng, index)
     else:
         q1, q2, qmask, qidx = _pad_points(prepared["query1"], prepared["query2"], int(num_query), rng)
         qvis = np.zeros(int(num_query), np.float32)
@@ -291,7 +293,8 @@ def finalize_example(
         qknown = qmask.copy()
     ex.update(query1=q1, query2=q2, query_visible=qvis, query_mask=qmask, query_known=qknown)
     if "sift1" in prepared:
-        ex["sift1"], ex["sift2"], ex["sift_mask"], _ = _pad_points(prepared["sift1"], prepared["sift2"], int(num_sift), None)
+        ex["sift1"], ex["sift2"], ex["sift_mask"], _ = _pad_points(prepared["sift1"], prepared["sift2"],
+                                                                   int(num_sift), None)
     eye = np.eye(3, dtype=np.float32)
     ex["K1"] = prepared["K1"].astype(np.float32) if prepared["K1"] is not None else eye.copy()
     ex["K2"] = prepared["K2"].astype(np.float32) if prepared["K2"] is not None else eye.copy()
@@ -376,8 +379,8 @@ class ExampleCache:
 
     Keys name the pair and every setting its prepared arrays depend on, so one cache may be
     shared by several :class:`~fmat_jax.data.batching.BatchIterator` (e.g. the validation
-    iterator made anew at every evaluation). A dataset larger than the bound cycles through an LRU without hits: size the
-    bound to the split.
+    iterator made anew at every evaluation). A dataset larger than the bound cycles through an
+    LRU without hits: size the bound to the split.
 
     Args:
       max_mb: bound in MiB.

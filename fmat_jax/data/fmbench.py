@@ -90,7 +90,8 @@ def read_fmbench(
         if check_files:
             for p in (img1, img2):
                 if not p.is_file():
-                    raise FileNotFoundError(f"{where} (subset {sub!r} from {which_path} line {wln}): image not found: {p}")
+                    raise FileNotFoundError(f"{where} (subset {sub!r} from {which_path} line {wln}): "
+                                            f"image not found: {p}")
         out.append(
             PairRecord(
                 image1=img1.resolve(),

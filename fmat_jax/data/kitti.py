@@ -404,5 +404,6 @@ def kitti_temporal_pairs(
             )
         )
     if skipped:
-        log.info("%s: left out %d of %d temporal pairs with camera motion < %g m", ddir.name, skipped, len(sel), min_translation)
+        log.info("%s: left out %d of %d temporal pairs with camera motion < %g m",
+                 ddir.name, skipped, len(sel), min_translation)
     return out

@@ -134,7 +134,8 @@ def read_poses(path: str | os.PathLike[str], *, orthonormal_tol: float = 1e-3) -
             err = float(np.abs(T[:3, :3].T @ T[:3, :3] - np.eye(3)).max())
             if err > orthonormal_tol:
                 raise ValueError(
-                    f"{where}: field 'pose': rotation part not orthonormal (max |RᵀR − I| = {err:.3g} > {orthonormal_tol})"
+                    f"{where}: field 'pose': rotation part not orthonormal "
+                    f"(max |RᵀR − I| = {err:.3g} > {orthonormal_tol})"
                 )
             poses.append(T)
     if not poses:
@@ -214,6 +215,21 @@ def _image_files(folder: Path) -> dict[int, Path]:
     return out
 
 
+def _candidates(modes: tuple[str, ...], starts: list[int], gaps: tuple[int, ...], n: int, cam: int,
+                cams: tuple[int, int]):
+    """``(mode, frame1, frame2, gap, cam1, cam2)`` of every candidate pair, in the order (mode, frame, gap)."""
+    for mode in modes:
+        if mode == "stereo":
+            for k in starts:
+                yield mode, k, k, 0, cams[0], cams[1]
+        else:
+            c1, c2 = (cam, cam) if mode == "temporal" else cams
+            for k in starts:
+                for g in gaps:
+                    if k + g < n:
+                        yield mode, k, k + g, g, c1, c2
+
+
 def kitti_odometry_pairs(
     root: str | os.PathLike[str],
     sequence: int | str,
@@ -282,21 +298,9 @@ def kitti_odometry_pairs(
     if bad_frames:
         raise ValueError(f"frames: expected frame numbers in 0..{n - 1} (poses in {poses_path}), got {bad_frames[:10]}")
 
-    def candidates():
-        for mode in modes:
-            if mode == "stereo":
-                for k in starts:
-                    yield mode, k, k, 0, cams[0], cams[1]
-            else:
-                c1, c2 = (cam, cam) if mode == "temporal" else cams
-                for k in starts:
-                    for g in gaps:
-                        if k + g < n:
-                            yield mode, k, k + g, g, c1, c2
-
     out: list[PairRecord] = []
     dropped = 0
-    for mode, i, j, g, c1, c2 in candidates():
+    for mode, i, j, g, c1, c2 in _candidates(modes, starts, gaps, n, cam, cams):
         if i not in files[c1] or j not in files[c2]:
             continue
         (K1, b1), (K2, b2) = cameras[c1], cameras[c2]

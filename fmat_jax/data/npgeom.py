@@ -142,7 +142,8 @@ def symmetric_epipolar_sq(F: np.ndarray, pts1: np.ndarray, pts2: np.ndarray) -> 
     l1 = x2 @ F
     r = np.sum(x2 * l2, axis=1)
     tiny = 1e-300
-    return r**2 * (1.0 / np.maximum(l2[:, 0] ** 2 + l2[:, 1] ** 2, tiny) + 1.0 / np.maximum(l1[:, 0] ** 2 + l1[:, 1] ** 2, tiny))
+    return r**2 * (1.0 / np.maximum(l2[:, 0] ** 2 + l2[:, 1] ** 2, tiny)
+                   + 1.0 / np.maximum(l1[:, 0] ** 2 + l1[:, 1] ** 2, tiny))
 
 
 def resize_matrix_np(size_from: Sequence[float], size_to: Sequence[float]) -> np.ndarray:

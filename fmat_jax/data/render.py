@@ -33,10 +33,11 @@ import math
 import os
 import struct
 import sys
+from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import cv2
 import numpy as np
@@ -75,7 +76,8 @@ def split_seed(seed: int, split: str) -> int:
 
 def _paths(out_dir: Path, index: int) -> tuple[Path, Path, Path]:
     stem = f"{index:06d}"
-    return (out_dir / "images" / f"{stem}_1.png", out_dir / "images" / f"{stem}_2.png", out_dir / "matches" / f"{stem}.npz")
+    return (out_dir / "images" / f"{stem}_1.png", out_dir / "images" / f"{stem}_2.png",
+            out_dir / "matches" / f"{stem}.npz")
 
 
 def _png_size(path: Path) -> tuple[int, int] | None:
@@ -220,6 +222,60 @@ def is_complete(out_dir: str | os.PathLike[str], **params: Any) -> bool:
     return True
 
 
+def _render_missing(name: str, out_dir: Path, todo: list[dict[str, Any]], metas: dict[int, dict[str, Any]], *,
+                    desc: str, progress: bool, workers: int) -> None:
+    """Render the pairs ``todo`` of preset ``name`` into ``out_dir`` (``workers`` processes), their
+    metadata into ``metas`` by pair index."""
+    bar = None
+    if progress and todo:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(todo), desc=desc, unit="pair")
+    try:
+        if workers == 1 or len(todo) <= 1:
+            for ident in todo:
+                metas[ident["index"]] = _render_and_write((name, out_dir, ident))
+                if bar is not None:
+                    bar.update(1)
+        else:
+            with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
+                                     initializer=_worker_init) as ex:
+                jobs = [(name, out_dir, ident) for ident in todo]
+                for ident, meta in zip(todo, ex.map(_render_and_write, jobs, chunksize=4)):
+                    metas[ident["index"]] = meta
+                    if bar is not None:
+                        bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def _record(out_dir: Path, i: int, meta: dict[str, Any], name: str, seed: int, texture_split: str,
+            image_scale: float) -> PairRecord:
+    """The manifest record of rendered pair ``i`` from its metadata."""
+    p1, p2, pm = _paths(out_dir, i)
+    return PairRecord(
+        image1=p1,
+        image2=p2,
+        F=np.asarray(meta["F"], np.float64),
+        K1=np.asarray(meta["K1"], np.float64),
+        K2=np.asarray(meta["K2"], np.float64),
+        R=np.asarray(meta["R"], np.float64),
+        t=np.asarray(meta["t"], np.float64),
+        matches=pm,
+        extra={
+            "preset": name,
+            "seed": int(seed),
+            "index": i,
+            "drive": int(meta["drive"]),
+            "texture_split": texture_split,
+            "image_scale": float(image_scale),
+            "width": int(meta["width"]),
+            "height": int(meta["height"]),
+        },
+    )
+
+
 def render_set(
     preset: str,
     num: int,
@@ -289,55 +345,11 @@ def render_set(
         else:
             metas[ident["index"]] = meta
 
-    bar = None
-    if progress and todo:
-        from tqdm import tqdm
+    _render_missing(name, out_dir, todo, metas, desc=f"render {name} {texture_split} -> {out_dir}",
+                    progress=progress, workers=workers)
 
-        bar = tqdm(total=len(todo), desc=f"render {name} {texture_split} -> {out_dir}", unit="pair")
-    try:
-        if workers == 1 or len(todo) <= 1:
-            for ident in todo:
-                metas[ident["index"]] = _render_and_write((name, out_dir, ident))
-                if bar is not None:
-                    bar.update(1)
-        else:
-            with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"), initializer=_worker_init) as ex:
-                jobs = [(name, out_dir, ident) for ident in todo]
-                for ident, meta in zip(todo, ex.map(_render_and_write, jobs, chunksize=4)):
-                    metas[ident["index"]] = meta
-                    if bar is not None:
-                        bar.update(1)
-    finally:
-        if bar is not None:
-            bar.close()
-
-    records = []
-    for ident in idents:
-        i = ident["index"]
-        meta = metas[i]
-        p1, p2, pm = _paths(out_dir, i)
-        records.append(
-            PairRecord(
-                image1=p1,
-                image2=p2,
-                F=np.asarray(meta["F"], np.float64),
-                K1=np.asarray(meta["K1"], np.float64),
-                K2=np.asarray(meta["K2"], np.float64),
-                R=np.asarray(meta["R"], np.float64),
-                t=np.asarray(meta["t"], np.float64),
-                matches=pm,
-                extra={
-                    "preset": name,
-                    "seed": int(seed),
-                    "index": i,
-                    "drive": int(meta["drive"]),
-                    "texture_split": texture_split,
-                    "image_scale": float(image_scale),
-                    "width": int(meta["width"]),
-                    "height": int(meta["height"]),
-                },
-            )
-        )
+    records = [_record(out_dir, ident["index"], metas[ident["index"]], name, seed, texture_split, image_scale)
+               for ident in idents]
     write_manifest(manifest, records)
     marker = dict(params, version=RENDER_FORMAT_VERSION)
     atomic_write_json(out_dir / _MARKER, marker, sort_keys=True, newline=True)

@@ -136,7 +136,7 @@ def split_groups(groups: Mapping[str, Sequence[PairRecord]], fractions: Sequence
         return out
     bounds = np.cumsum(fractions)
     seen = 0
-    for name, recs in groups.items():
+    for recs in groups.values():
         mid = (seen + len(recs) / 2.0) / total
         k = int(min(np.searchsorted(bounds, mid, side="right"), 2))
         out[SPLITS[k]].extend(recs)
@@ -271,7 +271,8 @@ def _kitti(cfg: Any) -> dict[str, list[PairRecord]]:
     root, date = _get(cfg, "root"), _get(cfg, "date")
     drives = _get(cfg, "drives")
     if not root or not date or not drives:
-        raise ValueError(f"data.root, data.date, data.drives: required for source 'kitti_raw', got {root!r}, {date!r}, {drives!r}")
+        raise ValueError(f"data.root, data.date, data.drives: required for source 'kitti_raw', "
+                         f"got {root!r}, {date!r}, {drives!r}")
     mode = _get(cfg, "mode", "stereo")
     if mode not in ("stereo", "temporal"):
         raise ValueError(f"data.mode: expected 'stereo' or 'temporal', got {mode!r}")
@@ -310,7 +311,8 @@ def _fmbench(cfg: Any) -> dict[str, list[PairRecord]]:
     return _gt(cfg, {s: subsample_evenly(r, sizes[s]) for s, r in splits.items()})
 
 
-def _split_by_time(records: Sequence[PairRecord], fractions: Sequence[float], margin: float) -> dict[str, list[PairRecord]]:
+def _split_by_time(records: Sequence[PairRecord], fractions: Sequence[float],
+                   margin: float) -> dict[str, list[PairRecord]]:
     """Cut the time span of ``records`` (``extra['time1']`` … ``extra['time2']``) at ``fractions``;
     a pair goes to the split holding both of its times, none within ``margin`` s after a cut."""
     out: dict[str, list[PairRecord]] = {s: [] for s in SPLITS}
@@ -338,11 +340,12 @@ def _sequence_splits(cfg: Any, source: str, pairs: Any) -> dict[str, list[PairRe
     per_split = {s: _get(cfg, f"sequences_{s}", ()) for s in SPLITS}
     if any(per_split.values()):
         if seqs:
-            raise ValueError(f"data.sequences and data.sequences_<split>: expected one of the two for source {source!r}, "
-                             f"got both ({seqs!r} and {per_split})")
+            raise ValueError(f"data.sequences and data.sequences_<split>: expected one of the two "
+                             f"for source {source!r}, got both ({seqs!r} and {per_split})")
         seqs = {s: [v] if isinstance(v, (str, int)) else list(v) for s, v in per_split.items()}
     if not seqs:
-        raise ValueError(f"data.sequences (or data.sequences_train / _val / _test): required for source {source!r}, got {seqs!r}")
+        raise ValueError(f"data.sequences (or data.sequences_train / _val / _test): required "
+                         f"for source {source!r}, got {seqs!r}")
     if isinstance(seqs, Mapping) or hasattr(seqs, "items"):
         unknown = sorted(set(seqs.keys()) - set(SPLITS))
         if unknown:
@@ -362,7 +365,8 @@ def _sequence_splits(cfg: Any, source: str, pairs: Any) -> dict[str, list[PairRe
 def _pair_filters(cfg: Any) -> dict[str, Any]:
     max_b, max_r = float(_get(cfg, "max_baseline", 0.0)), float(_get(cfg, "max_rotation_deg", 0.0))
     return dict(min_baseline=float(_get(cfg, "min_baseline", 0.015)), max_baseline=max_b if max_b > 0 else None,
-                min_rotation_deg=float(_get(cfg, "min_rotation_deg", 0.0)), max_rotation_deg=max_r if max_r > 0 else None)
+                min_rotation_deg=float(_get(cfg, "min_rotation_deg", 0.0)),
+                max_rotation_deg=max_r if max_r > 0 else None)
 
 
 def _frame_gaps(cfg: Any) -> tuple[int, ...]:
@@ -376,7 +380,8 @@ def _kitti_odometry(cfg: Any) -> dict[str, list[PairRecord]]:
 
     root = _get(cfg, "root")
     if not root:
-        raise ValueError(f"data.root: required for source 'kitti_odometry' (the folder holding sequences/ and poses/), got {root!r}")
+        raise ValueError(f"data.root: required for source 'kitti_odometry' (the folder holding sequences/ "
+                         f"and poses/), got {root!r}")
     mode = str(_get(cfg, "mode", "temporal"))
     modes = tuple(m.strip() for m in mode.split("+"))
     if any(m not in MODES for m in modes) or len(set(modes)) != len(modes):
@@ -392,7 +397,8 @@ def _tum_rgbd(cfg: Any) -> dict[str, list[PairRecord]]:
     root = _get(cfg, "root", "")
     kw = dict(cache_dir=Path(_get(cfg, "cache_dir", "cache")), camera=_get(cfg, "camera", "") or None,
               gaps=_frame_gaps(cfg), max_gt_gap=float(_get(cfg, "max_gt_gap_s", 0.05)), **_pair_filters(cfg))
-    return _sequence_splits(cfg, "tum_rgbd", lambda q: tum_rgbd_pairs(Path(root) / str(q) if root else Path(str(q)), **kw))
+    return _sequence_splits(cfg, "tum_rgbd",
+                            lambda q: tum_rgbd_pairs(Path(root) / str(q) if root else Path(str(q)), **kw))
 
 
 _LOADERS = {"synthetic": _synthetic, "manifest": _manifest, "kitti_raw": _kitti, "fmbench": _fmbench,

@@ -29,8 +29,8 @@ from split-specific seeds, so test scenes use textures never seen in training
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import cv2
 import numpy as np

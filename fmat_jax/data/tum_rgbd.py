@@ -123,7 +123,8 @@ def read_rgb_list(path: str | os.PathLike[str]) -> list[tuple[float, str, int]]:
             raise ValueError(f"{where}: expected 2 fields (timestamp filename), got {len(vals)}")
         t = _float(vals[0], where, "timestamp")
         if out and t <= out[-1][0]:
-            raise ValueError(f"{where}: field 'timestamp': expected increasing timestamps, got {vals[0]} after {out[-1][0]!r}")
+            raise ValueError(f"{where}: field 'timestamp': expected increasing timestamps, "
+                             f"got {vals[0]} after {out[-1][0]!r}")
         out.append((t, vals[1], lineno))
     if not out:
         raise ValueError(f"{path}: no images listed")
@@ -145,7 +146,8 @@ def read_groundtruth(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarr
             raise ValueError(f"{where}: expected 8 fields ({' '.join(_GT_FIELDS)}), got {len(vals)}")
         row = [_float(v, where, f) for v, f in zip(vals, _GT_FIELDS)]
         if rows and row[0] <= rows[-1][0]:
-            raise ValueError(f"{where}: field 'timestamp': expected increasing timestamps, got {vals[0]} after {rows[-1][0]!r}")
+            raise ValueError(f"{where}: field 'timestamp': expected increasing timestamps, "
+                             f"got {vals[0]} after {rows[-1][0]!r}")
         qn = math.sqrt(sum(x * x for x in row[4:]))
         if abs(qn - 1.0) > 1e-2:
             raise ValueError(f"{where}: fields 'qx qy qz qw': expected a unit quaternion, got norm {qn:.6g}")

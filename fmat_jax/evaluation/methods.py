@@ -124,7 +124,8 @@ class LearnedMagsacMethod(Method):
             out = self.predictor.predict_with_matches(pair.image1, pair.image2)
         except (ValueError, RuntimeError) as e:
             return Estimate(None, True, f"predict failed: {e}", 1e3 * (time.perf_counter() - t0))
-        keep = (out["weights"] > self.min_weight) & np.all(np.isfinite(out["pts1"]), 1) & np.all(np.isfinite(out["pts2"]), 1)
+        keep = ((out["weights"] > self.min_weight) & np.all(np.isfinite(out["pts1"]), 1)
+                & np.all(np.isfinite(out["pts2"]), 1))
         t_net = 1e3 * (time.perf_counter() - t0)
         res = baselines.estimate_from_matches("sift_magsac", out["pts1"][keep], out["pts2"][keep], self.cfg)
         return checked_estimate(res.F if res.ok else None, res.reason, t_net + res.time_ms)

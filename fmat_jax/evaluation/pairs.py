@@ -12,11 +12,11 @@ from pathlib import Path
 import ml_collections
 import numpy as np
 
+from fmat_jax.data.examples import load_native
 from fmat_jax.data.features import read_gray, resize_gray
 from fmat_jax.data.gt_matches import ensure_gt_matches
 from fmat_jax.data.manifest import PairRecord, load_matches, pair_label, read_manifest
 from fmat_jax.data.npgeom import normalize_maxabs_np, rescale_fundamental_np, resize_matrix_np, transform_points_np
-from fmat_jax.data.examples import load_native
 from fmat_jax.data.sources import load_splits
 from fmat_jax.evaluation.settings import eval_settings
 

@@ -116,9 +116,11 @@ def _caption(res: Mapping[str, Any], prior: Mapping[str, Any] | None, has_pose: 
         "the point noise).")
     if prior is not None:
         vm = prior.get("val_median_M_ED", {})
+        what = ("mean intrinsics and mean relative pose" if prior["choice"] == "mean_pose"
+                else "sign-aligned mean of the train F, rank 2")
         parts.append(
             f"PriorF = one constant F of the mean training geometry: candidate `{prior['choice']}` "
-            f"({'mean intrinsics and mean relative pose' if prior['choice'] == 'mean_pose' else 'sign-aligned mean of the train F, rank 2'}), "
+            f"({what}), "
             f"chosen on the val split ({prior['reason']}; val median M_ED: "
             + ", ".join(f"{k} {_fmt(v)} px²" for k, v in vm.items()) + "); train split only, never test.")
     parts.append("ms/pair: median wall time per pair after a warm-up (features + estimation for the classical "
@@ -160,8 +162,8 @@ def format_tables(results: Mapping[str, Any]) -> str:
                       "| method | batch-1 latency (ms/pair, median) | batched (ms/pair) | batch |",
                       "|---|---:|---:|---:|"]
             for name, t in tp.items():
-                lines.append(f"| {name} | {_fmt(t.get('batch1_ms'), 'ms')} | {_fmt(t.get('batched_ms_per_pair'), 'ms')} "
-                             f"| {t.get('batch', '–')} |")
+                lines.append(f"| {name} | {_fmt(t.get('batch1_ms'), 'ms')} "
+                             f"| {_fmt(t.get('batched_ms_per_pair'), 'ms')} | {t.get('batch', '–')} |")
             lines.append("")
         paired = res.get("paired")
         if paired and paired.get("rows"):

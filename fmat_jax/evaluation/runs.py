@@ -28,7 +28,8 @@ from typing import Any, NamedTuple
 import ml_collections
 
 from fmat_jax.evaluation.settings import eval_settings
-from fmat_jax.predict import INFERENCE_FIELDS, Predictor, load_predictor, parse_image_size, parse_overrides
+from fmat_jax.inference import INFERENCE_FIELDS, InferenceOptions, parse_overrides
+from fmat_jax.predict import Predictor, load_predictor, parse_image_size
 
 __all__ = ["ENTRY_FIELDS", "RunEntry", "LoadedRun", "run_entries", "load_runs"]
 
@@ -46,7 +47,7 @@ class RunEntry:
         (:func:`fmat_jax.predict.load_predictor`).
       image_size: ``(H, W)`` to run the network at instead of its training size (size-free models
         only), or None; given as ``(H, W)`` or ``"HxW"``, positive multiples of 8.
-      options: inference settings to run with, fields of :data:`fmat_jax.predict.INFERENCE_FIELDS`
+      options: inference settings to run with, fields of :data:`fmat_jax.inference.INFERENCE_FIELDS`
         to numbers or booleans (``load_predictor``'s ``overrides``).
       where: (constructor only) where the entry comes from, for the error messages.
 
@@ -79,6 +80,7 @@ class RunEntry:
                                  f"one of {list(INFERENCE_FIELDS)}")
             if not isinstance(value, (bool, int, float)):
                 raise ValueError(f"{label} field 'options': {key}={value!r} is not a number or true/false")
+        InferenceOptions.from_overrides(self.options, f"{label} field 'options'")  # values in range, before any load
         object.__setattr__(self, "options", dict(self.options))
 
     @classmethod
@@ -110,7 +112,7 @@ class RunEntry:
     @classmethod
     def parse(cls, text: str, where: str = "eval.checkpoints entry") -> RunEntry:
         """The entry written as text: ``"name=path"``, then optionally ``"@HxW"`` (``image_size``)
-        and ``"?field=value&field=value"`` (``options``, :func:`fmat_jax.predict.parse_overrides`),
+        and ``"?field=value&field=value"`` (``options``, :func:`fmat_jax.inference.parse_overrides`),
         e.g. ``"e2e@2x=runs/e2e_w8pt@256x832?consensus_hypotheses=512"``.
 
         Raises:

@@ -72,7 +72,8 @@ def eval_settings(config: ml_collections.ConfigDict) -> dict[str, Any]:
     out["resolutions"] = tuple(out["resolutions"])
     bad = [r for r in out["resolutions"] if r not in RESOLUTIONS]
     if bad or not out["resolutions"]:
-        raise ValueError(f"eval.resolutions: expected a non-empty subset of {RESOLUTIONS}, found {out['resolutions']!r}")
+        raise ValueError(f"eval.resolutions: expected a non-empty subset of {RESOLUTIONS}, "
+                         f"found {out['resolutions']!r}")
     if out["split"] not in SPLITS:
         raise ValueError(f"eval.split: expected one of {SPLITS}, found {out['split']!r}")
     return out

@@ -71,7 +71,8 @@ class DeepF(nn.Module):
             raise ValueError("model.post_channels: expected at least one value, got ()")
         check_fc_parametrization(self.fc_parametrization)
         if len(self.fc_init_F) not in (0, 9):
-            raise ValueError(f"model.fc_init_F: expected () or 9 numbers (row-major F), got {len(self.fc_init_F)} numbers")
+            raise ValueError("model.fc_init_F: expected () or 9 numbers (row-major F), "
+                             f"got {len(self.fc_init_F)} numbers")
         x = jnp.concatenate(
             [standardize_images(inputs["image1"]), standardize_images(inputs["image2"])],
             axis=-1,

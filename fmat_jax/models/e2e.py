@@ -93,8 +93,14 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from fmat_jax.models.coords import (check_images, check_points, feature_positions, normalize_points,
-                                     pixels_to_feature, standardize_images)
+from fmat_jax.models.coords import (
+    check_images,
+    check_points,
+    feature_positions,
+    normalize_points,
+    pixels_to_feature,
+    standardize_images,
+)
 from fmat_jax.models.encoder import Encoder, soft_location_pool
 from fmat_jax.models.fc_head import FCHead, check_fc_parametrization, fc_head_to_pixels, fc_init_params
 from fmat_jax.models.pointcn import PointCN
@@ -149,7 +155,8 @@ def default_config() -> ml_collections.ConfigDict:
     c.fc_hidden = (512, 256)
     # fc head reconstruction layer (geometry.reconstruct_fc): paper (f3 = a f1 + b f2), transposed, pivot1, pivot2, svd
     c.fc_parametrization = "paper"
-    # fc head start: () = fc_head.FC_INIT_PARAMS_BY_PARAMETRIZATION, or 9 numbers: row-major F in model-input pixels (a prior)
+    # fc head start: () = fc_head.FC_INIT_PARAMS_BY_PARAMETRIZATION, or 9 numbers: row-major F in
+    # model-input pixels (a prior)
     c.fc_init_F = ()
     # fc head input per grid cell: "paper" ([m, m', w]) or "prior_residual" (also w·r/10: the match's
     # distance in pixels from its epipolar line under fc_init_F, clipped to ±10; needs fc_init_F)
@@ -189,7 +196,8 @@ class E2E(W8ptHeadFields):
                              f"it needs head='w8pt', got head={self.head!r}")
         check_fc_parametrization(self.fc_parametrization)
         if len(self.fc_init_F) not in (0, 9):
-            raise ValueError(f"model.fc_init_F: expected () or 9 numbers (row-major F), got {len(self.fc_init_F)} numbers")
+            raise ValueError("model.fc_init_F: expected () or 9 numbers (row-major F), "
+                             f"got {len(self.fc_init_F)} numbers")
         if self.fc_input not in FC_INPUTS:
             raise ValueError(f"model.fc_input: expected one of {FC_INPUTS}, got {self.fc_input!r}")
         if self.fc_input == "prior_residual" and not self.fc_init_F:
@@ -198,11 +206,12 @@ class E2E(W8ptHeadFields):
         if self.refine_window < 1 or self.refine_window % 2 == 0:
             raise ValueError(f"model.refine_window: expected an odd number >= 1, got {self.refine_window}")
 
+    # the forward pass in the paper's order (matcher, PointCN, F head), about 70 lines of code: one piece
     @nn.compact
     def __call__(self, inputs: dict) -> dict[str, jax.Array]:
         self._check_fields()
         b, h, w = check_images(inputs, multiple=CELL)
-        h4, w4, h8, w8 = h // STRIDE, w // STRIDE, h // CELL, w // CELL
+        h8, w8 = h // CELL, w // CELL
         n_grid = h8 * w8
         grid = feature_positions(h8, w8, CELL)  # (C, 2) cell centres
         if inputs.get("query1") is not None:

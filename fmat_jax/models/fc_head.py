@@ -112,7 +112,8 @@ class FCHead(nn.Module):
         init = FC_INIT_PARAMS_BY_PARAMETRIZATION[self.parametrization] if self.init_params is None else self.init_params
         if len(init) != n_out:
             raise ValueError(
-                f"FCHead.init_params: expected {n_out} numbers for parametrization {self.parametrization!r}, got {len(init)}"
+                f"FCHead.init_params: expected {n_out} numbers for parametrization "
+                f"{self.parametrization!r}, got {len(init)}"
             )
         for i, c in enumerate(self.hidden):
             x = nn.relu(nn.Dense(c, name=f"dense{i}")(x))

@@ -62,7 +62,7 @@ def weighted_eight_point_head(
         and ``reweight_sigma`` are then unused). The sampling key is fixed
         (``PRNGKey(consensus_seed)`` folded with the pair's index in the batch), so the head is
         deterministic; other seeds draw other minimal sets, which measures how much an estimate
-        owes to the draw (``benchmarks/seed_spread.py``).
+        owes to the draw (``tools/seed_spread.py``).
       consensus_seed: the consensus head's sampling seed, an integer >= 0.
     Returns:
       ``(F, w_final)``: ``(B, 3, 3)`` max-abs normalized F in pixels and the ``(B, N)`` weights

@@ -11,7 +11,8 @@ scene, photometric effects, point sampling) are children spawned from
 from __future__ import annotations
 
 import zlib
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 

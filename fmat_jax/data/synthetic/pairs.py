@@ -4,7 +4,8 @@ with a crack is drawn again)."""
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -107,7 +108,8 @@ def render_scene(p: Preset, seed: int, index: int, geo: Mapping[str, Any], pool:
         raise ValueError(f"synthetic scene has {len(qw['O'])} quads; the renderer supports at most 32767")
     img1, zbuf1, vis1 = render_view(q1, K1, size, pool, light1, ambient)
     if not np.all(np.isfinite(zbuf1)):
-        raise SceneNotClosedError(f"draw {attempt}: {int((~np.isfinite(zbuf1)).sum())} pixels of image 1 see no surface")
+        raise SceneNotClosedError(f"draw {attempt}: {int((~np.isfinite(zbuf1)).sum())} pixels of image 1 "
+                                  "see no surface")
     img2, zbuf2, vis2 = render_view(q2, K2, size, pool, R @ light1, ambient)
     scale = size[0] / p.width
     image1 = photometric_effects(img1, p, rngs["photo"], scale)

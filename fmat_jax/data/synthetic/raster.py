@@ -8,7 +8,7 @@ camera that sees them (``y`` down, ``z`` forward); pixel centres at integers (Op
 
 from __future__ import annotations
 
-from typing import Mapping
+from collections.abc import Mapping
 
 import cv2
 import numpy as np

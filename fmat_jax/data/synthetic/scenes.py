@@ -3,8 +3,9 @@ room and object scenes, each returning the scene and the rotation into camera 1'
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
