@@ -11,11 +11,17 @@ the grid cells flattened → 512 → 256 → 8) is trained on them with the pape
 (0.1 L1 + 0.01 L2 + 0.001 l_e). Its reconstruction layer is the paper's ``[f1, f2, α f1 + β f2]``
 with the dependent column moved to the first (``pivot1``: a near-rectified stereo F, whose
 epipole is far along x, needs ``|α|`` in the hundreds in the paper's own layer), started at the
-training set's prior F (``python scripts/prior_f.py --config configs/e2e_kitti.py``).
+training set's prior F (``python scripts/prior_f.py --config configs/e2e_kitti.py``). Beside the
+paper's flatten, each cell's weighted signed distance from its epipolar line under that prior
+(``model.fc_input = "prior_residual"``: a correction to the prior is linear in those), at a tenth of
+the base learning rate for 750 steps. Chosen on a 400-pair val split among the heads started at
+the prior (docs/RESULTS.md, "The paper's fc head"): the only one that beats the prior F there.
 
-The paper's literal layer, from its default start: ``--config.model.fc_parametrization=paper
---config.model.fc_init_F="()"``; fully end to end from a random initialization, as the paper
-trains it: add ``--config.train.init_from="" --config.train.trainable="()"``.
+The same head on the paper's flatten alone: ``--config.model.fc_input=paper
+--config.optim.learning_rate=1e-3 --config.train.num_steps=1500``. The paper's literal layer, from its
+default start: add ``--config.model.fc_parametrization=paper --config.model.fc_init_F="()"`` to that;
+fully end to end from a random initialization, as the paper trains it: add also
+``--config.train.init_from="" --config.train.trainable="()"``.
 """
 
 from configs import base
@@ -35,7 +41,9 @@ def get_config():
     c.model.fc_init_F = KITTI_STEREO_PRIOR_F
     c.train.init_from = "quickstart"
     c.train.trainable = ("fc_head",)
-    c.train.num_steps = 1500
+    c.model.fc_input = "prior_residual"
+    c.optim.learning_rate = 1e-4
+    c.train.num_steps = 750
     c.train.eval_every = 250
     c.train.checkpoint_every = 250
     c.train.num_val_pairs = 100

@@ -5,18 +5,21 @@
 The rows are these runs (E2E: staged on the frozen matcher and PointCN of the shipped
 ``quickstart`` model; DeepF: trained whole, it has no matcher), each about 7 minutes on 2 cores::
 
-    python train.py --config configs/e2e_kitti.py --workdir runs/fc/pivot1_prior          # the recipe
-    python train.py --config configs/e2e_kitti.py --workdir runs/fc/svd_prior --config.model.fc_parametrization=svd
-    python train.py --config configs/e2e_kitti.py --workdir runs/fc/paper_staged \\
+    python train.py --config configs/e2e_kitti.py --workdir runs/fc/pivot1_prior_res_lr1e-4   # the recipe
+    python train.py --config configs/e2e_no_le.py --workdir runs/fc/no_le_res         # the recipe without l_e
+    FLAT="--config.model.fc_input=paper --config.optim.learning_rate=1e-3 --config.train.num_steps=1500"
+    python train.py --config configs/e2e_kitti.py --workdir runs/fc/pivot1_prior $FLAT  # the paper's flatten
+    python train.py --config configs/e2e_kitti.py --workdir runs/fc/svd_prior $FLAT \\
+        --config.model.fc_parametrization=svd
+    python train.py --config configs/e2e_kitti.py --workdir runs/fc/paper_staged $FLAT \\
         --config.model.fc_parametrization=paper --config.model.fc_init_F="()"          # the literal layer
-    python train.py --config configs/e2e_kitti.py --workdir runs/fc/pivot1_prior_res_lr1e-4 \\
-        --config.model.fc_input=prior_residual --config.optim.learning_rate=1e-4 --config.train.num_steps=750
-    python train.py --config configs/e2e_no_le.py --workdir runs/fc/no_le                  # the recipe without l_e
+    python train.py --config configs/e2e_no_le.py --workdir runs/fc/no_le $FLAT
     python train.py --config configs/deepf_le.py --workdir runs/fc/deepf_le_pivot1_prior
     python train.py --config configs/deepf.py --workdir runs/fc/deepf_pivot1_prior
 
 The test split (200 pairs) at native resolution; PriorF and GroundTruth are added by the evaluation.
-Settings were chosen on the val split (the runs' ``val/M_ED_median``), test evaluated once.
+The recipe was chosen on a 400-pair val split (the same command with ``--config.eval.split=val
+--config.data.num_val=400``); the test numbers of these runs had been seen before that comparison.
 """
 
 from configs import quickstart
@@ -27,6 +30,7 @@ RUNS = (
     ("e2e_fc_pivot1_prior_residual", "runs/fc/pivot1_prior_res_lr1e-4"),
     ("e2e_fc_literal_staged", "runs/fc/paper_staged"),
     ("e2e_fc_pivot1_prior_no_le", "runs/fc/no_le"),
+    ("e2e_fc_pivot1_prior_residual_no_le", "runs/fc/no_le_res"),
     ("deepf_le_pivot1_prior", "runs/fc/deepf_le_pivot1_prior"),
     ("deepf_pivot1_prior", "runs/fc/deepf_pivot1_prior"),
 )

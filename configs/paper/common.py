@@ -33,6 +33,9 @@ CONFIGS = {
 # own default is the staged, column-pivoted recipe on kitti_stereo)
 PAPER_LITERAL = {"model.fc_parametrization": "paper", "model.fc_init_F": (), "train.init_from": "",
                  "train.trainable": ()}
+# and for the E2E rows the paper's flatten at the base learning rate (configs/e2e_kitti.py adds the
+# prior-residual input, which needs the prior F, at a tenth of it)
+PAPER_LITERAL_E2E = {"model.fc_input": "paper", "optim.learning_rate": 1e-3}
 LITERAL_ROWS = ("e2e", "e2e_no_le", "deepf", "deepf_le")
 
 
@@ -221,6 +224,8 @@ class Table:
         out = {**self.preset, **DATA, "train.num_steps": steps, **cadence(steps), "train.progress": False}
         if row in LITERAL_ROWS:
             out.update(PAPER_LITERAL)
+            if CONFIGS.get(row, "").endswith(("e2e_kitti.py", "e2e_no_le.py")):
+                out.update(PAPER_LITERAL_E2E)
         if row in self.fine_tunes:
             ft = self.fine_tunes[row]
             out["data.image_size"] = self.input_size(ft.factor)
