@@ -2,8 +2,8 @@
 trained run) and the one place that marks integration tests.
 
 A test is an ``integration`` test when it starts a subprocess, trains, or runs a whole evaluation
-(see :data:`INTEGRATION_CALLS` and :data:`INTEGRATION_FIXTURES`): ``pytest -m "not integration"``
-is the quick loop over the units, the plain ``pytest`` (CI) runs both.
+(see :data:`INTEGRATION_CALLS` and :data:`INTEGRATION_FIXTURES`): ``pytest -m "not integration and
+not slow"`` is the quick loop over the units, the plain ``pytest`` (CI) runs both (not the slow ones).
 """
 
 from __future__ import annotations
