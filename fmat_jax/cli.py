@@ -83,7 +83,8 @@ def weighted_matches(result: dict[str, np.ndarray]) -> int:
 
 
 def _load(model: str, overrides: str):
-    from fmat_jax.predict import load_predictor, parse_overrides
+    from fmat_jax.inference import parse_overrides
+    from fmat_jax.predict import load_predictor
 
     try:
         return load_predictor(model, overrides=parse_overrides(overrides, "--overrides") or None)
@@ -269,7 +270,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--model", default="quickstart",
                    help="a shipped model (fmat models) or a run directory of train.py (default: quickstart)")
     e.add_argument("--overrides", default="", help="inference options 'field=value&...' "
-                   "(fmat_jax.predict.INFERENCE_FIELDS), over the model card's defaults")
+                   "(fmat_jax.inference.INFERENCE_FIELDS), over the model card's defaults")
     e.add_argument("--draw", metavar="PNG", help="write the epipolar-line picture of the pair here")
     e.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     e.add_argument("--pairs", metavar="LIST", help="a file of pairs, one 'image1 image2' per line")

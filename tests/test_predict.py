@@ -339,7 +339,7 @@ def test_overrides_of_trained_fields_raise(trained_run, overrides, match):
 
 
 def test_parse_overrides():
-    from fmat_jax.predict import parse_overrides
+    from fmat_jax.inference import parse_overrides
 
     assert parse_overrides("consensus_hypotheses=512&consensus_threshold_px=2.5&rank2=false") == {
         "consensus_hypotheses": 512, "consensus_threshold_px": 2.5, "rank2": False}

@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 
 from conftest import load_script
-from fmat_jax.predict import SUBPIX_DEFAULTS
+from fmat_jax.inference import SUBPIX_DEFAULTS
 
 
 @pytest.fixture(scope="module")

@@ -33,7 +33,8 @@ import numpy as np
 from fmat_jax import baselines
 from fmat_jax import evaluation as E
 from fmat_jax.data.npgeom import symmetric_epipolar_sq, transform_points_np
-from fmat_jax.predict import load_predictor, parse_overrides
+from fmat_jax.inference import parse_overrides
+from fmat_jax.predict import load_predictor
 
 MATCH_SETS = ("network, all", "network, weight > 0", "network, F-head input", "SIFT ratio test")
 ESTIMATES = ("run's F", "MAGSAC++ on the run's F-head input", "PoseLib on the run's F-head input",

@@ -40,7 +40,7 @@ from fmat_jax import evaluation as E
 from fmat_jax.predict import load_predictor
 
 DEFAULT_SETTINGS = "5:3:0.5,5:3:0.6,5:3:0.7,5:3:0.8,5:3:0.9,7:3:0.7,4:3:0.7,5:2:0.7,5:4:0.7"
-# (the default minimum of gated matches, predict.SUBPIX_DEFAULTS, unless a fourth field sets it)
+# (the default minimum of gated matches, inference.SUBPIX_DEFAULTS, unless a fourth field sets it)
 
 
 def parse_settings(text: str) -> list[dict]:

@@ -86,11 +86,11 @@ FINETUNE = {
 # head again on the refined matches. Settings: the lowest median M_ED of a 9-point grid on the
 # tum_indoor *val* split with e2e_w8pt_long_ft2x_cons (`python tools/subpix_sweep.py --run
 # runs/paper/tum/e2e_w8pt_long_ft2x_cons --preset tum_indoor --split val`); with fewer than 16 gated matches
-# the run's own estimate is kept (predict.SUBPIX_DEFAULTS)
+# the run's own estimate is kept (inference.SUBPIX_DEFAULTS)
 SUBPIX = {"subpix_radius": 7, "subpix_search": 3, "subpix_min_score": 0.7, "subpix_min_matches": 16,
           "subpix_levels": -1}  # pyramid levels from the resize: 0 for tum at 384x512 or 480x640
 # the same network on a keypoint grid of every 4th input pixel instead of its stride-8 cell centres
-# (predict.KEYPOINT_DEFAULTS: four times the matches into PointCN and the F head, same parameters);
+# (inference.KEYPOINT_DEFAULTS: four times the matches into PointCN and the F head, same parameters);
 # stride 4 against the own grid on the tum val split (eval.py entries ?keypoint_stride=4: EA coverage
 # 27% vs 20% alone)
 KEYPOINTS = {"keypoint_stride": 4}

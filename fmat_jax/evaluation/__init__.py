@@ -12,8 +12,8 @@ Rows ("methods") of the tables:
   ``{"name": ..., "path": ...}``), through :func:`fmat_jax.predict.load_predictor` (the run's own
   saved config builds its model; an entry's ``"image_size": (H, W)`` runs it at another input size,
   its ``"options": {"consensus_hypotheses": 512, "consensus_threshold_px": 2}`` with other values of
-  the parameter-free head fields, :data:`fmat_jax.predict.INFERENCE_FIELDS`, which include the
-  test-time sub-pixel refinement of :data:`fmat_jax.predict.SUBPIX_DEFAULTS`, e.g. ``subpix_radius``;
+  the parameter-free head fields, :data:`fmat_jax.inference.INFERENCE_FIELDS`, which include the
+  test-time sub-pixel refinement of :data:`fmat_jax.inference.SUBPIX_DEFAULTS`, e.g. ``subpix_radius``;
   on the command line also the text ``"name=path[@HxW][?field=value&...]"``);
 * ``<run>+MAGSAC`` (``config.eval.net_magsac``): the run's putative correspondences with weight
   above ``config.eval.net_min_weight`` fed to MAGSAC++ (:func:`fmat_jax.baselines.estimate_from_matches`)

@@ -22,7 +22,7 @@ EVAL_DEFAULTS = types.MappingProxyType({
     "classical": ("sift_8point", "sift_ransac", "sift_magsac", "poselib"),
     # extra trained runs to evaluate beside --workdir: entries {"name": ..., "path": ...} with optional
     # "image_size": (H, W) (a size-free model, E2E w8pt or SIFT+PointCN, at another input size) and
-    # "options": {field: value} (inference settings, fmat_jax.predict.INFERENCE_FIELDS); on the command
+    # "options": {field: value} (inference settings, fmat_jax.inference.INFERENCE_FIELDS); on the command
     # line also the text "name=path[@HxW][?field=value&...]" (fmat_jax.evaluation.runs.RunEntry)
     "checkpoints": (),
     # split to evaluate ("test" by default)

@@ -97,7 +97,7 @@ class W8ptHeadFields(nn.Module):
     The keyword fields of the head that the models expose as their own fields (E2E's w8pt head
     and SIFT + PointCN); :data:`W8PT_HEAD_DEFAULTS` is derived from them. They have no
     parameters, so a trained checkpoint can be run with other values
-    (``fmat_jax.predict.INFERENCE_FIELDS``). :meth:`w8pt_head` calls the head with them.
+    (``fmat_jax.inference.INFERENCE_FIELDS``). :meth:`w8pt_head` calls the head with them.
     Subclasses add their own fields after these (all fields have defaults).
     """
 
