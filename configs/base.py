@@ -148,6 +148,9 @@ def get_config(model: str = "e2e") -> ml_collections.ConfigDict:
     # PointCN); the others get no gradient, no update and no weight decay. () = all. With init_from,
     # these may be missing from that run (they start from their initialization)
     t.trainable = ()
+    # top-level parameter modules that start from their initialization although init_from is set and
+    # all modules train (new parts of the model, e.g. ("fine", "fine_log_inv_temp"): the fine stage)
+    t.init_new = ()
     # multi-host: call jax.distributed.initialize() (auto-detected on Cloud TPU, SLURM, Open MPI;
     # elsewhere set JAX_COORDINATOR_ADDRESS=host:port and the two fields below on every host)
     t.distributed = False

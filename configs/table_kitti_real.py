@@ -27,6 +27,8 @@ def get_config():
         # setting (stride-4 keypoint grid, consensus head)
         {"name": "e2e_kitti_real", "path": "kitti", "options": {"keypoint_stride": 0, "consensus_hypotheses": 0}},
         {"name": "e2e_kitti_real_kp4+cons", "path": "kitti"},
+        # the same with the learned fine-matching stage (configs/e2e_kitti_real_fine.py)
+        {"name": "e2e_kitti_real_fine_kp4+cons", "path": "kitti_fine"},
         {"name": "sift_pointcn_kitti_real", "path": "kitti_sift_pointcn", "options": {"consensus_hypotheses": 0}},
         {"name": "sift_pointcn_kitti_real+cons", "path": "kitti_sift_pointcn"},
         # trained on the synthetic world only: what real training adds

@@ -16,6 +16,10 @@ matcher to match in a CPU budget (the ``e2e`` rows of docs/RESULTS.md):
   against the candidate cell nearest to its GT match (dense synthetic targets only);
 * ``match_l1``: L1 distance in pixels between the refined match ``m'`` and its GT
   location, clamped at ``match_clamp_px`` (dense targets only);
+* ``match_epipolar``: mean over all queries of the refined match's distance in pixels from its
+  epipolar line under F_gt (``x2`` from ``F_gt x1``), clamped at ``match_epipolar_clamp_px`` so
+  that wrong matches give no gradient (dense and sparse targets: it needs F_gt only, so it
+  supervises the sub-pixel position of every query of a real pair across the epipolar line);
 * ``inlier_bce``: binary cross-entropy of the PointCN logits against inlier labels — GT
   match within ``inlier_px`` pixels where dense targets exist, otherwise symmetric
   epipolar distance under F_gt below ``inlier_px²`` (works for real data with F_gt only);
@@ -42,6 +46,7 @@ __all__ = [
     "epipolar_term",
     "match_cross_entropy",
     "match_l1",
+    "match_epipolar",
     "inlier_bce",
     "geometric_term",
     "inlier_labels",
@@ -56,9 +61,11 @@ LOSS_FIELDS = {
     "epipolar": 0.001,  # γ, paper's l_e over GT inliers
     "match_ce": 0.0,  # auxiliary, see module docstring
     "match_l1": 0.0,
+    "match_epipolar": 0.0,
     "inlier_bce": 0.0,
     "geometric": 0.0,
     "match_clamp_px": 8.0,
+    "match_epipolar_clamp_px": 2.0,
     "inlier_px": 2.0,
     "geometric_clamp_px": 10.0,
     "f_loss_start": 0.0,  # fraction of training before the F terms (l1, l2, epipolar, geometric) switch on
@@ -109,6 +116,17 @@ def match_l1(pts2: jax.Array, target2: jax.Array, valid: jax.Array, clamp_px: fl
     """Clamped L1 (pixels) between predicted ``pts2 (N, 2)`` and GT ``target2 (N, 2)`` where ``valid``."""
     e = jnp.minimum(jnp.sum(jnp.abs(pts2 - target2), axis=-1), clamp_px)
     return _masked_mean(e, valid)
+
+
+def match_epipolar(pts1: jax.Array, pts2: jax.Array, F_gt: jax.Array, mask: jax.Array, clamp_px: float) -> jax.Array:
+    """Mean over ``mask`` of ``min(d, clamp_px)``, ``d`` the distance in pixels of ``pts2 (N, 2)`` from
+    the epipolar line ``F_gt x1`` of ``pts1 (N, 2)`` (Hartley & Zisserman 9.2; one side of
+    :func:`~fmat_jax.metrics.symmetric_epipolar_distance_per_point`)."""
+    x1 = jnp.concatenate([pts1, jnp.ones_like(pts1[:, :1])], axis=-1)
+    x2 = jnp.concatenate([pts2, jnp.ones_like(pts2[:, :1])], axis=-1)
+    line = x1 @ normalize_maxabs(F_gt).T
+    d = jnp.abs(jnp.sum(x2 * line, axis=-1)) / jnp.sqrt(jnp.sum(line[:, :2] ** 2, axis=-1) + 1e-12)
+    return _masked_mean(jnp.minimum(d, clamp_px), mask)
 
 
 def inlier_labels(
@@ -163,6 +181,8 @@ def _pair_terms(out: Mapping[str, jax.Array], ex: Mapping[str, jax.Array], cfg: 
             cell = out["cell_xy"]
             terms["match_ce"] = match_cross_entropy(out["match_logits"], cell, ex["query2"], valid)
             terms["match_l1"] = match_l1(out["pts2"], ex["query2"], valid, cfg["match_clamp_px"])
+            terms["match_epipolar"] = match_epipolar(out["pts1"], out["pts2"], ex["F"], ex["query_mask"],
+                                                     cfg["match_epipolar_clamp_px"])
             labels = inlier_labels(out["pts1"], out["pts2"], ex["F"], cfg["inlier_px"], ex["query2"], valid, known)
             mask = ex["query_mask"]
         else:
@@ -215,7 +235,7 @@ def batch_loss(
     f_on = (jnp.asarray(progress) >= cfg["f_loss_start"]).astype(terms["l1"].dtype)
     loss = f_on * (cfg["l1"] * terms["l1"] + cfg["l2"] * terms["l2"] + cfg["epipolar"] * terms["epipolar"]
                    + cfg["geometric"] * terms["geometric"])
-    for name in ("match_ce", "match_l1", "inlier_bce"):
+    for name in ("match_ce", "match_l1", "match_epipolar", "inlier_bce"):
         if name in terms and cfg[name]:
             loss = loss + cfg[name] * terms[name]
     terms["loss"] = loss

@@ -39,7 +39,9 @@ RESUMABLE_FIELDS = (
 
 # fields added after runs were made, with the value that means "as before" (resume still works)
 ADDED_FIELDS = {"train.init_from": "", "model.fc_parametrization": "paper", "model.fc_init_F": [],
-                "train.trainable": [], "model.fc_input": "paper"}
+                "train.trainable": [], "model.fc_input": "paper", "model.fine_window": 0, "model.fine_dim": 16,
+                "model.fine_inv_temperature": 20.0, "loss.match_epipolar": 0.0, "loss.match_epipolar_clamp_px": 2.0,
+                "train.init_new": []}
 
 
 def validation_metric_names() -> list[str]:
@@ -128,7 +130,7 @@ def _field_errors(config: ml_collections.ConfigDict, num_devices: int | None) ->
 
 def _check_model(config: ml_collections.ConfigDict, size: Any) -> None:
     """Trace the model's initialization abstractly at ``size`` with the training inputs, and
-    check that ``train.trainable`` names modules it has (:func:`check_config`)."""
+    check that ``train.trainable`` and ``train.init_new`` name modules it has (:func:`check_config`)."""
     try:
         model = build_model(config.model)
         inputs = dummy_inputs(model, tuple(int(v) for v in size), num_sift=int(config.data.num_sift),
@@ -140,10 +142,12 @@ def _check_model(config: ml_collections.ConfigDict, size: Any) -> None:
             f"with data.num_query={num_query(config)}: {err}"
         ) from None
     modules = sorted(shapes["params"])
-    unknown = [m for m in trainable_modules(config) if m not in modules]
-    if unknown:
-        raise ValueError(f"config: train.trainable: {unknown} are not parameter modules of model.name="
-                         f"{config.model.get('name')!r}; expected some of {modules} (or () to train all)")
+    for field, names in (("trainable", trainable_modules(config)),
+                         ("init_new", tuple(str(v) for v in (config.train.get("init_new") or ())))):
+        unknown = [m for m in names if m not in modules]
+        if unknown:
+            raise ValueError(f"config: train.{field}: {unknown} are not parameter modules of model.name="
+                             f"{config.model.get('name')!r}; expected some of {modules} (or ())")
 
 
 def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:

@@ -326,7 +326,8 @@ def _start_state(config: ml_collections.ConfigDict, workdir: Path, store: Checkp
                     if k.startswith("val/") and isinstance(v, (int, float)) and not isinstance(v, bool)}
         log.info("resumed from step %d in %s", start, workdir)
     elif str(config.train.get("init_from", "") or ""):
-        params = init_params_from(config.train.init_from, state["params"], trainable_modules(config))
+        fresh = trainable_modules(config) + tuple(str(v) for v in (config.train.get("init_new") or ()))
+        params = init_params_from(config.train.init_from, state["params"], fresh)
         state = {**state, "params": jax.device_put(params, repl)}
         log.info("initialized the parameters from %s", config.train.init_from)
     return int(start or 0), state, last_val

@@ -71,6 +71,21 @@ class TestMatcherTerms:
         tgt = np.array([[3.0, 4.0], [101.0, 1.0]])
         np.testing.assert_allclose(float(L.match_l1(pred, tgt, np.ones(2), 8.0)), (7.0 + 8.0) / 2)
 
+    def test_match_epipolar_distance_from_the_gt_line_clamped(self):
+        F, p1, p2 = _pair(4, noise=0.0)
+        mask = np.ones(20)
+        assert float(L.match_epipolar(p1, p2, 5.0 * F, mask, 2.0)) < 1e-8  # on the lines, any scale of F_gt
+        x1 = np.c_[p1, np.ones(20)]
+        line = x1 @ F.T
+        normal = line[:, :2] / np.linalg.norm(line[:, :2], axis=1, keepdims=True)
+        off = np.r_[np.full(10, 0.5), np.full(10, 7.0)]  # across the line: 0.5 px, then 7 px (clamped to 2)
+        got = float(L.match_epipolar(p1, p2 + off[:, None] * normal, F, mask, 2.0))
+        np.testing.assert_allclose(got, (10 * 0.5 + 10 * 2.0) / 20, rtol=1e-6)
+        along = np.c_[-normal[:, 1], normal[:, 0]]  # along the line: no distance
+        assert float(L.match_epipolar(p1, p2 + 3.0 * along, F, mask, 2.0)) < 1e-6
+        np.testing.assert_allclose(float(L.match_epipolar(p1, p2 + off[:, None] * normal, F,
+                                                          np.r_[np.ones(10), np.zeros(10)], 2.0)), 0.5, rtol=1e-6)
+
     def test_inlier_labels_and_bce(self):
         F, p1, p2 = _pair(3, noise=0.0)
         p2_bad = p2.copy()

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from fmat_jax import geometry, models
-from fmat_jax.models import coords, encoder, fc_head, pointcn, sampling, w8pt_head
+from fmat_jax.models import coords, encoder, fc_head, fine, pointcn, sampling, w8pt_head
 
 H, W, B, M = 32, 96, 2, 24
 N_GRID = (H // 8) * (W // 8)
@@ -20,13 +20,14 @@ N_GRID = (H // 8) * (W // 8)
 # (id, model name, config overrides)
 CASES = [
     ("e2e_w8pt", "e2e", {}),
+    ("e2e_fine", "e2e", {"fine_window": 3}),
     ("e2e_fc", "e2e", {"head": "fc"}),
     ("e2e_fc_svd", "e2e", {"head": "fc", "fc_parametrization": "svd"}),
     ("deepf", "deepf", {}),
     ("sift_pointcn", "sift_pointcn", {}),
 ]
 CORR_KEYS = {"pts1", "pts2", "logits", "weights", "conf"}
-E2E_KEYS = CORR_KEYS | {"match_logits", "cell_xy", "pts2_coarse", "cell_pos", "weights_final"}
+E2E_KEYS = CORR_KEYS | {"match_logits", "cell_xy", "pts2_coarse", "pts2_stride4", "cell_pos", "weights_final"}
 
 
 @pytest.fixture(autouse=True)
@@ -757,3 +758,77 @@ def test_fc_input_prior_residual_widens_the_flatten_and_needs_a_prior():
         params(fc_input="prior_residual")
     with pytest.raises(ValueError, match=r"model.fc_input: expected one of"):
         params(fc_init_F=tuple(F_FORWARD.ravel()), fc_input="residual")
+
+
+def _np_fine_match(f1, f2, p1, p2, radius, s):
+    """NumPy loop reference of models.fine.fine_match (float64, bilinear, border clamped)."""
+    def sample(fmap, x, y):  # pixel -> stride-2 feature coordinates, bilinear, clamped
+        h, w, _ = fmap.shape
+        u = np.clip((x - 0.5) / 2, 0, w - 1)
+        v = np.clip((y - 0.5) / 2, 0, h - 1)
+        u0, v0 = min(int(np.floor(u)), max(w - 2, 0)), min(int(np.floor(v)), max(h - 2, 0))
+        fu, fv = u - u0, v - v0
+        return ((1 - fu) * (1 - fv) * fmap[v0, u0] + fu * (1 - fv) * fmap[v0, u0 + 1]
+                + (1 - fu) * fv * fmap[v0 + 1, u0] + fu * fv * fmap[v0 + 1, u0 + 1])
+    out = np.zeros_like(p2)
+    for n in range(len(p1)):
+        d = sample(f1, *p1[n])
+        d = d / np.linalg.norm(d)
+        pos, val = [], []
+        for b in range(-radius, radius + 1):
+            for a in range(-radius, radius + 1):
+                x, y = p2[n, 0] + 2 * a, p2[n, 1] + 2 * b
+                pos.append((x, y))
+                val.append(s * d @ sample(f2, x, y))  # the correlation map is interpolated, not f2
+        wts = np.exp(np.array(val) - max(val))
+        out[n] = (wts / wts.sum()) @ np.array(pos)
+    return out
+
+
+def _unit(x):
+    return x / np.linalg.norm(x, axis=-1, keepdims=True)
+
+
+def test_fine_match_against_numpy_and_sharp_recovery():
+    """The fine stage's soft-argmax equals a float64 loop (away from the border) and, with a sharp
+    softmax on identical maps, moves a match displaced by whole stride-2 steps back onto m."""
+    rng = np.random.default_rng(0)
+    fmap = _unit(rng.normal(size=(16, 24, 8)))
+    fmap2 = _unit(fmap + 0.3 * rng.normal(size=fmap.shape))
+    p1 = np.array([[20.3, 11.7], [30.0, 15.5], [12.9, 20.2]])
+    p2 = p1 + np.array([[1.3, -0.6], [4.0, 2.0], [-2.0, 0.0]])
+    with jax.enable_x64(True):
+        got = np.asarray(fine.fine_match(jnp.asarray(fmap), jnp.asarray(fmap2), jnp.asarray(p1), jnp.asarray(p2),
+                                         2, jnp.asarray(7.0)))
+    np.testing.assert_allclose(got, _np_fine_match(fmap, fmap2, p1, p2, 2, 7.0), atol=1e-9)
+    sharp = np.asarray(fine.fine_match(jnp.asarray(fmap, jnp.float32), jnp.asarray(fmap, jnp.float32),
+                                       jnp.asarray(p1[1:], jnp.float32), jnp.asarray(p2[1:], jnp.float32), 2,
+                                       jnp.asarray(1000.0)))
+    np.testing.assert_allclose(sharp, p1[1:], atol=1e-3)
+    # a flat softmax returns the window's centre: the stage starts close to the identity when cold
+    flat = np.asarray(fine.fine_match(jnp.asarray(fmap, jnp.float32), jnp.asarray(fmap2, jnp.float32),
+                                      jnp.asarray(p1, jnp.float32), jnp.asarray(p2, jnp.float32), 2,
+                                      jnp.asarray(0.0)))
+    np.testing.assert_allclose(flat, p2, atol=1e-4)
+
+
+def test_fine_stage_replaces_pts2_and_is_off_by_default():
+    """With fine_window = 0 pts2 is the stride-4 match; with it on, the fine stage moves pts2 and
+    leaves the matcher before it (pts2_stride4, pts2_coarse) as it was."""
+    assert models.default_model_config("e2e").fine_window == 0
+    off = _BUILT.get("e2e_w8pt") or _Built("e2e", {})
+    on = _BUILT.get("e2e_fine") or _Built("e2e", {"fine_window": 3})
+    inputs = _inputs("e2e", seed=2)
+    out_off = off.apply(off.params, inputs)
+    np.testing.assert_array_equal(out_off["pts2"], out_off["pts2_stride4"])
+    shared = {k: v for k, v in on.params.items() if k in off.params}
+    assert set(on.params) - set(shared) == {"fine", "fine_log_inv_temp"}
+    out_on = on.apply({**on.params, **{k: off.params[k] for k in shared}}, inputs)
+    np.testing.assert_allclose(out_on["pts2_stride4"], out_off["pts2"], rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(out_on["pts2_coarse"], out_off["pts2_coarse"], rtol=1e-5, atol=1e-4)
+    shift = np.abs(np.asarray(out_on["pts2"]) - np.asarray(out_on["pts2_stride4"]))
+    assert shift.max() > 1e-3 and shift.max() <= 2 * 1 + 1e-3  # inside the ±2r px window (r = 1)
+    for bad in (2, -1):
+        with pytest.raises(ValueError, match="model.fine_window"):
+            models.build_model(models.tiny_model_config("e2e", fine_window=bad)).init(
+                _key(), models.dummy_inputs(off.model, (H, W)))

@@ -387,6 +387,30 @@ def test_trainable_modules_freeze_the_others(tiny_config):
     assert np.isfinite(float(terms["loss"]))
 
 
+def test_init_new_starts_a_new_part_from_its_initialization(tmp_path, tiny_trained_run):
+    """train.init_new: the fine stage added to a w8pt run, everything training (the fine stage's
+    parameters are not in that run; without init_new it does not fit)."""
+    base, c = tiny_trained_run
+    fine = copy.deepcopy(c)
+    fine.train.num_steps = 1
+    fine.train.eval_every = fine.train.checkpoint_every = 1
+    fine.model.fine_window = 3
+    fine.train.init_from = str(base)
+    bad = copy.deepcopy(fine)
+    bad.train.init_new = ("fnie",)
+    with pytest.raises(ValueError, match=r"train.init_new: \['fnie'\].*fine"):
+        train_lib.check_config(bad)
+    like = jax.device_get(init_params(build_model(fine.model), jax.random.PRNGKey(1), tuple(fine.data.image_size)))
+    with pytest.raises(ValueError, match="init_from.*do not fit"):
+        train_lib.init_params_from(str(base), like)
+    fine.train.init_new = ("fine", "fine_log_inv_temp")
+    summary = train_lib.train_and_evaluate(fine, tmp_path / "fine")
+    assert summary["step"] == 1
+    src, _ = restore_for_inference(base)
+    got, _ = restore_for_inference(tmp_path / "fine")
+    assert set(got) - set(src) == {"fine", "fine_log_inv_temp"}
+
+
 def test_trainable_names_checked_and_init_from_fills_the_trainable_head(tmp_path, tiny_config):
     """An fc head started on the matcher and PointCN of a w8pt run (staged training)."""
     c = tiny_config

@@ -30,6 +30,10 @@ and the design below is our choice.
      per keypoint is gathered; the interpolation keeps it differentiable w.r.t. the coarse
      location), and ``pts2`` = soft-argmax over the window (learned inverse temperature
      ``s_r``). This recovers the precision the stride-8 cells lose.
+   * Fine stage (``fine_window > 0``, off by default; not in the paper): the same windowed
+     soft-argmax on learned stride-2 descriptors of the encoder's second layer, around the
+     stride-4 match (:mod:`fmat_jax.models.fine`), for the sub-pixel precision an F needs;
+     ``pts2_stride4`` keeps the match before it.
    * ``conf`` = the maximum coarse softmax probability, in [0, 1].
 
 2. **Outlier rejection**: :class:`~fmat_jax.models.pointcn.PointCN` over
@@ -67,7 +71,8 @@ key                shape         meaning
 =================  ============  ==========================================================
 ``F``              (B, 3, 3)     estimate in model-input pixels, ``x2ᵀ F x1 = 0``, max|F| = 1
 ``pts1``           (B, N, 2)     keypoints ``m`` (grid or ``query1``)
-``pts2``           (B, N, 2)     refined matches ``m'``
+``pts2``           (B, N, 2)     refined matches ``m'`` (after the fine stage when it is on)
+``pts2_stride4``   (B, N, 2)     the stride-4 refined matches (= ``pts2`` without the fine stage)
 ``pts2_coarse``    (B, N, 2)     coarse soft-argmax matches
 ``logits``         (B, N)        PointCN outputs
 ``weights``        (B, N)        ``relu(tanh(logits))`` (input of the F head)
@@ -103,6 +108,7 @@ from fmat_jax.models.coords import (
 )
 from fmat_jax.models.encoder import Encoder, soft_location_pool
 from fmat_jax.models.fc_head import FCHead, check_fc_parametrization, fc_head_to_pixels, fc_init_params
+from fmat_jax.models.fine import FineFeatures, fine_match
 from fmat_jax.models.pointcn import PointCN
 from fmat_jax.models.sampling import bilinear_sample, soft_argmax, window_correlation
 from fmat_jax.models.w8pt_head import W8ptHeadFields, add_w8pt_head_config
@@ -143,6 +149,12 @@ def default_config() -> ml_collections.ConfigDict:
     c.refine_window = 5
     # initial inverse temperature of the refinement softmax (learned)
     c.refine_inv_temperature = 30.0
+    # fine stage (models/fine.py): side of its window in stride-2 steps (odd; 0 = off, the paper's matcher)
+    c.fine_window = 0
+    # channels of the fine stage's stride-2 descriptors
+    c.fine_dim = 16
+    # initial inverse temperature of the fine softmax (learned)
+    c.fine_inv_temperature = 20.0
     # PointCN width; tiny: 32
     c.pointcn_channels = 128
     # PointCN residual blocks; tiny: 2
@@ -178,6 +190,9 @@ class E2E(W8ptHeadFields):
     corr_inv_temperature: float = 30.0
     refine_window: int = 5
     refine_inv_temperature: float = 30.0
+    fine_window: int = 0
+    fine_dim: int = 16
+    fine_inv_temperature: float = 20.0
     pointcn_channels: int = 128
     pointcn_blocks: int = 6
     cn_eps: float = 1e-3
@@ -205,6 +220,8 @@ class E2E(W8ptHeadFields):
                              "taken under, e.g. the training prior: scripts/prior_f.py)")
         if self.refine_window < 1 or self.refine_window % 2 == 0:
             raise ValueError(f"model.refine_window: expected an odd number >= 1, got {self.refine_window}")
+        if self.fine_window < 0 or (self.fine_window and self.fine_window % 2 == 0):
+            raise ValueError(f"model.fine_window: expected 0 (off) or an odd number >= 1, got {self.fine_window}")
 
     # the forward pass in the paper's order (matcher, PointCN, F head), about 70 lines of code: one piece
     @nn.compact
@@ -227,7 +244,7 @@ class E2E(W8ptHeadFields):
 
         # 1. siamese encoder: both images as one batch of 2B
         x = standardize_images(jnp.concatenate([inputs["image1"], inputs["image2"]], axis=0))
-        feat = Encoder(tuple(self.encoder_channels), name="encoder")(x)
+        feat, feat_s2 = Encoder(tuple(self.encoder_channels), name="encoder")(x, with_stride2=True)
         desc = nn.Conv(self.descriptor_dim, (1, 1), name="descriptor")(feat)
         desc = desc / jnp.sqrt(jnp.sum(desc**2, axis=-1, keepdims=True) + 1e-12)
         score = nn.Conv(1, (1, 1), name="lap_score")(feat)
@@ -257,7 +274,13 @@ class E2E(W8ptHeadFields):
         vals, uv_k = jax.vmap(lambda d, f, uv: window_correlation(d, f, uv, radius))(
             d1, desc2, uv_c
         )  # (B, N, K), (B, N, K, 2)
-        pts2 = soft_argmax(s_r * vals, uv_k * STRIDE + (STRIDE - 1) / 2.0)
+        pts2 = pts2_stride4 = soft_argmax(s_r * vals, uv_k * STRIDE + (STRIDE - 1) / 2.0)
+        if self.fine_window:
+            fine = FineFeatures(self.fine_dim, name="fine")(feat_s2)
+            s_f = jnp.exp(self.param("fine_log_inv_temp", _const(jnp.log(self.fine_inv_temperature)), ()))
+            radius_f = self.fine_window // 2
+            pts2 = jax.vmap(lambda f1, f2, p1, p2: fine_match(f1, f2, p1, p2, radius_f, s_f))(
+                fine[:b], fine[b:], pts1, pts2_stride4)
 
         # 2. outlier rejection
         p1n = normalize_points(pts1, w, h)
@@ -283,6 +306,7 @@ class E2E(W8ptHeadFields):
             "F": F,
             "pts1": pts1,
             "pts2": pts2,
+            "pts2_stride4": pts2_stride4,
             "pts2_coarse": pts2_coarse,
             "logits": logits,
             "weights": weights,

@@ -29,24 +29,25 @@ class Encoder(nn.Module):
     symmetric about the pixel blocks, so element ``(i, j)`` is centred at
     ``(4j + 1.5, 4i + 1.5)`` (:func:`~fmat_jax.models.coords.feature_positions`).
 
-    Call with ``x: (B, H, W, C_in)``; returns ``(B, H/4, W/4, c[2])`` (activated).
+    Call with ``x: (B, H, W, C_in)``; returns ``(B, H/4, W/4, c[2])`` (activated), and with
+    ``with_stride2=True`` also the second layer's ``(B, H/2, W/2, c[0])`` (E2E's fine stage).
     """
 
     channels: Sequence[int] = (16, 32, 64)
 
     @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
+    def __call__(self, x: jax.Array, with_stride2: bool = False) -> jax.Array | tuple[jax.Array, jax.Array]:
         if len(self.channels) != 3:
             raise ValueError(f"Encoder channels: expected 3 values, got {tuple(self.channels)}")
         c0, c1, c2 = self.channels
         act = lambda y: nn.leaky_relu(y, _ACT_SLOPE)  # noqa: E731
         x = act(nn.Conv(c0, (4, 4), strides=(2, 2), padding=((1, 1), (1, 1)), name="conv0")(x))
-        x = act(nn.Conv(c0, (3, 3), padding="SAME", name="conv1")(x))
+        x = s2 = act(nn.Conv(c0, (3, 3), padding="SAME", name="conv1")(x))
         x = act(nn.Conv(c1, (2, 2), strides=(2, 2), padding="VALID", name="conv2")(x))
         x = act(nn.Conv(c1, (3, 3), padding="SAME", name="conv3")(x))
         x = act(nn.Conv(c2, (3, 3), padding="SAME", name="conv4")(x))
         x = act(nn.Conv(c2, (3, 3), padding="SAME", name="conv5")(x))
-        return x
+        return (x, s2) if with_stride2 else x
 
 
 def _windows_2x2(x: jax.Array) -> jax.Array:
