@@ -17,7 +17,7 @@ from fmat_jax.models.coords import feature_positions
 __all__ = ["Encoder", "soft_location_pool", "location_aware_max_pool"]
 
 
-_ACT_SLOPE = 0.1  # leaky-ReLU slope of the convolutional encoders
+ACT_SLOPE = 0.1  # leaky-ReLU slope of the convolutional encoders
 
 
 class Encoder(nn.Module):
@@ -40,7 +40,7 @@ class Encoder(nn.Module):
         if len(self.channels) != 3:
             raise ValueError(f"Encoder channels: expected 3 values, got {tuple(self.channels)}")
         c0, c1, c2 = self.channels
-        act = lambda y: nn.leaky_relu(y, _ACT_SLOPE)  # noqa: E731
+        act = lambda y: nn.leaky_relu(y, ACT_SLOPE)  # noqa: E731
         x = act(nn.Conv(c0, (4, 4), strides=(2, 2), padding=((1, 1), (1, 1)), name="conv0")(x))
         x = s2 = act(nn.Conv(c0, (3, 3), padding="SAME", name="conv1")(x))
         x = act(nn.Conv(c1, (2, 2), strides=(2, 2), padding="VALID", name="conv2")(x))

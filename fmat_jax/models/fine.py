@@ -16,12 +16,12 @@ import jax
 import jax.numpy as jnp
 
 from fmat_jax.models.coords import pixels_to_feature
+from fmat_jax.models.encoder import ACT_SLOPE
 from fmat_jax.models.sampling import bilinear_sample, soft_argmax, window_correlation
 
 __all__ = ["FineFeatures", "fine_match", "FINE_STRIDE"]
 
 FINE_STRIDE = 2  # stride of the fine descriptor map (the encoder's first stage)
-_ACT_SLOPE = 0.1
 
 
 class FineFeatures(nn.Module):
@@ -35,7 +35,7 @@ class FineFeatures(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        act = lambda y: nn.leaky_relu(y, _ACT_SLOPE)  # noqa: E731
+        act = lambda y: nn.leaky_relu(y, ACT_SLOPE)  # noqa: E731
         x = act(nn.Conv(self.dim, (3, 3), padding="SAME", name="conv0")(x))
         x = act(nn.Conv(self.dim, (3, 3), padding="SAME", name="conv1")(x))
         x = nn.Conv(self.dim, (1, 1), name="desc")(x)
