@@ -180,3 +180,20 @@ def use_real_manifests(c: ml_collections.ConfigDict, name: str) -> ml_collection
     c.data.num_train, c.data.num_val, c.data.num_test = 100_000, 100_000, 100_000
     c.data.gt_workers = 2
     return c
+
+
+def add_fine_stage(c: ml_collections.ConfigDict, init_from: str, num_steps: int) -> ml_collections.ConfigDict:
+    """Staged training of E2E's fine-matching stage on a trained model (``init_from``).
+
+    The stage (``model.fine_window`` = 5, :mod:`fmat_jax.models.fine`) starts from its
+    initialization and learns with PointCN on the frozen matcher (``train.trainable``: no backward
+    pass through the encoder); its matches are supervised by every query's distance from the GT
+    epipolar line (``loss.match_epipolar``) beside the data's matcher targets.
+    """
+    c.model.fine_window = 5
+    c.loss.match_epipolar = 0.1
+    c.train.init_from = init_from
+    c.train.trainable = ("fine", "fine_log_inv_temp", "pointcn")
+    c.train.num_steps = num_steps
+    c.optim.learning_rate = 5e-4
+    return c

@@ -13,16 +13,8 @@ by their distance from the GT epipolar line (``match_epipolar``). Data and augme
 ``e2e_kitti_real``. KITTI is CC BY-NC-SA 3.0: weights trained on it are for non-commercial use.
 """
 
-from configs import e2e_kitti_real
+from configs import base, e2e_kitti_real
 
 
 def get_config():
-    c = e2e_kitti_real.get_config()
-    c.model.fine_window = 5
-    c.loss.match_epipolar = 0.1
-    c.train.init_from = "kitti"
-    # staged: the matcher stays as trained; the fine stage learns, PointCN adapts to its matches
-    c.train.trainable = ("fine", "fine_log_inv_temp", "pointcn")
-    c.train.num_steps = 1000
-    c.optim.learning_rate = 5e-4
-    return c
+    return base.add_fine_stage(e2e_kitti_real.get_config(), init_from="kitti", num_steps=1000)

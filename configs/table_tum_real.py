@@ -20,6 +20,7 @@ def get_config():
     c.eval.checkpoints = (
         {"name": "e2e_tum_real", "path": "tum", "options": {"keypoint_stride": 0, "consensus_hypotheses": 0}},
         {"name": "e2e_tum_real_kp4+cons", "path": "tum"},
+        {"name": "e2e_tum_real_fine_kp4+cons", "path": "tum_fine"},
         {"name": "kitti_sift_pointcn", "path": "kitti_sift_pointcn"},
         {"name": "quickstart_synthetic_only", "path": "quickstart"},
     )

@@ -433,6 +433,23 @@ def test_bilinear_sample():
     np.testing.assert_allclose(got[4], fmap[3, 0], atol=1e-6)  # clamped
 
 
+def test_sample_unit_is_the_normalized_bilinear_sample():
+    fmap = np.random.default_rng(7).normal(size=(4, 5, 3))
+    uv = np.array([[0.3, 0.0], [2.5, 1.75], [4.0, 3.0]])
+    got = np.asarray(_jit(sampling.sample_unit)(fmap.astype(np.float32), uv.astype(np.float32)))
+    with jax.enable_x64(True):  # float64 reference
+        raw = np.asarray(sampling.bilinear_sample(jnp.asarray(fmap), jnp.asarray(uv)))
+    np.testing.assert_allclose(got, raw / np.linalg.norm(raw, axis=-1, keepdims=True), atol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(got, axis=-1), 1.0, atol=1e-5)
+
+
+def test_unit_normalize_of_zero_is_zero_with_finite_gradient():
+    x = jnp.zeros((2, 4), jnp.float32)
+    np.testing.assert_array_equal(np.asarray(sampling.unit_normalize(x)), 0.0)
+    g = jax.grad(lambda v: jnp.sum(sampling.unit_normalize(v) ** 2))(x)
+    assert np.all(np.isfinite(np.asarray(g)))
+
+
 def test_window_correlation_matches_full_volume():
     rng = np.random.default_rng(6)
     fmap = rng.normal(size=(6, 8, 4)).astype(np.float32)

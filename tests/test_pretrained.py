@@ -15,7 +15,7 @@ from fmat_jax import cli, pretrained
 from fmat_jax.predict import load_predictor
 
 # the models the README and the cards promise
-EXPECTED = {"quickstart", "kitti", "kitti_fine", "tum", "photo", "kitti_sift_pointcn"}
+EXPECTED = {"quickstart", "kitti", "kitti_fine", "tum", "tum_fine", "photo", "kitti_sift_pointcn"}
 
 
 def _pair(tmp_path, h=120, w=160):

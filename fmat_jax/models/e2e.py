@@ -110,7 +110,7 @@ from fmat_jax.models.encoder import Encoder, soft_location_pool
 from fmat_jax.models.fc_head import FCHead, check_fc_parametrization, fc_head_to_pixels, fc_init_params
 from fmat_jax.models.fine import FineFeatures, fine_match
 from fmat_jax.models.pointcn import PointCN
-from fmat_jax.models.sampling import bilinear_sample, soft_argmax, window_correlation
+from fmat_jax.models.sampling import sample_unit, soft_argmax, unit_normalize, window_correlation
 from fmat_jax.models.w8pt_head import W8ptHeadFields, add_w8pt_head_config
 
 __all__ = ["E2E", "default_config", "cell_index"]
@@ -246,7 +246,7 @@ class E2E(W8ptHeadFields):
         x = standardize_images(jnp.concatenate([inputs["image1"], inputs["image2"]], axis=0))
         feat, feat_s2 = Encoder(tuple(self.encoder_channels), name="encoder")(x, with_stride2=True)
         desc = nn.Conv(self.descriptor_dim, (1, 1), name="descriptor")(feat)
-        desc = desc / jnp.sqrt(jnp.sum(desc**2, axis=-1, keepdims=True) + 1e-12)
+        desc = unit_normalize(desc)
         score = nn.Conv(1, (1, 1), name="lap_score")(feat)
         desc1, desc2, score2 = desc[:b], desc[b:], score[b:]
 
@@ -257,8 +257,7 @@ class E2E(W8ptHeadFields):
 
         # keypoint descriptors of image 1
         uv1 = pixels_to_feature(pts1, STRIDE)
-        d1 = jax.vmap(bilinear_sample)(desc1, uv1)
-        d1 = d1 / jnp.sqrt(jnp.sum(d1**2, axis=-1, keepdims=True) + 1e-12)
+        d1 = jax.vmap(sample_unit)(desc1, uv1)
 
         # coarse: correlation with the cells, soft-argmax over their LAP positions
         s_c = jnp.exp(self.param("corr_log_inv_temp", _const(jnp.log(self.corr_inv_temperature)), ()))

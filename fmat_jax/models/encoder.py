@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from fmat_jax.models.coords import feature_positions
+from fmat_jax.models.sampling import unit_normalize
 
 __all__ = ["Encoder", "soft_location_pool", "location_aware_max_pool"]
 
@@ -88,7 +89,7 @@ def soft_location_pool(
     pos = feature_positions(h, w, stride).reshape(1, h, w, 2)
     wts = jax.nn.softmax(_windows_2x2(score / temperature), axis=3)  # (B, h/2, w/2, 4, 1)
     pooled = jnp.sum(wts * _windows_2x2(desc), axis=3)
-    pooled = pooled / jnp.sqrt(jnp.sum(pooled**2, axis=-1, keepdims=True) + 1e-12)
+    pooled = unit_normalize(pooled)
     positions = jnp.sum(wts * _windows_2x2(jnp.broadcast_to(pos, (b, h, w, 2))), axis=3)
     return pooled, positions
 

@@ -13,11 +13,10 @@ from __future__ import annotations
 
 import flax.linen as nn
 import jax
-import jax.numpy as jnp
 
 from fmat_jax.models.coords import pixels_to_feature
 from fmat_jax.models.encoder import ACT_SLOPE
-from fmat_jax.models.sampling import bilinear_sample, soft_argmax, window_correlation
+from fmat_jax.models.sampling import sample_unit, soft_argmax, unit_normalize, window_correlation
 
 __all__ = ["FineFeatures", "fine_match", "FINE_STRIDE"]
 
@@ -39,7 +38,7 @@ class FineFeatures(nn.Module):
         x = act(nn.Conv(self.dim, (3, 3), padding="SAME", name="conv0")(x))
         x = act(nn.Conv(self.dim, (3, 3), padding="SAME", name="conv1")(x))
         x = nn.Conv(self.dim, (1, 1), name="desc")(x)
-        return x / jnp.sqrt(jnp.sum(x**2, axis=-1, keepdims=True) + 1e-12)
+        return unit_normalize(x)
 
 
 def fine_match(fine1: jax.Array, fine2: jax.Array, pts1: jax.Array, pts2: jax.Array, radius: int,
@@ -55,7 +54,6 @@ def fine_match(fine1: jax.Array, fine2: jax.Array, pts1: jax.Array, pts2: jax.Ar
     Returns:
       ``(N, 2)`` fine matches in model-input pixels (differentiable w.r.t. every input).
     """
-    d1 = bilinear_sample(fine1, pixels_to_feature(pts1, FINE_STRIDE))
-    d1 = d1 / jnp.sqrt(jnp.sum(d1**2, axis=-1, keepdims=True) + 1e-12)
+    d1 = sample_unit(fine1, pixels_to_feature(pts1, FINE_STRIDE))
     vals, uv_k = window_correlation(d1, fine2, pixels_to_feature(pts2, FINE_STRIDE), radius)
     return soft_argmax(inv_temperature * vals, uv_k * FINE_STRIDE + (FINE_STRIDE - 1) / 2.0)

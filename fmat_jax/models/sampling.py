@@ -9,7 +9,20 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["bilinear_corners", "bilinear_sample", "window_correlation", "soft_argmax"]
+__all__ = [
+    "unit_normalize",
+    "bilinear_corners",
+    "bilinear_sample",
+    "sample_unit",
+    "window_correlation",
+    "soft_argmax",
+]
+
+
+def unit_normalize(x: jax.Array) -> jax.Array:
+    """``x`` divided by its L2 norm over the last axis (``1e-12`` under the root: a zero vector stays
+    zero, with finite gradients). Any shape ``(…, C)``."""
+    return x / jnp.sqrt(jnp.sum(x**2, axis=-1, keepdims=True) + 1e-12)
 
 
 def bilinear_corners(uv: jax.Array, h: int, w: int):
@@ -50,6 +63,12 @@ def bilinear_sample(fmap: jax.Array, uv: jax.Array) -> jax.Array:
     flat = fmap.reshape(h * w, c)
     idx, wts = bilinear_corners(uv, h, w)
     return sum(wt[:, None] * flat[i] for i, wt in zip(idx, wts))
+
+
+def sample_unit(fmap: jax.Array, uv: jax.Array) -> jax.Array:
+    """Unit descriptors at fractional positions: :func:`bilinear_sample`, then :func:`unit_normalize`
+    (interpolating unit vectors shortens them). ``fmap (h, w, C)``, ``uv (N, 2)`` → ``(N, C)``."""
+    return unit_normalize(bilinear_sample(fmap, uv))
 
 
 def window_correlation(
