@@ -14,8 +14,11 @@ epipole is far along x, needs ``|α|`` in the hundreds in the paper's own layer)
 training set's prior F (``python scripts/prior_f.py --config configs/e2e_kitti.py``). Beside the
 paper's flatten, each cell's weighted signed distance from its epipolar line under that prior
 (``model.fc_input = "prior_residual"``: a correction to the prior is linear in those), at a tenth of
-the base learning rate for 750 steps. Chosen on a 400-pair val split among the heads started at
-the prior (docs/RESULTS.md, "The paper's fc head"): the only one that beats the prior F there.
+the base learning rate for 750 steps. The L1 and L2 terms compare F in the [-1, 1] coordinates
+of the input (``loss.f_frame = "normalized"``): in pixels they barely see the entries that set the
+epipolar lines' slopes, and the head stayed near the prior. Chosen on a 400-pair val split
+(docs/RESULTS.md, "The paper's fc head"); ``--config.loss.f_frame=pixels`` gives the loss in
+pixels, as every fc row trained before this choice.
 
 The same head on the paper's flatten alone: ``--config.model.fc_input=paper
 --config.optim.learning_rate=1e-3 --config.train.num_steps=1500``. The paper's literal layer, from its
@@ -42,6 +45,7 @@ def get_config():
     c.train.init_from = "quickstart"
     c.train.trainable = ("fc_head",)
     c.model.fc_input = "prior_residual"
+    c.loss.f_frame = "normalized"
     c.optim.learning_rate = 1e-4
     c.train.num_steps = 750
     c.train.eval_every = 250

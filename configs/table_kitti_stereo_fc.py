@@ -5,9 +5,11 @@
 The rows are these runs (E2E: staged on the frozen matcher and PointCN of the shipped
 ``quickstart`` model; DeepF: trained whole, it has no matcher), each about 7 minutes on 2 cores::
 
-    python train.py --config configs/e2e_kitti.py --workdir runs/fc/pivot1_prior_res_lr1e-4   # the recipe
-    python train.py --config configs/e2e_no_le.py --workdir runs/fc/no_le_res         # the recipe without l_e
-    FLAT="--config.model.fc_input=paper --config.optim.learning_rate=1e-3 --config.train.num_steps=1500"
+    python train.py --config configs/e2e_kitti.py --workdir runs/fc/prior_res_normalized   # the recipe
+    PIX="--config.loss.f_frame=pixels"                           # the F loss in pixels (the other rows)
+    python train.py --config configs/e2e_kitti.py --workdir runs/fc/pivot1_prior_res_lr1e-4 $PIX
+    python train.py --config configs/e2e_no_le.py --workdir runs/fc/no_le_res $PIX    # without l_e
+    FLAT="$PIX --config.model.fc_input=paper --config.optim.learning_rate=1e-3 --config.train.num_steps=1500"
     python train.py --config configs/e2e_kitti.py --workdir runs/fc/pivot1_prior $FLAT  # the paper's flatten
     python train.py --config configs/e2e_kitti.py --workdir runs/fc/svd_prior $FLAT \\
         --config.model.fc_parametrization=svd
@@ -19,12 +21,14 @@ The rows are these runs (E2E: staged on the frozen matcher and PointCN of the sh
 
 The test split (200 pairs) at native resolution; PriorF and GroundTruth are added by the evaluation.
 The recipe was chosen on a 400-pair val split (the same command with ``--config.eval.split=val
---config.data.num_val=400``); the test numbers of these runs had been seen before that comparison.
+--config.data.num_val=400``) before its test run; for the rows with the loss in pixels the test
+numbers had been seen before that comparison.
 """
 
 from configs import quickstart
 
 RUNS = (
+    ("e2e_fc_pivot1_prior_residual_normalized", "runs/fc/prior_res_normalized"),
     ("e2e_fc_pivot1_prior", "runs/fc/pivot1_prior"),
     ("e2e_fc_svd_prior", "runs/fc/svd_prior"),
     ("e2e_fc_pivot1_prior_residual", "runs/fc/pivot1_prior_res_lr1e-4"),

@@ -8,6 +8,15 @@ with both F max-abs normalized, the sign of F̂ chosen to fit F_gt best (F and �
 same geometry), and the last term ``l_e`` over the GT inlier correspondences of the pair.
 Defaults α=0.1, β=0.01, γ=0.001.
 
+The paper does not say in which image coordinates its F is compared. ``f_frame = "pixels"``
+(default) compares the F that maps model-input pixels; ``"normalized"`` compares
+``T⁻ᵀ F T⁻¹``, the F of the [-1, 1] coordinates of
+:func:`~fmat_jax.models.coords.normalization_matrix` (Hartley & Zisserman 11.2). In pixels the
+entries that multiply ``x x'``, ``x y'``, … are 10⁻⁴–10⁻⁷ of the largest after max-abs
+normalization, so the L1 and L2 terms barely see them, though they decide the epipolar lines far
+from the image origin; in [-1, 1] coordinates every entry counts alike. The ``l_e`` and
+``geometric`` terms stay in pixels.
+
 Auxiliary terms — **not in the paper**, off unless a config sets their weight (the
 paper-faithful configs keep them at 0). They exist because an F loss alone does not teach the
 matcher to match in a CPU budget (the ``e2e`` rows of docs/RESULTS.md):
@@ -50,7 +59,9 @@ __all__ = [
     "inlier_bce",
     "geometric_term",
     "inlier_labels",
+    "to_normalized_frame",
     "batch_loss",
+    "F_FRAMES",
     "LOSS_FIELDS",
 ]
 
@@ -69,7 +80,10 @@ LOSS_FIELDS = {
     "inlier_px": 2.0,
     "geometric_clamp_px": 10.0,
     "f_loss_start": 0.0,  # fraction of training before the F terms (l1, l2, epipolar, geometric) switch on
+    "f_frame": "pixels",  # coordinates of the l1/l2 comparison: "pixels" or "normalized" ([-1, 1], see above)
 }
+
+F_FRAMES = ("pixels", "normalized")
 
 
 def _masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
@@ -88,6 +102,20 @@ def fmatrix_l1_l2(F_pred: jax.Array, F_gt: jax.Array) -> tuple[jax.Array, jax.Ar
     l2p, l2m = jnp.sum((a - b) ** 2), jnp.sum((a + b) ** 2)
     plus = l1p <= l1m
     return jnp.where(plus, l1p, l1m), jnp.where(plus, l2p, l2m)
+
+
+def to_normalized_frame(F: jax.Array, width: float, height: float) -> jax.Array:
+    """``T⁻ᵀ F T⁻¹`` (``(3, 3)``): ``F`` of model-input pixels as the F of their [-1, 1] coordinates.
+
+    ``T`` maps the pixel area ``[-0.5, W − 0.5] × [-0.5, H − 0.5]`` onto ``[-1, 1]²``
+    (:func:`~fmat_jax.models.coords.normalization_matrix`; Hartley & Zisserman 11.2, with a fixed
+    image-size normalization instead of the points' centroid and spread).
+    """
+    sx, sy = 2.0 / width, 2.0 / height
+    # T⁻¹ maps x_n back to pixels: x = (x_n + 1 − 0.5 sx) / sx
+    Ti = jnp.array([[1.0 / sx, 0.0, (1.0 - 0.5 * sx) / sx], [0.0, 1.0 / sy, (1.0 - 0.5 * sy) / sy],
+                    [0.0, 0.0, 1.0]], F.dtype)
+    return Ti.T @ F @ Ti
 
 
 def epipolar_term(F_pred: jax.Array, pts1: jax.Array, pts2: jax.Array, mask: jax.Array) -> jax.Array:
@@ -167,11 +195,16 @@ def inlier_bce(logits: jax.Array, labels: jax.Array, mask: jax.Array) -> jax.Arr
                   + jnp.sum(ln * neg) / jnp.maximum(jnp.sum(neg), 1.0))
 
 
-def _pair_terms(out: Mapping[str, jax.Array], ex: Mapping[str, jax.Array], cfg: Mapping[str, float], dense: bool):
+def _pair_terms(out: Mapping[str, jax.Array], ex: Mapping[str, jax.Array], cfg: Mapping[str, float], dense: bool,
+                image_hw: tuple[int, int] | None):
     """All loss terms of one pair (unweighted)."""
     terms = {}
     F = out["F"]
-    terms["l1"], terms["l2"] = fmatrix_l1_l2(F, ex["F"])
+    if cfg["f_frame"] == "normalized":
+        h, w = image_hw
+        terms["l1"], terms["l2"] = fmatrix_l1_l2(to_normalized_frame(F, w, h), to_normalized_frame(ex["F"], w, h))
+    else:
+        terms["l1"], terms["l2"] = fmatrix_l1_l2(F, ex["F"])
     terms["epipolar"] = epipolar_term(F, ex["points1"], ex["points2"], ex["points_mask"])
     terms["geometric"] = geometric_term(F, ex["points1"], ex["points2"], ex["points_mask"], cfg["geometric_clamp_px"])
     if "logits" in out:
@@ -206,7 +239,8 @@ def batch_loss(
         correspondence models ``pts1``, ``pts2``, ``logits`` ``(B, N, …)``; for E2E's
         matcher ``match_logits`` ``(B, N, C)`` and ``cell_xy`` ``(C, 2)`` or ``(B, C, 2)``).
       batch: the training batch (``docs/ARCHITECTURE.md``).
-      cfg: weights and options, keys of :data:`LOSS_FIELDS` (missing keys take the defaults).
+      cfg: weights and options, keys of :data:`LOSS_FIELDS` (missing keys take the defaults);
+        ``f_frame = "normalized"`` takes the frame from ``batch["image1"]`` ``(B, H, W)``.
       progress: fraction of training done, in ``[0, 1]`` (for ``f_loss_start``).
     Returns:
       ``(loss, terms)``: scalar loss and a dict of batch-mean terms (unweighted) plus ``loss``.
@@ -215,6 +249,13 @@ def batch_loss(
     if unknown:
         raise ValueError(f"loss config: unknown fields {sorted(unknown)}; expected a subset of {sorted(LOSS_FIELDS)}")
     cfg = {**LOSS_FIELDS, **dict(cfg)}
+    if cfg["f_frame"] not in F_FRAMES:
+        raise ValueError(f"loss.f_frame: expected one of {F_FRAMES}, got {cfg['f_frame']!r}")
+    image_hw = None
+    if cfg["f_frame"] == "normalized":
+        if "image1" not in batch:
+            raise ValueError("loss.f_frame='normalized' needs the batch's image1 (its height and width set the frame)")
+        image_hw = tuple(int(v) for v in batch["image1"].shape[1:3])
     # dense targets are used when the model was queried at the GT query points
     dense = ("query1" in batch and batch["query1"].shape[1] > 0 and "match_logits" in outputs
              and outputs["pts1"].shape[1] == batch["query1"].shape[1])
@@ -230,7 +271,7 @@ def batch_loss(
     elif "sift_mask" in batch and "pts1" in outputs and outputs["pts1"].shape[1] == batch["sift_mask"].shape[1]:
         ex_keys += ["sift_mask"]  # correspondences are the (padded) SIFT matches
     ex = {k: batch[k] for k in ex_keys}
-    terms = jax.vmap(lambda o, e: _pair_terms(o, e, cfg, dense), in_axes=(in_axes_out, 0))(per_ex, ex)
+    terms = jax.vmap(lambda o, e: _pair_terms(o, e, cfg, dense, image_hw), in_axes=(in_axes_out, 0))(per_ex, ex)
     terms = {k: jnp.mean(v) for k, v in terms.items()}
     f_on = (jnp.asarray(progress) >= cfg["f_loss_start"]).astype(terms["l1"].dtype)
     loss = f_on * (cfg["l1"] * terms["l1"] + cfg["l2"] * terms["l2"] + cfg["epipolar"] * terms["epipolar"]

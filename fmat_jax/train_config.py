@@ -41,7 +41,7 @@ RESUMABLE_FIELDS = (
 ADDED_FIELDS = {"train.init_from": "", "model.fc_parametrization": "paper", "model.fc_init_F": [],
                 "train.trainable": [], "model.fc_input": "paper", "model.fine_window": 0, "model.fine_dim": 16,
                 "model.fine_inv_temperature": 20.0, "loss.match_epipolar": 0.0, "loss.match_epipolar_clamp_px": 2.0,
-                "train.init_new": []}
+                "train.init_new": [], "loss.f_frame": "pixels"}
 
 
 def validation_metric_names() -> list[str]:

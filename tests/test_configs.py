@@ -51,6 +51,9 @@ def test_paper_faithful_configs_have_no_auxiliary_terms():
     assert _load("e2e_kitti").loss.epipolar == 0.001
     assert _load("e2e_no_le").loss.epipolar == 0.0
     assert _load("deepf").loss.epipolar == 0.0 and _load("deepf_le").loss.epipolar == 0.001
+    # the staged recipe compares F in [-1, 1] coordinates; the literal end-to-end rows in pixels
+    assert _load("e2e_kitti").loss.f_frame == _load("e2e_kitti_odometry_fc").loss.f_frame == "normalized"
+    assert _load("e2e_tum").loss.f_frame == _load("deepf").loss.f_frame == "pixels"
 
 
 def test_command_line_typo_is_an_error(tmp_path):

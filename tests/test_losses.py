@@ -44,6 +44,22 @@ class TestFmatrixTerms:
         r = np.einsum("ni,ij,nj->n", np.c_[p2, np.ones(20)], Fn, np.c_[p1, np.ones(20)])
         np.testing.assert_allclose(float(L.epipolar_term(3.0 * F, p1, p2, mask)), np.abs(r[:15]).mean(), rtol=1e-10)
 
+    def test_normalized_frame_numpy(self):
+        # T maps the pixel area [-0.5, W - 0.5] x [-0.5, H - 0.5] onto [-1, 1]^2; the F of those coordinates
+        # is T^-T F T^-1, and x2_n^T F_n x1_n = x2^T F x1 for every pair of points
+        F, p1, p2 = _pair(3, noise=0.0)
+        W, H = 640.0, 480.0
+        T = np.array([[2 / W, 0, 1 / W - 1], [0, 2 / H, 1 / H - 1], [0, 0, 1]])
+        Ti = np.linalg.inv(T)
+        Fn = np.asarray(L.to_normalized_frame(jnp.asarray(F), W, H))
+        np.testing.assert_allclose(Fn, Ti.T @ F @ Ti, rtol=1e-10, atol=1e-14)
+        corners = np.array([[-0.5, -0.5, 1.0], [W - 0.5, H - 0.5, 1.0]])
+        np.testing.assert_allclose((T @ corners.T).T[:, :2], [[-1, -1], [1, 1]], atol=1e-12)
+        x1, x2 = np.c_[p1, np.ones(20)], np.c_[p2, np.ones(20)]
+        r = np.einsum("ni,ij,nj->n", x2, F, x1)
+        rn = np.einsum("ni,ij,nj->n", (T @ x2.T).T, Fn, (T @ x1.T).T)
+        np.testing.assert_allclose(rn, r, rtol=1e-8, atol=1e-12)
+
     def test_geometric_term_clamps(self):
         F, p1, p2 = _pair(2, noise=0.0)
         mask = np.ones(20)
@@ -124,6 +140,35 @@ class TestBatchLoss:
         late, _ = L.batch_loss(out, batch, {"f_loss_start": 0.5}, progress=0.6)
         assert float(early) == 0.0 and float(late) == pytest.approx(float(want))
 
+    def test_normalized_frame_compares_the_unit_coordinate_F(self):
+        F, batch = self._batch()
+        H, W = 48, 64
+        batch = {**batch, "image1": np.zeros((1, H, W))}
+        F_est = F + 1e-3 * np.random.default_rng(1).normal(size=(3, 3)) * np.abs(F)
+        _, terms = L.batch_loss({"F": F_est[None]}, batch, {"f_frame": "normalized"})
+        l1, l2 = L.fmatrix_l1_l2(L.to_normalized_frame(F_est, W, H), L.to_normalized_frame(F, W, H))
+        np.testing.assert_allclose([float(terms["l1"]), float(terms["l2"])], [float(l1), float(l2)], rtol=1e-12)
+        _, pix = L.batch_loss({"F": F_est[None]}, batch, {})
+        assert abs(float(pix["l1"]) - float(l1)) > 1e-6  # a different comparison, not the pixel one
+        # the l_e and geometric terms stay in pixels
+        np.testing.assert_allclose(float(terms["epipolar"]), float(pix["epipolar"]), rtol=1e-12)
+        # zero at the GT, for any scale and sign
+        _, at_gt = L.batch_loss({"F": -3.0 * F[None]}, batch, {"f_frame": "normalized"})
+        assert float(at_gt["l1"]) < 1e-10
+        # the upper-left entries, nearly invisible to the pixel frame, are seen in the normalized one
+        dF = np.zeros((3, 3))
+        dF[0, 0] = 1e-3 * np.abs(F).max() / W**2
+        _, a = L.batch_loss({"F": (F + dF)[None]}, batch, {})
+        _, b = L.batch_loss({"F": (F + dF)[None]}, batch, {"f_frame": "normalized"})
+        assert float(b["l1"]) > 100 * float(a["l1"])
+
+    def test_normalized_frame_bad_input(self):
+        F, batch = self._batch()
+        with pytest.raises(ValueError, match="loss.f_frame: expected one of"):
+            L.batch_loss({"F": F[None]}, batch, {"f_frame": "unit"})
+        with pytest.raises(ValueError, match="needs the batch's image1"):
+            L.batch_loss({"F": F[None]}, batch, {"f_frame": "normalized"})
+
     def test_unknown_field(self):
         F, batch = self._batch()
         with pytest.raises(ValueError, match="unknown fields.*'gamma'"):
@@ -137,4 +182,8 @@ class TestBatchLoss:
 
         for Fp in (F[None] * 1.01, np.zeros((1, 3, 3))):
             g = jax.grad(f)(jnp.asarray(Fp))
+            assert np.all(np.isfinite(np.asarray(g)))
+        batch_n = {**batch, "image1": np.zeros((1, 48, 64))}
+        for Fp in (F[None] * 1.01, np.zeros((1, 3, 3))):
+            g = jax.grad(lambda Fp: L.batch_loss({"F": Fp}, batch_n, {"f_frame": "normalized"})[0])(jnp.asarray(Fp))
             assert np.all(np.isfinite(np.asarray(g)))

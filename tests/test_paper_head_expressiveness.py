@@ -82,3 +82,19 @@ def test_refine_keeps_the_bound_and_lowers_med():
     assert fc_head_sets.m_ed(p, fc_head_sets.pixel_F(p, F1)) <= fc_head_sets.m_ed(p, fc_head_sets.pixel_F(p, F0))
     n = np.linalg.svd(F1)[2][2]
     assert max(abs(n[0]), abs(n[1])) / abs(n[2]) <= 1.0 + 1e-6  # still |α|, |β| <= 1
+
+
+def test_descent_in_normalized_coordinates_reaches_the_gt_where_pixels_stall():
+    """The diagnosis of docs/NOTES.md ("F heads"): the paper's layer from its default start, its outputs
+    descended with the paper loss, on forward-motion pairs; L1/L2 in [-1, 1] coordinates reach the GT F,
+    in pixels they do not move the entries that decide the epipolar lines."""
+    pairs = fc_head_sets.load_synthetic("kitti_odometry", "test", 4, None)
+    prior_pairs = fc_head_sets.load_synthetic("kitti_odometry", "train", 8, None)
+    rng = np.random.default_rng(0)
+    for p in pairs:
+        fc_head_sets.virtual_points(p, rng)
+    prior_n = phe.prior_head_F(prior_pairs)
+    pix, _ = phe.descent(pairs, prior_n, "paper", "default", 300, num_points=50, f_frame="pixels")
+    norm, _ = phe.descent(pairs, prior_n, "paper", "default", 300, num_points=50, f_frame="normalized")
+    assert np.all(np.isfinite(pix)) and np.all(np.isfinite(norm))
+    assert np.median(norm) < 1.0 < np.median(pix), (norm, pix)

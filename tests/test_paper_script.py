@@ -274,6 +274,7 @@ def test_fine_tune_overrides_start_from_the_source_run_at_the_scaled_size(paper)
     assert "train.init_from" not in paper.TABLES["stereo"].train_overrides("e2e_w8pt")
     # the paper's fc-head rows: its literal recipe, from scratch
     assert all(tum.train_overrides("e2e")[k] == v for k, v in common.PAPER_LITERAL.items())
+    assert tum.train_overrides("e2e")["loss.f_frame"] == "pixels"  # as the paper's rows were trained
 
 
 def test_tum_rich_is_the_tum_recipe_on_the_rich_world(paper):

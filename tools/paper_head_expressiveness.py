@@ -39,7 +39,8 @@ path a last-layer bias takes) on the first ``--descent-pairs`` pairs, each at a 
 pixels, with the paper's loss (0.1 L1 + 0.01 L2 on max-abs normalized F + 0.001 l_e on the
 correspondences) and the training optimizer (``train_lib.make_optimizer`` with ``configs/base.py``'s
 ``optim``), ``--descent-steps`` steps, from the layer's default start and from the prior
-(``models.fc_head.fc_init_params``); it prints the median M_ED (stored size) reached.
+(``models.fc_head.fc_init_params``); it prints the median M_ED (stored size) reached. ``--f-frame
+normalized`` compares the F of the [-1, 1] coordinates in the L1 and L2 terms (``loss.f_frame``).
 
 Sets: the real manifests of ``--realdata`` (default ``../shared/realdata``: kitti_{train,val,test},
 tum_{train,val,test}, photos_train, pairs) and 200 test pairs of each synthetic preset (kitti_stereo,
@@ -195,9 +196,13 @@ def _input_size(size: Sequence[int]) -> tuple[int, int]:
 
 
 @functools.cache
-def _descent_runner(parametrization: str, steps: int):
-    """Jitted, vmapped: ``steps`` optimizer steps of the paper loss on head outputs ``(D, P)`` (float32)."""
+def _descent_runner(parametrization: str, steps: int, f_frame: str = "pixels"):
+    """Jitted, vmapped: ``steps`` optimizer steps of the paper loss on head outputs ``(D, P)`` (float32).
+
+    ``f_frame``: the coordinates of the L1 and L2 terms (``losses.LOSS_FIELDS["f_frame"]``).
+    """
     import jax
+    import jax.numpy as jnp
 
     from configs import base
     from fmat_jax import geometry, losses, train_lib
@@ -211,7 +216,11 @@ def _descent_runner(parametrization: str, steps: int):
 
     def loss(th, T, Fg, a, b, mk):
         Fp = F_of(th, T)
-        l1, l2 = losses.fmatrix_l1_l2(Fp, Fg)
+        if f_frame == "normalized":
+            Ti = jnp.linalg.inv(T)
+            l1, l2 = losses.fmatrix_l1_l2(Ti.T @ Fp @ Ti, Ti.T @ Fg @ Ti)
+        else:
+            l1, l2 = losses.fmatrix_l1_l2(Fp, Fg)
         return w.l1 * l1 + w.l2 * l2 + w.epipolar * losses.epipolar_term(Fp, a, b, mk)
 
     def run(th, T, Fg, a, b, mk):
@@ -228,7 +237,7 @@ def _descent_runner(parametrization: str, steps: int):
 
 
 def descent(pairs: Sequence[Pair], prior_n: np.ndarray, parametrization: str, start: str, steps: int,
-            num_points: int = 100) -> tuple[np.ndarray, np.ndarray]:
+            num_points: int = 100, f_frame: str = "pixels") -> tuple[np.ndarray, np.ndarray]:
     """Optimize the head outputs of each pair directly with the paper loss; returns (M_ED, max|α, β|) per pair.
 
     ``start``: ``"default"`` (``fc_head.FC_INIT_PARAMS_BY_PARAMETRIZATION``) or ``"prior"``
@@ -269,7 +278,7 @@ def descent(pairs: Sequence[Pair], prior_n: np.ndarray, parametrization: str, st
         masks.append(mk)
         S.append((S1, S2))
     f32 = lambda a: jnp.asarray(np.stack(a), jnp.float32)  # noqa: E731
-    th, F = _descent_runner(parametrization, steps)(*map(f32, (th0, Ts, Fin, p1s, p2s, masks)))
+    th, F = _descent_runner(parametrization, steps, f_frame)(*map(f32, (th0, Ts, Fin, p1s, p2s, masks)))
     th, F = np.asarray(th, np.float64), np.asarray(F, np.float64)
     meds, coefs = [], []
     for idx, p in enumerate(pairs):
@@ -283,7 +292,8 @@ def descent(pairs: Sequence[Pair], prior_n: np.ndarray, parametrization: str, st
     return np.asarray(meds), np.asarray(coefs)
 
 
-def descent_table(named: Sequence[tuple[str, Sequence[Pair], np.ndarray]], num: int, steps: int) -> list[str]:
+def descent_table(named: Sequence[tuple[str, Sequence[Pair], np.ndarray]], num: int, steps: int,
+                  f_frame: str = "pixels") -> list[str]:
     out = [
         "| set | pairs | prior (the prior start) | paper | paper, prior start | prior pivot | "
         "prior pivot, prior start | svd | svd, prior start | paper max(|α|,|β|) reached / needed (med) |",
@@ -296,7 +306,7 @@ def descent_table(named: Sequence[tuple[str, Sequence[Pair], np.ndarray]], num: 
         cells, reached = [], None
         for par, start in (("paper", "default"), ("paper", "prior"), (piv, "default"), (piv, "prior"),
                            ("svd", "default"), ("svd", "prior")):
-            med, coef = descent(sub, prior_n, par, start, steps)
+            med, coef = descent(sub, prior_n, par, start, steps, f_frame=f_frame)
             if par == "paper" and start == "default":
                 reached = np.nanmedian(coef)
             cells.append("n/a" if np.all(np.isnan(med)) else _g(np.nanmedian(med))
@@ -330,6 +340,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--descent-pairs", type=int, default=20, help="first pairs per set of the descent table")
     ap.add_argument("--descent-steps", type=int, default=800,
                     help="optimizer steps of the descent (800: the paper rows)")
+    ap.add_argument("--f-frame", default="pixels", choices=("pixels", "normalized"),
+                    help="coordinates of the descent's L1 and L2 terms (loss.f_frame)")
     ap.add_argument("--out", type=Path, default=None, help="also write the printed tables here")
     args = ap.parse_args(argv)
     tables = {t.strip() for t in args.tables.split(",") if t.strip()}
@@ -375,8 +387,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                   for name, pairs, _ in loaded if name in sweep_sets]
     if "descent" in tables:
         lines += ["", f"Descent on the head outputs (no network), {args.descent_steps} steps of the training "
-                  "optimizer, paper loss, input ≈ 416×128 px: median M_ED (px², stored size) reached:", ""]
-        lines += descent_table(loaded, args.descent_pairs, args.descent_steps)
+                  f"optimizer, paper loss (L1 and L2 in {args.f_frame} coordinates), input ≈ 416×128 px: median "
+                  "M_ED (px², stored size) reached:", ""]
+        lines += descent_table(loaded, args.descent_pairs, args.descent_steps, args.f_frame)
     lines += ["", f"({time.time() - t0:.0f} s)"]
     text = "\n".join(lines)
     print(text)

@@ -33,9 +33,10 @@ CONFIGS = {
 # own default is the staged, column-pivoted recipe on kitti_stereo)
 PAPER_LITERAL = {"model.fc_parametrization": "paper", "model.fc_init_F": (), "train.init_from": "",
                  "train.trainable": ()}
-# and for the E2E rows the paper's flatten at the base learning rate (configs/e2e_kitti.py adds the
-# prior-residual input, which needs the prior F, at a tenth of it)
-PAPER_LITERAL_E2E = {"model.fc_input": "paper", "optim.learning_rate": 1e-3}
+# and for the E2E rows the paper's flatten at the base learning rate and the F loss in pixels
+# (configs/e2e_kitti.py adds the prior-residual input, which needs the prior F, at a tenth of it, and
+# compares F in [-1, 1] coordinates)
+PAPER_LITERAL_E2E = {"model.fc_input": "paper", "optim.learning_rate": 1e-3, "loss.f_frame": "pixels"}
 LITERAL_ROWS = ("e2e", "e2e_no_le", "deepf", "deepf_le")
 
 
