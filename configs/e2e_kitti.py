@@ -3,8 +3,9 @@
     python train.py --config configs/e2e_kitti.py
     python eval.py --config configs/table_kitti_stereo_fc.py --only_checkpoints --out runs/tables/kitti_stereo_fc
 
-Trained in stages (docs/RESULTS.md, "The paper's fc head": it reaches the training prior F and beats
-SIFT + 8-point, where end to end from scratch it stays far worse than the prior): the matcher and
+Trained in stages (docs/RESULTS.md, "The paper's fc head": it beats the training prior F and SIFT +
+8-point and comes within 1.5× of SIFT + RANSAC's median, where end to end from scratch it stays far
+worse than the prior): the matcher and
 PointCN are the shipped ``quickstart`` model's (E2E trained with the weighted 8-point head and the
 matcher losses on the same preset), frozen (``train.trainable``); the fc head (``[m, m', w]`` of
 the grid cells flattened → 512 → 256 → 8) is trained on them with the paper's loss only
@@ -18,7 +19,7 @@ the base learning rate for 750 steps. The L1 and L2 terms compare F in the [-1, 
 of the input (``loss.f_frame = "normalized"``): in pixels they barely see the entries that set the
 epipolar lines' slopes, and the head stayed near the prior. Chosen on a 400-pair val split
 (docs/RESULTS.md, "The paper's fc head"); ``--config.loss.f_frame=pixels`` gives the loss in
-pixels, as every fc row trained before this choice.
+pixels, as in the other fc rows of that table.
 
 The same head on the paper's flatten alone: ``--config.model.fc_input=paper
 --config.optim.learning_rate=1e-3 --config.train.num_steps=1500``. The paper's literal layer, from its
