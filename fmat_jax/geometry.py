@@ -48,6 +48,7 @@ __all__ = [
     "epipolar_lines",
     "resize_matrix",
     "rescale_fundamental",
+    "unit_square_map",
     "essential_from_fundamental",
     "singular_value_ratio",
 ]
@@ -656,6 +657,18 @@ def rescale_fundamental(F: jax.Array, scale1: jax.Array, scale2: jax.Array) -> j
     return jnp.linalg.inv(S2).T @ F @ jnp.linalg.inv(S1)
 
 
+def unit_square_map(size: jax.Array) -> jax.Array:
+    """``(3, 3)`` map of the pixels of a ``size = (W, H)`` image onto ``[-1, 1]²``: ``x_n = (2x + 1)/W − 1``.
+
+    The map of ``fmat_jax.models.coords.normalization_matrix`` (the pixel area ``[-0.5, W − 0.5]``
+    onto ``[-1, 1]``, likewise ``y``), in the dtype of ``size``.
+    """
+    size = _float(_check_shape(size, (2,), "size"))
+    z, one = jnp.zeros((), size.dtype), jnp.ones((), size.dtype)
+    sx, sy = 2.0 / size[0], 2.0 / size[1]
+    return jnp.array([[sx, z, 0.5 * sx - one], [z, sy, 0.5 * sy - one], [z, z, one]])
+
+
 def singular_value_ratio(F: jax.Array, size1: Sequence[float], size2: Sequence[float]) -> jax.Array:
     """``σ₂/σ₁`` of F in coordinates where each image spans ``[-1, 1]²``: a degeneracy test.
 
@@ -675,13 +688,7 @@ def singular_value_ratio(F: jax.Array, size1: Sequence[float], size2: Sequence[f
     F = _float(_check_shape(F, (3, 3), "F"))
     size1 = _float(_check_shape(size1, (2,), "size1"))
     size2 = _float(_check_shape(size2, (2,), "size2"))
-
-    def to_unit(size):
-        z, one = jnp.zeros((), size.dtype), jnp.ones((), size.dtype)
-        sx, sy = 2.0 / size[0], 2.0 / size[1]
-        return jnp.array([[sx, z, 0.5 * sx - one], [z, sy, 0.5 * sy - one], [z, z, one]])
-
-    s = jnp.linalg.svd(rescale_fundamental(F, to_unit(size1), to_unit(size2)), compute_uv=False)
+    s = jnp.linalg.svd(rescale_fundamental(F, unit_square_map(size1), unit_square_map(size2)), compute_uv=False)
     return jnp.where(s[0] > 0, s[1] / jnp.where(s[0] > 0, s[0], 1.0), 0.0)
 
 

@@ -47,7 +47,7 @@ from collections.abc import Mapping
 import jax
 import jax.numpy as jnp
 
-from fmat_jax.geometry import normalize_maxabs
+from fmat_jax.geometry import normalize_maxabs, rescale_fundamental, unit_square_map
 from fmat_jax.metrics import algebraic_residuals, symmetric_epipolar_distance_per_point
 
 __all__ = [
@@ -107,15 +107,12 @@ def fmatrix_l1_l2(F_pred: jax.Array, F_gt: jax.Array) -> tuple[jax.Array, jax.Ar
 def to_normalized_frame(F: jax.Array, width: float, height: float) -> jax.Array:
     """``T⁻ᵀ F T⁻¹`` (``(3, 3)``): ``F`` of model-input pixels as the F of their [-1, 1] coordinates.
 
-    ``T`` maps the pixel area ``[-0.5, W − 0.5] × [-0.5, H − 0.5]`` onto ``[-1, 1]²``
-    (:func:`~fmat_jax.models.coords.normalization_matrix`; Hartley & Zisserman 11.2, with a fixed
+    ``T`` = :func:`~fmat_jax.geometry.unit_square_map` (the map of
+    :func:`~fmat_jax.models.coords.normalization_matrix`; Hartley & Zisserman 11.2, with a fixed
     image-size normalization instead of the points' centroid and spread).
     """
-    sx, sy = 2.0 / width, 2.0 / height
-    # T⁻¹ maps x_n back to pixels: x = (x_n + 1 − 0.5 sx) / sx
-    Ti = jnp.array([[1.0 / sx, 0.0, (1.0 - 0.5 * sx) / sx], [0.0, 1.0 / sy, (1.0 - 0.5 * sy) / sy],
-                    [0.0, 0.0, 1.0]], F.dtype)
-    return Ti.T @ F @ Ti
+    T = unit_square_map(jnp.array([width, height], F.dtype))
+    return rescale_fundamental(F, T, T)
 
 
 def epipolar_term(F_pred: jax.Array, pts1: jax.Array, pts2: jax.Array, mask: jax.Array) -> jax.Array:

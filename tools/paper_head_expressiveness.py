@@ -202,7 +202,6 @@ def _descent_runner(parametrization: str, steps: int, f_frame: str = "pixels"):
     ``f_frame``: the coordinates of the L1 and L2 terms (``losses.LOSS_FIELDS["f_frame"]``).
     """
     import jax
-    import jax.numpy as jnp
 
     from configs import base
     from fmat_jax import geometry, losses, train_lib
@@ -210,23 +209,23 @@ def _descent_runner(parametrization: str, steps: int, f_frame: str = "pixels"):
     cfg = base.get_config("e2e")
     tx = train_lib.make_optimizer(cfg.optim, steps)
     w = cfg.loss
+    normalized = f_frame == "normalized"
 
     def F_of(th, T):
         return geometry.normalize_maxabs(T.T @ geometry.reconstruct_fc(th, parametrization) @ T)
 
-    def loss(th, T, Fg, a, b, mk):
+    def loss(th, T, Fg_cmp, a, b, mk):
         Fp = F_of(th, T)
-        if f_frame == "normalized":
-            Ti = jnp.linalg.inv(T)
-            l1, l2 = losses.fmatrix_l1_l2(Ti.T @ Fp @ Ti, Ti.T @ Fg @ Ti)
-        else:
-            l1, l2 = losses.fmatrix_l1_l2(Fp, Fg)
+        # in [-1, 1] coordinates the head's own F_n is compared (T⁻ᵀ Fp T⁻¹ up to scale)
+        l1, l2 = losses.fmatrix_l1_l2(geometry.reconstruct_fc(th, parametrization) if normalized else Fp, Fg_cmp)
         return w.l1 * l1 + w.l2 * l2 + w.epipolar * losses.epipolar_term(Fp, a, b, mk)
 
     def run(th, T, Fg, a, b, mk):
+        Fg_cmp = geometry.rescale_fundamental(Fg, T, T) if normalized else Fg  # once, not per step
+
         def step(carry, _):
             th, st = carry
-            g = jax.grad(loss)(th, T, Fg, a, b, mk)
+            g = jax.grad(loss)(th, T, Fg_cmp, a, b, mk)
             up, st = tx.update(g, st, th)
             return (th + up, st), None
 
