@@ -660,8 +660,9 @@ def rescale_fundamental(F: jax.Array, scale1: jax.Array, scale2: jax.Array) -> j
 def unit_square_map(size: jax.Array) -> jax.Array:
     """``(3, 3)`` map of the pixels of a ``size = (W, H)`` image onto ``[-1, 1]²``: ``x_n = (2x + 1)/W − 1``.
 
-    The map of ``fmat_jax.models.coords.normalization_matrix`` (the pixel area ``[-0.5, W − 0.5]``
-    onto ``[-1, 1]``, likewise ``y``), in the dtype of ``size``.
+    The pixel area ``[-0.5, W − 0.5]`` onto ``[-1, 1]``, likewise ``y``, in the dtype of ``size``:
+    the coordinates the networks see (``fmat_jax.models.coords.normalization_matrix`` is this map in
+    float32).
     """
     size = _float(_check_shape(size, (2,), "size"))
     z, one = jnp.zeros((), size.dtype), jnp.ones((), size.dtype)

@@ -20,6 +20,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from fmat_jax.geometry import unit_square_map
+
 __all__ = [
     "check_images",
     "check_points",
@@ -101,13 +103,13 @@ def feature_positions(h: int, w: int, stride: int) -> jax.Array:
 def normalization_matrix(width: float, height: float) -> jax.Array:
     """Affine map ``T`` of model-input pixels onto ``[-1, 1]²``: ``x_n = (2x + 1)/W − 1``.
 
-    The pixel area ``[-0.5, W − 0.5]`` maps onto ``[-1, 1]`` (likewise for ``y``).
+    The pixel area ``[-0.5, W − 0.5]`` maps onto ``[-1, 1]`` (likewise for ``y``):
+    :func:`fmat_jax.geometry.unit_square_map` in float32.
 
     Returns:
       ``(3, 3)`` float32 with ``x_n = T x`` (homogeneous).
     """
-    sx, sy = 2.0 / width, 2.0 / height
-    return jnp.array([[sx, 0.0, 0.5 * sx - 1.0], [0.0, sy, 0.5 * sy - 1.0], [0.0, 0.0, 1.0]], jnp.float32)
+    return unit_square_map(jnp.array([width, height], jnp.float32))
 
 
 def normalize_points(pts: jax.Array, width: float, height: float) -> jax.Array:
