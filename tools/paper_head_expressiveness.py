@@ -211,13 +211,14 @@ def _descent_runner(parametrization: str, steps: int, f_frame: str = "pixels"):
     w = cfg.loss
     normalized = f_frame == "normalized"
 
-    def F_of(th, T):
-        return geometry.normalize_maxabs(T.T @ geometry.reconstruct_fc(th, parametrization) @ T)
+    def in_pixels(Fn, T):
+        return geometry.normalize_maxabs(T.T @ Fn @ T)
 
     def loss(th, T, Fg_cmp, a, b, mk):
-        Fp = F_of(th, T)
+        Fn = geometry.reconstruct_fc(th, parametrization)  # the head's F of [-1, 1] coordinates
+        Fp = in_pixels(Fn, T)
         # in [-1, 1] coordinates the head's own F_n is compared (T⁻ᵀ Fp T⁻¹ up to scale)
-        l1, l2 = losses.fmatrix_l1_l2(geometry.reconstruct_fc(th, parametrization) if normalized else Fp, Fg_cmp)
+        l1, l2 = losses.fmatrix_l1_l2(Fn if normalized else Fp, Fg_cmp)
         return w.l1 * l1 + w.l2 * l2 + w.epipolar * losses.epipolar_term(Fp, a, b, mk)
 
     def run(th, T, Fg, a, b, mk):
@@ -230,7 +231,7 @@ def _descent_runner(parametrization: str, steps: int, f_frame: str = "pixels"):
             return (th + up, st), None
 
         (th, _), _ = jax.lax.scan(step, (th, tx.init(th)), None, length=steps)
-        return th, F_of(th, T)
+        return th, in_pixels(geometry.reconstruct_fc(th, parametrization), T)
 
     return jax.jit(jax.vmap(run))
 
