@@ -17,7 +17,6 @@ image 1); pixel centres are integers, so an image of size ``(W, H)`` covers
 
 from __future__ import annotations
 
-import io
 import json
 import math
 import os
@@ -25,6 +24,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
@@ -229,14 +229,16 @@ def _legend_handles(has_gt: bool) -> list[Line2D]:
 
 
 def _render(fig: Figure, path: str | os.PathLike[str] | None) -> np.ndarray:
-    """Draws the figure on an Agg canvas; writes a PNG atomically when path is given."""
+    """Draws the figure once on an Agg canvas; writes those pixels as a PNG (atomically) when path is
+    given, so the file is the returned picture (``savefig`` would draw the figure a second time)."""
     canvas = FigureCanvasAgg(fig)
     canvas.draw()
     rgb = np.asarray(canvas.buffer_rgba())[..., :3].copy()
     if path is not None:
-        buf = io.BytesIO()
-        fig.savefig(buf, format="png", dpi=fig.dpi)
-        atomic_write_bytes(path, buf.getvalue())
+        ok, png = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
+        if not ok:  # pragma: no cover - OpenCV encodes any uint8 3-channel array
+            raise RuntimeError(f"could not encode the picture for {path} as PNG")
+        atomic_write_bytes(path, png.tobytes())
     return rgb
 
 
@@ -500,6 +502,27 @@ def _read_metrics_jsonl(path: Path) -> dict[str, tuple[list[float], list[float]]
     return series
 
 
+# the training curves' grid, in inches: the band of the figure's title, the margins round the grid,
+# the gaps between cells (room for the tick labels, the x label and the next cell's title)
+_CURVES_TITLE_IN = 0.3
+_CURVES_MARGINS_IN = {"left": 0.75, "right": 0.2, "top": 0.35, "bottom": 0.5}
+_CURVES_GAPS_IN = (0.85, 0.8)  # between columns, between rows
+
+
+def _fixed_grid_layout(fig: Figure, nrows: int, ncols: int) -> None:
+    """Places an ``nrows × ncols`` subplot grid with fixed margins and gaps in inches, below a band for
+    the figure's title: ``tight_layout`` measures every tick label of every cell (most of the time
+    of a 27-panel picture, redrawn at each validation of a run) and ignores the title."""
+    width, height = fig.get_figwidth(), fig.get_figheight()
+    m = _CURVES_MARGINS_IN
+    gap_w, gap_h = _CURVES_GAPS_IN
+    cell_w = (width - m["left"] - m["right"] - (ncols - 1) * gap_w) / ncols
+    cell_h = (height - _CURVES_TITLE_IN - m["top"] - m["bottom"] - (nrows - 1) * gap_h) / nrows
+    fig.subplots_adjust(left=m["left"] / width, right=1.0 - m["right"] / width,
+                        top=1.0 - (_CURVES_TITLE_IN + m["top"]) / height, bottom=m["bottom"] / height,
+                        wspace=gap_w / cell_w, hspace=gap_h / cell_h)
+
+
 def plot_training_curves(metrics_jsonl_path: str | os.PathLike[str],
                          path: str | os.PathLike[str] | None = None) -> np.ndarray:
     """Training curves from a metrics JSON-lines file, one subplot per metric family.
@@ -530,8 +553,9 @@ def plot_training_curves(metrics_jsonl_path: str | os.PathLike[str],
     n = len(families)
     ncols = min(3, n)
     nrows = math.ceil(n / ncols)
-    fig = Figure(figsize=(5.0 * ncols, 3.2 * nrows), dpi=_DPI)
+    fig = Figure(figsize=(5.0 * ncols, 3.2 * nrows + _CURVES_TITLE_IN), dpi=_DPI)
     axes = fig.subplots(nrows, ncols, squeeze=False)
+    _fixed_grid_layout(fig, nrows, ncols)
     for ax in axes.ravel()[n:]:
         ax.set_axis_off()
     for ax, (fam, keys) in zip(axes.ravel(), families.items()):
@@ -553,6 +577,5 @@ def plot_training_curves(metrics_jsonl_path: str | os.PathLike[str],
         ax.grid(True, alpha=0.3)
         if len(keys) > 1 or keys[0] != fam or vals.size == 0:
             ax.legend(fontsize=7)
-    fig.suptitle(src.name, fontsize=10)
-    fig.tight_layout()
+    fig.suptitle(src.name, fontsize=10, y=1.0 - 0.12 / fig.get_figheight(), va="top")
     return _render(fig, path)

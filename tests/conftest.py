@@ -4,13 +4,20 @@ trained run) and the one place that marks integration tests.
 A test is an ``integration`` test when it starts a subprocess, trains, or runs a whole evaluation
 (see :data:`INTEGRATION_CALLS` and :data:`INTEGRATION_FIXTURES`): ``pytest -m "not integration and
 not slow"`` is the quick loop over the units, the plain ``pytest`` (CI) runs both (not the slow ones).
+
+Most of the suite's time is XLA compiling the same tiny programs again (in every test that builds a
+model, in every ``train.py`` subprocess): one persistent compilation cache, shared by the test workers
+and the subprocesses they start, compiles each once per run (see :func:`pytest_configure`).
 """
 
 from __future__ import annotations
 
 import importlib.util
 import inspect
+import os
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -47,6 +54,39 @@ def load_script(relpath: str, name: str):
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+# the cache folder this process made (and removes at the end); None where it was inherited or given
+_OWN_CACHE: str | None = None
+
+
+def pytest_configure(config):
+    """One XLA compilation cache for the whole run: the pytest-xdist workers and every subprocess they
+    start (``train.py``, a nested ``pytest``) inherit ``JAX_COMPILATION_CACHE_DIR``, a fresh temporary
+    folder that the process which made it removes when the run ends.
+
+    Every program is cached (no minimum compile time): a tiny program compiled again costs more than
+    reading it back. A cache the caller set (``JAX_COMPILATION_CACHE_DIR`` in the environment) is used
+    as it is and kept. Entries are keyed by the program, the JAX version and the devices, so a hit is
+    the same executable a compile would give; an unreadable entry is compiled again (JAX warns).
+    """
+    global _OWN_CACHE
+    if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+        _OWN_CACHE = tempfile.mkdtemp(prefix="fmat_jax_test_xla_cache_")
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = _OWN_CACHE
+        os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+    if "jax" in sys.modules:  # imported before this hook (a plugin): its config has read the environment
+        import jax
+
+        jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+        jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                          float(os.environ.get("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", 1.0)))
+
+
+def pytest_unconfigure(config):
+    """Remove the run's cache folder, in the process that made it."""
+    if _OWN_CACHE is not None:
+        shutil.rmtree(_OWN_CACHE, ignore_errors=True)
 
 
 # calls in a test's body, and fixtures it uses, that make it an integration test

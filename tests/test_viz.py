@@ -122,7 +122,8 @@ def test_draw_pair_writes_png_and_returns_rgb(tmp_path):
     rgb = draw_epipolar_pair(img1, img2, p1, p2, F * 1.01 + 1e-4, F, path=path, title="pair")
     assert rgb.dtype == np.uint8 and rgb.ndim == 3 and rgb.shape[2] == 3
     assert path.is_file()
-    assert matplotlib.image.imread(path).shape[:2] == rgb.shape[:2]
+    # the file holds exactly the returned pixels (one drawing of the figure, no second render)
+    np.testing.assert_array_equal(np.round(matplotlib.image.imread(path)[..., :3] * 255).astype(np.uint8), rgb)
     assert [p.name for p in path.parent.iterdir()] == ["pair.png"]  # no temporary left behind
 
 
@@ -258,6 +259,10 @@ def test_plot_training_curves(tmp_path):
     _write_jsonl(p, recs)
     rgb = plot_training_curves(p, tmp_path / "out" / "train.png")
     assert rgb.ndim == 3 and (tmp_path / "out" / "train.png").is_file()
+    png = np.round(matplotlib.image.imread(tmp_path / "out" / "train.png")[..., :3] * 255).astype(np.uint8)
+    np.testing.assert_array_equal(png, rgb)
+    # three families (loss, lr, M_EA) on one row, below the title band: the picture is as tall as that
+    assert rgb.shape[:2] == (round((3.2 + viz._CURVES_TITLE_IN) * viz._DPI), 3 * 5 * viz._DPI)
     # a file with no numeric metric, and an empty file: valid pictures
     q = tmp_path / "text.jsonl"
     _write_jsonl(q, [{"step": 1, "note": "x"}])
