@@ -235,7 +235,8 @@ def _render(fig: Figure, path: str | os.PathLike[str] | None) -> np.ndarray:
     canvas.draw()
     rgb = np.asarray(canvas.buffer_rgba())[..., :3].copy()
     if path is not None:
-        ok, png = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
+        # zlib level 6: smaller files than matplotlib wrote (about 15% here), 0.2 s more for a 1500×2900 picture
+        ok, png = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, 6])
         if not ok:  # pragma: no cover - OpenCV encodes any uint8 3-channel array
             raise RuntimeError(f"could not encode the picture for {path} as PNG")
         atomic_write_bytes(path, png.tobytes())
@@ -512,7 +513,7 @@ _CURVES_GAPS_IN = (0.85, 0.8)  # between columns, between rows
 def _fixed_grid_layout(fig: Figure, nrows: int, ncols: int) -> None:
     """Places an ``nrows × ncols`` subplot grid with fixed margins and gaps in inches, below a band for
     the figure's title: ``tight_layout`` measures every tick label of every cell (most of the time
-    of a 27-panel picture, redrawn at each validation of a run) and ignores the title."""
+    of a run's 26-panel picture, redrawn at each of its validations) and ignores the title."""
     width, height = fig.get_figwidth(), fig.get_figheight()
     m = _CURVES_MARGINS_IN
     gap_w, gap_h = _CURVES_GAPS_IN
