@@ -114,6 +114,11 @@ def test_epipolar_segments_pass_through_the_corresponding_points():
 # ----------------------------------------------------------------------------- pair and grid
 
 
+def _png_rgb(path):
+    """The pixels of a PNG that viz wrote, as the uint8 RGB its functions return."""
+    return np.round(matplotlib.image.imread(path)[..., :3] * 255).astype(np.uint8)
+
+
 def test_draw_pair_writes_png_and_returns_rgb(tmp_path):
     F, p1, p2 = _general_pair()
     rng = np.random.default_rng(0)
@@ -123,7 +128,7 @@ def test_draw_pair_writes_png_and_returns_rgb(tmp_path):
     assert rgb.dtype == np.uint8 and rgb.ndim == 3 and rgb.shape[2] == 3
     assert path.is_file()
     # the file holds exactly the returned pixels (one drawing of the figure, no second render)
-    np.testing.assert_array_equal(np.round(matplotlib.image.imread(path)[..., :3] * 255).astype(np.uint8), rgb)
+    np.testing.assert_array_equal(_png_rgb(path), rgb)
     assert [p.name for p in path.parent.iterdir()] == ["pair.png"]  # no temporary left behind
 
 
@@ -259,8 +264,7 @@ def test_plot_training_curves(tmp_path):
     _write_jsonl(p, recs)
     rgb = plot_training_curves(p, tmp_path / "out" / "train.png")
     assert rgb.ndim == 3 and (tmp_path / "out" / "train.png").is_file()
-    png = np.round(matplotlib.image.imread(tmp_path / "out" / "train.png")[..., :3] * 255).astype(np.uint8)
-    np.testing.assert_array_equal(png, rgb)
+    np.testing.assert_array_equal(_png_rgb(tmp_path / "out" / "train.png"), rgb)
     # three families (loss, lr, M_EA) on one row, below the title band: the picture is as tall as that
     assert rgb.shape[:2] == (round((3.2 + viz._CURVES_TITLE_IN) * viz._DPI), 3 * 5 * viz._DPI)
     # a file with no numeric metric, and an empty file: valid pictures
