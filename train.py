@@ -11,7 +11,9 @@ again. ``--workdir`` defaults to ``runs/<config file name>``.
 
     python train.py --config runs/quickstart/config.json --config.train.num_steps=4000
 
-continues that run with more steps. See ``docs/RELIABILITY.md`` for what a killed, damaged or
+continues that run with more steps. A config with ``model.name = "refiner"`` (e.g.
+``configs/refiner/kitti_real.py``) trains the learned full-resolution refiner of
+``fmat_jax.refiner_lib`` instead. See ``docs/RELIABILITY.md`` for what a killed, damaged or
 concurrent run does.
 """
 
@@ -80,7 +82,12 @@ def main(argv):
     config_file = Path(flags.FLAGS["config"].config_filename)
     default = config_file.parent if config_file.suffix == ".json" else Path("runs") / config_file.stem
     workdir = FLAGS.workdir or str(default)
-    summary = train_lib.train_and_evaluate(FLAGS.config, workdir)
+    if FLAGS.config.model.get("name") == "refiner":  # the learned full-resolution refiner: its own loop
+        from fmat_jax import refiner_lib
+
+        summary = refiner_lib.train_and_evaluate(FLAGS.config, workdir)
+    else:
+        summary = train_lib.train_and_evaluate(FLAGS.config, workdir)
     print(f"trained to step {summary['step']} in {workdir}: " + ", ".join(
         f"{k}={v:.4g}" for k, v in summary.items() if k.startswith("val/") and isinstance(v, float)))
 

@@ -15,6 +15,10 @@ geometry of ``kitti_train.jsonl``. Test pairs carry ``kind`` (temporal, cross, s
 
 from configs import base
 
+# the learned refiner's inference settings, chosen on kitti_val.jsonl (docs/INFERENCE.md)
+REFINER = {"subpix_refiner": "kitti_refiner", "subpix_min_score": 0.5, "subpix_min_matches": 16,
+           "subpix_threshold_px": 1, "subpix_min_sv_ratio": 0.4}
+
 
 def get_config():
     c = base.get_config("e2e")
@@ -29,6 +33,8 @@ def get_config():
         {"name": "e2e_kitti_real_kp4+cons", "path": "kitti"},
         # the same with the learned fine-matching stage (configs/e2e_kitti_real_fine.py)
         {"name": "e2e_kitti_real_fine_kp4+cons", "path": "kitti_fine"},
+        # and its matches refined by the learned full-resolution refiner (configs/refiner/kitti_real.py)
+        {"name": "e2e_kitti_real_fine_kp4+cons+refiner", "path": "kitti_fine", "options": REFINER},
         {"name": "sift_pointcn_kitti_real", "path": "kitti_sift_pointcn", "options": {"consensus_hypotheses": 0}},
         {"name": "sift_pointcn_kitti_real+cons", "path": "kitti_sift_pointcn"},
         # trained on the synthetic world only: what real training adds

@@ -10,6 +10,10 @@ without training. Inference settings were chosen on ``tum_val.jsonl`` (``--confi
 
 from configs import base
 
+# the learned refiner's inference settings, chosen on tum_val.jsonl (docs/INFERENCE.md)
+REFINER = {"subpix_refiner": "tum_refiner", "subpix_min_score": 0.5, "subpix_min_matches": 16,
+           "subpix_threshold_px": 2, "subpix_min_sv_ratio": 0.4}
+
 
 def get_config():
     c = base.get_config("e2e")
@@ -21,6 +25,8 @@ def get_config():
         {"name": "e2e_tum_real", "path": "tum", "options": {"keypoint_stride": 0, "consensus_hypotheses": 0}},
         {"name": "e2e_tum_real_kp4+cons", "path": "tum"},
         {"name": "e2e_tum_real_fine_kp4+cons", "path": "tum_fine"},
+        # its matches refined by the learned full-resolution refiner (configs/refiner/tum_real.py)
+        {"name": "e2e_tum_real_fine_kp4+cons+refiner", "path": "tum_fine", "options": REFINER},
         {"name": "kitti_sift_pointcn", "path": "kitti_sift_pointcn"},
         {"name": "quickstart_synthetic_only", "path": "quickstart"},
     )

@@ -28,7 +28,11 @@ Three groups, all validated here (type and range, naming the field):
   image pixels (0: the model's ``consensus_threshold_px`` times the resize, as for the unrefined
   matches). A refined F whose ``geometry.singular_value_ratio`` is under ``subpix_min_sv_ratio``
   (near rank 1: fitted to matches near one line) also falls back to the network's estimate (0: no
-  such test).
+  such test). ``subpix_refiner`` (a refiner run folder or a shipped refiner's name, trained by
+  ``train.py`` with ``model.name = "refiner"``, :mod:`fmat_jax.models.refiner`) refines with that
+  learned network instead of the ZNCC search: ``subpix_radius``, ``subpix_search`` and
+  ``subpix_levels`` are then unused (its window is its own ``model.search``, at the images' size),
+  ``subpix_min_score`` gates its cosine score; the gate, the fallbacks and the F head are as above.
 
 The defaults are the dataclass's; :data:`SUBPIX_DEFAULTS`, :data:`KEYPOINT_DEFAULTS` and
 :data:`INFERENCE_FIELDS` are derived from it.
@@ -74,6 +78,8 @@ class InferenceOptions:
     subpix_levels: int = -1
     subpix_threshold_px: float = 0.0
     subpix_min_sv_ratio: float = 0.0
+    # the learned refiner instead of the ZNCC search ("": ZNCC when subpix_radius > 0)
+    subpix_refiner: str = ""
 
     def __post_init__(self):
         for name, value in _validated({f.name: getattr(self, f.name) for f in dataclasses.fields(self)},
@@ -96,7 +102,8 @@ class InferenceOptions:
 
     @classmethod
     def parse(cls, text: str, where: str = "overrides") -> InferenceOptions:
-        """The options of ``"field=value&field=value"`` (values int, float or ``true`` / ``false``).
+        """The options of ``"field=value&field=value"`` (values int, float or ``true`` / ``false``;
+        ``subpix_refiner`` a path or name).
 
         Raises:
           ValueError: a malformed item, an unknown field or a bad value, naming ``where``.
@@ -116,8 +123,8 @@ class InferenceOptions:
 
     @property
     def refines(self) -> bool:
-        """Whether the matches are refined on the images (``subpix_radius > 0``)."""
-        return self.subpix_radius > 0
+        """Whether the matches are refined on the images (``subpix_radius > 0`` or a ``subpix_refiner``)."""
+        return self.subpix_radius > 0 or bool(self.subpix_refiner)
 
     def check_model(self, model_cfg: Any, image_size: Sequence[int], where: str = "InferenceOptions") -> None:
         """Raise ``ValueError`` for options that the model of ``model_cfg`` at input ``image_size``
@@ -129,8 +136,8 @@ class InferenceOptions:
             if key not in fields:
                 raise ValueError(f"{where}: the {name} model has no field {key!r} to override")
         if self.refines and (name not in ("e2e", "sift_pointcn") or head != "w8pt"):
-            raise ValueError(f"{where}: subpix_radius: sub-pixel refinement needs a model with matches and the w8pt "
-                             f"head (e2e with head='w8pt', sift_pointcn), got {name!r} with "
+            raise ValueError(f"{where}: subpix_radius / subpix_refiner: refinement needs a model with matches and "
+                             f"the w8pt head (e2e with head='w8pt', sift_pointcn), got {name!r} with "
                              f"head={model_cfg.get('head', None)!r}")
         stride = self.keypoint_stride
         if stride == 0:
@@ -159,7 +166,7 @@ def _is_number(v: Any) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
 
 
-# field -> (kind, range test, what is expected); kind "int", "float" (int or float, finite) or "bool"
+# field -> (kind, range test, what is expected); kind "int", "float" (int or float, finite), "bool" or "str"
 _SPEC: dict[str, tuple[str, Any, str]] = {
     "reweight_iters": ("int", lambda v: v >= 0, "an integer >= 0 (rounds of Sampson reweighting)"),
     "reweight_sigma": ("float", lambda v: v > 0, "a number > 0 (the reweighting kernel's scale)"),
@@ -179,6 +186,7 @@ _SPEC: dict[str, tuple[str, Any, str]] = {
                             "consensus_threshold_px times the resize)"),
     "subpix_min_sv_ratio": ("float", lambda v: 0.0 <= v < 1.0, "a singular-value ratio in [0, 1) (0: no "
                             "degeneracy test)"),
+    "subpix_refiner": ("str", None, "a refiner run folder or shipped refiner name ('': the ZNCC search)"),
 }
 
 
@@ -191,7 +199,8 @@ def _validated(values: Mapping[str, Any], where: str) -> dict[str, Any]:
         if value is None and name in w8pt_head.W8PT_HEAD_FIELDS:
             out[name] = None
             continue
-        ok = {"int": _is_int, "float": _is_number, "bool": lambda v: isinstance(v, bool)}[kind](value)
+        ok = {"int": _is_int, "float": _is_number, "bool": lambda v: isinstance(v, bool),
+              "str": lambda v: isinstance(v, str)}[kind](value)
         if not ok or (in_range is not None and not in_range(value)):
             raise ValueError(f"{where}: {name}: expected {expected}, found {value!r}")
         out[name] = float(value) if kind == "float" else value
@@ -199,7 +208,8 @@ def _validated(values: Mapping[str, Any], where: str) -> dict[str, Any]:
 
 
 def _parse_items(text: str, where: str) -> dict[str, Any]:
-    """``"field=value&..."`` → dict of int, float or bool values, in the order given (no field checks)."""
+    """``"field=value&..."`` → dict of int, float or bool values (the text itself for a "str" field), in the
+    order given (no range checks)."""
     out: dict[str, Any] = {}
     for item in filter(None, str(text).split("&")):
         key, sep, value = item.partition("=")
@@ -209,6 +219,9 @@ def _parse_items(text: str, where: str) -> dict[str, Any]:
         if key not in INFERENCE_FIELDS:
             raise ValueError(f"{where}: {key!r} cannot be changed after training; expected one of "
                              f"{list(INFERENCE_FIELDS)}")
+        if _SPEC[key][0] == "str":
+            out[key] = value
+            continue
         if value.lower() in ("true", "false"):
             out[key] = value.lower() == "true"
             continue
@@ -220,9 +233,9 @@ def _parse_items(text: str, where: str) -> dict[str, Any]:
 
 
 def parse_overrides(text: str, name: str = "overrides") -> dict[str, Any]:
-    """``"field=value&field=value"`` → dict of :data:`INFERENCE_FIELDS` values (int, float or bool) as
-    written, validated as :meth:`InferenceOptions.parse` does (the dict form of the options, e.g. to
-    merge over a model card's defaults).
+    """``"field=value&field=value"`` → dict of :data:`INFERENCE_FIELDS` values (int, float, bool; str for
+    ``subpix_refiner``) as written, validated as :meth:`InferenceOptions.parse` does (the dict form of the
+    options, e.g. to merge over a model card's defaults).
 
     Raises:
       ValueError: a malformed item, a field outside :data:`INFERENCE_FIELDS`, or a bad value, naming ``name``.

@@ -150,6 +150,11 @@ class Predictor:
         self._input_shapes: set[tuple] = set()  # what _forward was called with: one compile each
         stride = self.options.keypoint_stride
         self._query1 = keypoint_grid(*self.image_size, stride) if stride else None
+        self._refiner = None
+        if self.options.subpix_refiner:  # the learned refiner of the matches (fmat_jax.refiner_lib)
+            from fmat_jax import refiner_lib
+
+            self._refiner = refiner_lib.load_refiner(self.options.subpix_refiner)[2]
 
     # -- the network on model-input tensors ---------------------------------------------------
 
@@ -272,7 +277,8 @@ class Predictor:
             return res
         return subpixel.reestimate(gray_image(img1, f"img1[{i}]"), gray_image(img2, f"img2[{i}]"), res,
                                    np.asarray(out["weights"][i], np.float32), scale1=_resize_scale(S1),
-                                   scale2=_resize_scale(S2), options=self.options, head=head_fields(self.config.model))
+                                   scale2=_resize_scale(S2), options=self.options, head=head_fields(self.config.model),
+                                   refiner=self._refiner)
 
     def _warn_degenerate(self, out: dict) -> None:
         """Log the pairs of a forward pass whose estimate rests on too few effective matches."""
@@ -342,6 +348,10 @@ def load_predictor(path: str | Path, which: str = "auto", image_size: Any = None
     if "config" not in meta:
         raise ValueError(f"{path}: checkpoint metadata has no 'config'; was it written by fmat_jax.train_lib?")
     config = ml_collections.ConfigDict(meta["config"])
+    if config.model.get("name") == "refiner":
+        raise ValueError(f"{path}: a learned refiner of matches, not an F estimator; run it with an E2E model as "
+                         f"its subpix_refiner option, e.g. load_predictor('kitti_fine', overrides="
+                         f"{{'subpix_refiner': {str(path)!r}}})")
     trained = tuple(int(v) for v in config.data.image_size)
     if image_size is not None:
         size = parse_image_size(image_size)

@@ -39,7 +39,7 @@ from fmat_jax.inference import InferenceOptions
 from fmat_jax.models import sampling, w8pt_head
 
 __all__ = ["sample_image", "refine_matches", "refine_matches_pyramid", "downsample2", "pyramid_levels",
-           "match_gate", "padded_size", "refine_and_fit", "reestimate"]
+           "match_gate", "padded_size", "refine_and_fit", "fit_refined", "reestimate"]
 
 
 def sample_image(image: jax.Array, xy: jax.Array) -> jax.Array:
@@ -246,6 +246,15 @@ def padded_size(n: int, cap: int | None = None) -> int:
     return k if cap is None else min(int(cap), k)
 
 
+def _gate_and_fit(pts1, pts2, weights, idx, p2k, score, valid, min_score, head, width, height, threshold):
+    gate = match_gate(score, valid, min_score)
+    pts2r = pts2.at[idx].set(jnp.where(weights[idx, None] > 0, p2k, pts2[idx]))  # padding: unmoved
+    w = jnp.zeros_like(weights).at[idx].set(weights[idx] * gate)
+    fields = {**dict(head), "consensus_threshold_px": threshold}
+    F, _ = w8pt_head.weighted_eight_point_head(pts1[None], pts2r[None], w[None], width=width, height=height, **fields)
+    return F[0], pts2r, w
+
+
 @functools.partial(jax.jit, static_argnames=("radius", "search", "min_score", "head", "width", "height", "threshold",
                                              "levels"))
 def refine_and_fit(image1: jax.Array, image2: jax.Array, pts1: jax.Array, pts2: jax.Array, weights: jax.Array,
@@ -267,17 +276,21 @@ def refine_and_fit(image1: jax.Array, image2: jax.Array, pts1: jax.Array, pts2: 
     """
     p2k, score, valid = refine_matches_pyramid(image1, image2, pts1[idx], pts2[idx], levels=levels, radius=radius,
                                                search=search)
-    gate = match_gate(score, valid, min_score)
-    pts2r = pts2.at[idx].set(jnp.where(weights[idx, None] > 0, p2k, pts2[idx]))  # padding: unmoved
-    w = jnp.zeros_like(weights).at[idx].set(weights[idx] * gate)
-    fields = {**dict(head), "consensus_threshold_px": threshold}
-    F, _ = w8pt_head.weighted_eight_point_head(pts1[None], pts2r[None], w[None], width=width, height=height, **fields)
-    return F[0], pts2r, w
+    return _gate_and_fit(pts1, pts2, weights, idx, p2k, score, valid, min_score, head, width, height, threshold)
+
+
+@functools.partial(jax.jit, static_argnames=("min_score", "head", "width", "height", "threshold"))
+def fit_refined(pts1: jax.Array, pts2: jax.Array, weights: jax.Array, idx: jax.Array, p2k: jax.Array,
+                score: jax.Array, valid: jax.Array, *, min_score: float, head: tuple, width: int, height: int,
+                threshold: float) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """:func:`refine_and_fit` for matches ``idx`` refined elsewhere (the learned refiner): ``p2k``
+    ``(K, 2)`` their new positions, ``score`` ``(K,)`` gated at ``min_score`` where ``valid`` ``(K,)``."""
+    return _gate_and_fit(pts1, pts2, weights, idx, p2k, score, valid, min_score, head, width, height, threshold)
 
 
 def reestimate(image1: np.ndarray, image2: np.ndarray, unrefined: Mapping[str, np.ndarray], weights: np.ndarray, *,
                scale1: float, scale2: float, options: InferenceOptions,
-               head: Mapping[str, Any]) -> dict[str, np.ndarray]:
+               head: Mapping[str, Any], refiner: Any = None) -> dict[str, np.ndarray]:
     """One pair's network estimate re-estimated on its matches refined on the images as given.
 
     Only matches with a non-zero network weight are refined (the others keep the network's
@@ -295,8 +308,11 @@ def reestimate(image1: np.ndarray, image2: np.ndarray, unrefined: Mapping[str, n
         ``pts2`` ``(N, 2)`` float64 and ``weights`` ``(N,)`` (its head's last weights).
       weights: ``(N,)`` the network's (PointCN) weights, the F head's input.
       scale1, scale2: image pixels per model-input pixel of each image's resize.
-      options: the ``subpix_*`` fields are read (``options.subpix_radius > 0``).
+      options: the ``subpix_*`` fields are read (``options.refines``).
       head: the F head's fields as the model runs them (``inference.head_fields``).
+      refiner: with ``options.subpix_refiner``: the loaded learned refiner
+        (``refiner_lib.load_refiner(...)[2]``, ``(image1, image2, pts1, pts2) -> (pts2, score)``), which
+        replaces the ZNCC search (:func:`fit_refined` then gates and fits).
     Returns:
       ``F`` ``(3, 3)`` max-abs normalized, ``pts1``, ``pts2`` ``(N, 2)``, ``weights`` ``(N,)``
       float64: the refined result, or ``unrefined`` itself.
@@ -305,9 +321,6 @@ def reestimate(image1: np.ndarray, image2: np.ndarray, unrefined: Mapping[str, n
     p1, p2 = unrefined["pts1"], unrefined["pts2"]
     radius = int(options.subpix_radius)
     thr = float(options.subpix_threshold_px) or float(head["consensus_threshold_px"]) * scale2
-    levels = int(options.subpix_levels)
-    if levels < 0:  # from the resize of the smaller-scaled image
-        levels = pyramid_levels(min(scale2, scale1), min_side=min(*g1.shape, *g2.shape), radius=radius)
     w_net = np.asarray(weights, np.float32)
     nmin = int(options.subpix_min_matches)
     nz = int(np.count_nonzero(w_net > 0))
@@ -316,10 +329,23 @@ def reestimate(image1: np.ndarray, image2: np.ndarray, unrefined: Mapping[str, n
     # only the weighted matches are refined (a zero weight stays zero after the gate, and the head
     # ignores zero-weight matches), padded to a power of two so few sizes compile
     idx = np.argsort(-w_net, kind="stable")[:padded_size(nz, cap=w_net.size)].astype(np.int32)
-    F, p2r, w = jax.device_get(refine_and_fit(
-        g1, g2, np.asarray(p1, np.float32), np.asarray(p2, np.float32), w_net, idx, radius=radius,
-        search=int(options.subpix_search), min_score=float(options.subpix_min_score), head=tuple(head.items()),
-        width=int(g1.shape[1]), height=int(g1.shape[0]), threshold=thr, levels=levels))
+    p1f, p2f = np.asarray(p1, np.float32), np.asarray(p2, np.float32)
+    fit = dict(min_score=float(options.subpix_min_score), head=tuple(head.items()), width=int(g1.shape[1]),
+               height=int(g1.shape[0]), threshold=thr)
+    if options.subpix_refiner:
+        if refiner is None:
+            raise ValueError(f"subpix_refiner={options.subpix_refiner!r}: reestimate needs the loaded refiner "
+                             f"(refiner_lib.load_refiner(...)[2]) as its refiner argument")
+        p2k, score = jax.device_get(refiner(np.asarray(g1, np.float32), np.asarray(g2, np.float32), p1f[idx], p2f[idx]))
+        h2, w2 = g2.shape
+        valid = np.all((p2k >= -0.5) & (p2k <= np.asarray([w2, h2], np.float32) - 0.5), axis=-1)
+        F, p2r, w = jax.device_get(fit_refined(p1f, p2f, w_net, idx, p2k, score, valid, **fit))
+    else:
+        levels = int(options.subpix_levels)
+        if levels < 0:  # from the resize of the smaller-scaled image
+            levels = pyramid_levels(min(scale2, scale1), min_side=min(*g1.shape, *g2.shape), radius=radius)
+        F, p2r, w = jax.device_get(refine_and_fit(
+            g1, g2, p1f, p2f, w_net, idx, radius=radius, search=int(options.subpix_search), levels=levels, **fit))
     svr = float(options.subpix_min_sv_ratio)
     if np.count_nonzero(w) < nmin or (svr > 0 and float(geometry.singular_value_ratio(
             np.asarray(F, np.float32), (g1.shape[1], g1.shape[0]), (g2.shape[1], g2.shape[0]))) < svr):

@@ -74,13 +74,15 @@ def card_markdown(name: str, card: dict) -> str:
     lines = [f"# `{name}`", "", card["summary"], "",
              f"- **Training data**: {card['training_data']}",
              f"- **Licence of the weights**: {card['license']}",
-             f"- **Model**: {card.get('model', '')}, input {card.get('input_size', '')} (H, W); "
+             f"- **Model**: {card.get('model', '')}, input "
+             f"{card.get('input_size') or 'the images as given'} (H, W); "
              f"{card.get('size_bytes', 0) / 1e6:.2f} MB",
              f"- **Recipe**: {card['recipe']}",
              f"- **Inference defaults**: `{json.dumps(card.get('inference', {}))}`"
              + (f" ({card['inference_note']})" if card.get("inference_note") else ""),
-             f"- **Checkpoint**: step {card.get('step')}; validation during training (model-input pixels, the "
-             f"trained head): {json.dumps(card.get('val_metrics', {}))}",
+             f"- **Checkpoint**: step {card.get('step')}; validation during training ("
+             + ("model-input pixels, the trained head" if card.get("input_size") else "the images' pixels")
+             + f"): {json.dumps(card.get('val_metrics', {}))}",
              "", "Trained and exported with:", "", "```bash", *card["commands"], "```", ""]
     for test_set, r in card.get("results", {}).items():
         lines += [f"## Measured on `{test_set}` ({r.get('pairs')} pairs; {r.get('written_utc')}, {r.get('machine')})",
@@ -128,8 +130,9 @@ def main(argv: list[str] | None = None) -> int:
             _, meta = restore_for_inference(tmp / "checkpoint")
             cfg = meta["config"]
             head = f" ({cfg['model'].get('head')} head)" if "head" in cfg["model"] else ""
+            size = cfg["data"].get("image_size")  # a refiner has none: it runs on the images as given
             card.update(model=cfg["model"]["name"] + head,
-                        input_size=list(cfg["data"]["image_size"]), step=meta.get("step"),
+                        input_size=list(size) if size else None, step=meta.get("step"),
                         val_metrics={k: round(float(v), 6) for k, v in (meta.get("metrics") or {}).items()})
         else:
             if not (target / "card.json").is_file():

@@ -78,3 +78,18 @@ def test_config_trains_two_steps(name, tmp_path, tiny_cache):
         capture_output=True, text=True, cwd=ROOT, timeout=900,
     )
     assert res.returncode == 0, res.stderr[-3000:]
+
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in (ROOT / "configs" / "refiner").glob("*.py")
+                                        if p.stem != "__init__"))
+def test_refiner_configs_are_valid(name):
+    """``configs/refiner/<set>.py``: a refiner run's config (``train.py`` hands it to ``refiner_lib``)."""
+    import importlib
+
+    from fmat_jax import refiner_lib
+
+    c = importlib.import_module(f"configs.refiner.{name}").get_config()
+    assert c.model.name == "refiner" and set(c) == set(refiner_lib.default_config())
+    refiner_lib.check_config(c)
+    refiner_lib.build_refiner(c.model)
+    assert c.data.manifest_train.endswith("_train.jsonl") and c.data.manifest_val.endswith("_val.jsonl")

@@ -18,7 +18,7 @@ from fmat_jax.models import default_model_config, w8pt_head
 def test_defaults_are_the_documented_ones():
     assert SUBPIX_DEFAULTS == {"subpix_radius": 0, "subpix_search": 3, "subpix_min_score": 0.7,
                                "subpix_min_matches": 16, "subpix_levels": -1, "subpix_threshold_px": 0.0,
-                               "subpix_min_sv_ratio": 0.0}
+                               "subpix_min_sv_ratio": 0.0, "subpix_refiner": ""}
     assert KEYPOINT_DEFAULTS == {"keypoint_stride": 0}
     assert INFERENCE_FIELDS == w8pt_head.W8PT_HEAD_FIELDS + ("keypoint_stride",) + tuple(SUBPIX_DEFAULTS)
     opts = InferenceOptions()
@@ -126,7 +126,7 @@ def test_check_model():
     InferenceOptions(consensus_hypotheses=64).check_model(fc, (64, 96))  # a field it has (unused by fc)
     with pytest.raises(ValueError, match="^w: the deepf model has no field 'consensus_hypotheses' to override$"):
         InferenceOptions(consensus_hypotheses=64).check_model(_model_cfg("deepf"), (64, 96), "w")
-    with pytest.raises(ValueError, match="subpix_radius: sub-pixel refinement needs a model with matches"):
+    with pytest.raises(ValueError, match="subpix_radius / subpix_refiner: refinement needs a model with matches"):
         InferenceOptions(subpix_radius=3).check_model(fc, (64, 96))
     with pytest.raises(ValueError, match="keypoint_stride: a keypoint grid needs the e2e model with the w8pt head"):
         InferenceOptions(keypoint_stride=4).check_model(_model_cfg("sift_pointcn"), (64, 96))

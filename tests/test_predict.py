@@ -372,7 +372,7 @@ def test_subpix_refines_the_matches_in_the_original_pixels(trained_run, test_pai
                                              "subpix_min_matches": 8, "subpix_levels": levels})
     assert {k: getattr(sub.options, k) for k in SUBPIX_DEFAULTS} == {
         "subpix_radius": 4, "subpix_search": 3, "subpix_min_score": 0.5, "subpix_min_matches": 8,
-        "subpix_levels": levels, "subpix_threshold_px": 0.0, "subpix_min_sv_ratio": 0.0}
+        "subpix_levels": levels, "subpix_threshold_px": 0.0, "subpix_min_sv_ratio": 0.0, "subpix_refiner": ""}
     img1, img2 = test_pair["image1"], test_pair["image2"]
     _, S1 = preprocess_image(img1, sub.image_size)
     _, S2 = preprocess_image(img2, sub.image_size)
@@ -522,7 +522,7 @@ def test_bad_subpix_values_raise(trained_run, overrides, match):
 
 def test_subpix_needs_a_model_with_matches(tmp_path, tiny_cache):
     _fc_head_checkpoint(tmp_path, tiny_cache)
-    with pytest.raises(ValueError, match="sub-pixel refinement needs a model with matches and the w8pt head"):
+    with pytest.raises(ValueError, match="refinement needs a model with matches and the w8pt head"):
         load_predictor(tmp_path, overrides={"subpix_radius": 3})
 
 

@@ -59,7 +59,7 @@ class RunEntry:
     name: str
     path: str
     image_size: tuple[int, int] | None = None
-    options: Mapping[str, bool | int | float] = dataclasses.field(default_factory=dict)
+    options: Mapping[str, bool | int | float | str] = dataclasses.field(default_factory=dict)
     where: dataclasses.InitVar[str] = "run entry"
 
     def __post_init__(self, where: str) -> None:
@@ -74,12 +74,10 @@ class RunEntry:
             object.__setattr__(self, "image_size", parse_image_size(self.image_size, f"{label} field 'image_size'"))
         if not isinstance(self.options, Mapping):
             raise ValueError(f"{label} field 'options': expected a dict of inference fields, found {self.options!r}")
-        for key, value in self.options.items():
+        for key in self.options:
             if key not in INFERENCE_FIELDS:
                 raise ValueError(f"{label} field 'options': {key!r} cannot be changed after training; expected "
                                  f"one of {list(INFERENCE_FIELDS)}")
-            if not isinstance(value, (bool, int, float)):
-                raise ValueError(f"{label} field 'options': {key}={value!r} is not a number or true/false")
         InferenceOptions.from_overrides(self.options, f"{label} field 'options'")  # values in range, before any load
         object.__setattr__(self, "options", dict(self.options))
 

@@ -11,6 +11,10 @@ Each model is a folder ``fmat_jax/pretrained/<name>/`` with
   evaluation tables, with the command and date that produced them);
 * ``README.md``: the same card for people (written from ``card.json`` by ``scripts/export_model.py``).
 
+A card whose ``model`` is ``"refiner"`` (``kitti_refiner``, ``tum_refiner``) holds a learned refiner of
+matches, not an F estimator: it runs as the ``subpix_refiner`` option of an E2E model
+(``fmat_jax.refiner_lib.load_refiner``; ``load_predictor`` refuses it, saying so).
+
     from fmat_jax import pretrained
     pretrained.names()            # ['kitti', 'quickstart', ...]
     pretrained.card("kitti")      # the card as a dict
