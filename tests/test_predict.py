@@ -353,6 +353,22 @@ def test_parse_overrides():
         parse_overrides("reweight_sigma=small")
 
 
+def made_up_network_outputs(predictor, pair, sparse):
+    """A forward pass's outputs for ``pair`` (a ``load_native`` dict) made up from its GT correspondences,
+    image 2's side 1-2 px off: ``(S1, S2, q1, truth, guess, w_net, out)``, points in the images' pixels,
+    ``out`` in the model input's; ``sparse``: 60% of the weights are zero, as PointCN's are."""
+    _, S1 = preprocess_image(pair["image1"], predictor.image_size)
+    _, S2 = preprocess_image(pair["image2"], predictor.image_size)
+    q1, truth = np.float64(pair["points1"]), np.float64(pair["points2"])
+    guess = truth + np.random.default_rng(0).uniform(-1.5, 1.5, truth.shape)
+    n = len(q1)
+    rng = np.random.default_rng(1)
+    w_net = np.float32(rng.uniform(0.2, 1.0, n) * (rng.uniform(size=n) > 0.6 if sparse else 1.0))
+    out = {"pts1": transform_points_np(S1, q1)[None], "pts2": transform_points_np(S2, guess)[None],
+           "weights": w_net[None], "weights_final": w_net[None], "F": np.eye(3)[None]}
+    return S1, S2, q1, truth, guess, w_net, out
+
+
 @pytest.mark.parametrize("head, sparse, levels", [
     ({}, False, -1), ({}, True, -1), ({}, True, 1),
     ({"consensus_hypotheses": 16, "consensus_top": 2, "consensus_refine_iters": 1}, True, -1)])
@@ -374,15 +390,7 @@ def test_subpix_refines_the_matches_in_the_original_pixels(trained_run, test_pai
         "subpix_radius": 4, "subpix_search": 3, "subpix_min_score": 0.5, "subpix_min_matches": 8,
         "subpix_levels": levels, "subpix_threshold_px": 0.0, "subpix_min_sv_ratio": 0.0, "subpix_refiner": ""}
     img1, img2 = test_pair["image1"], test_pair["image2"]
-    _, S1 = preprocess_image(img1, sub.image_size)
-    _, S2 = preprocess_image(img2, sub.image_size)
-    q1, truth = np.float64(test_pair["points1"]), np.float64(test_pair["points2"])
-    guess = truth + np.random.default_rng(0).uniform(-1.5, 1.5, truth.shape)
-    n = len(q1)
-    rng = np.random.default_rng(1)
-    w_net = np.float32(rng.uniform(0.2, 1.0, n) * (rng.uniform(size=n) > 0.6 if sparse else 1.0))
-    out = {"pts1": transform_points_np(S1, q1)[None], "pts2": transform_points_np(S2, guess)[None],
-           "weights": w_net[None], "weights_final": w_net[None], "F": np.eye(3)[None]}
+    S1, S2, q1, truth, guess, w_net, out = made_up_network_outputs(sub, test_pair, sparse)
     got = sub.estimate(out, 0, S1, S2, img1, img2)
     np.testing.assert_allclose(got["pts1"], q1, atol=1e-3)
     valid = got["weights"] > 0

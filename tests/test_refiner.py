@@ -208,9 +208,9 @@ def test_predictor_refines_with_the_learned_refiner(tiny_trained_run, trained_re
     """``load_predictor(..., overrides={"subpix_refiner": run})``: the network's weighted matches,
     in the images' pixels, are the refiner's output on them and the others stay where they were."""
     from fmat_jax.data.examples import load_native
-    from fmat_jax.data.npgeom import transform_points_np
     from fmat_jax.data.sources import load_splits
-    from fmat_jax.predict import load_predictor, preprocess_image
+    from fmat_jax.predict import load_predictor
+    from test_predict import made_up_network_outputs
 
     workdir, c = tiny_trained_run
     _, refiner_dir, _ = trained_refiner
@@ -219,14 +219,7 @@ def test_predictor_refines_with_the_learned_refiner(tiny_trained_run, trained_re
                                              "subpix_min_matches": 8})
     assert sub.options.refines and sub.options.subpix_radius == 0
     img1, img2 = pair["image1"], pair["image2"]
-    _, S1 = preprocess_image(img1, sub.image_size)
-    _, S2 = preprocess_image(img2, sub.image_size)
-    q1, truth = np.float64(pair["points1"]), np.float64(pair["points2"])
-    guess = truth + np.random.default_rng(0).uniform(-1.5, 1.5, truth.shape)
-    n = len(q1)
-    w_net = np.float32(np.random.default_rng(1).uniform(0.2, 1.0, n) * (np.arange(n) % 3 > 0))
-    out = {"pts1": transform_points_np(S1, q1)[None], "pts2": transform_points_np(S2, guess)[None],
-           "weights": w_net[None], "weights_final": w_net[None], "F": np.eye(3)[None]}
+    S1, S2, q1, _, guess, w_net, out = made_up_network_outputs(sub, pair, sparse=True)
     got = sub.estimate(out, 0, S1, S2, img1, img2)
     _, _, refine = refiner_lib.load_refiner(str(refiner_dir))
     g1, g2 = np.float32(img1) / 255, np.float32(img2) / 255
