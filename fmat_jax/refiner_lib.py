@@ -136,6 +136,15 @@ def build_refiner(model_cfg: Mapping[str, Any]) -> refiner_model.Refiner:
     return refiner_model.Refiner(**kw)
 
 
+def _unit_or_uint8(img: np.ndarray) -> np.ndarray:
+    """An image as read: uint8 kept (a quarter of the memory), any other depth as float32 in [0, 1]."""
+    if img.dtype == np.uint8:
+        return img
+    if np.issubdtype(img.dtype, np.integer):
+        return img.astype(np.float32) / np.float32(np.iinfo(img.dtype).max)
+    return np.clip(img.astype(np.float32), 0.0, 1.0)
+
+
 class RefinerData:
     """The pairs of one manifest with their GT-verified SIFT matches, images held in memory (uint8).
 
@@ -158,10 +167,8 @@ class RefinerData:
             if m["points1"].shape[0] < MIN_MATCHES:
                 skipped.append(f"{rec.image1.name} | {rec.image2.name} ({m['points1'].shape[0]})")
                 continue
-            a, b = read_gray(rec.image1), read_gray(rec.image2)
+            a, b = _unit_or_uint8(read_gray(rec.image1)), _unit_or_uint8(read_gray(rec.image2))
             for img, path in ((a, rec.image1), (b, rec.image2)):
-                if img.dtype != np.uint8:
-                    img = img.astype(np.float32) / np.iinfo(img.dtype).max
                 shape = shape or img.shape
                 if img.shape != shape:
                     raise ValueError(f"{manifest}: {path} is {img.shape[1]}x{img.shape[0]}, the first image "

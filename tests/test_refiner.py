@@ -264,3 +264,18 @@ def test_a_failed_first_start_leaves_no_folder(tmp_path):
     bad.data.displacement_px = 5.0
     with pytest.raises(ValueError, match=r"data.displacement_px: expected pixels in \[0, model.search = 4\)"):
         refiner_lib.train_and_evaluate(bad, tmp_path / "run")
+
+
+def test_data_reads_16_bit_images_into_the_unit_range(tmp_path):
+    """A manifest of 16-bit PNGs: the refiner's images are in [0, 1] as for 8-bit ones."""
+    a, b = homography_pair()
+    config = refiner_lib.default_config()
+    config.data.gt_matches_dir = str(tmp_path / "gt")
+    config.data.gt_num = 32
+    eight = refiner_lib.RefinerData(_manifest(tmp_path, "u8", [(a, b)]), config.data, progress=False)
+    sixteen = refiner_lib.RefinerData(_manifest(tmp_path, "u16", [(np.uint16(a) * 257, np.uint16(b) * 257)]),
+                                      config.data, progress=False)
+    ex8 = eight.example(0, np.random.default_rng(0), config.data, augment=False)
+    ex16 = sixteen.example(0, np.random.default_rng(0), config.data, augment=False)
+    assert ex16["image1"].dtype == np.float32 and 0.5 < ex16["image1"].max() <= 1.0
+    np.testing.assert_allclose(ex16["image1"], ex8["image1"], atol=1e-6)
