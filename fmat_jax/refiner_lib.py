@@ -43,11 +43,12 @@ from jax.sharding import PartitionSpec as P
 
 from fmat_jax.checkpoint import CheckpointStore, restore_for_inference
 from fmat_jax.data.examples import photometric_jitter
-from fmat_jax.data.features import read_gray
+from fmat_jax.data.features import read_gray, to_float_gray
 from fmat_jax.data.gt_matches import ensure_gt_matches
 from fmat_jax.data.manifest import load_matches, read_manifest
 from fmat_jax.io import atomic_write_text
 from fmat_jax.models import refiner as refiner_model
+from fmat_jax.train_lib import _append_jsonl, _due, _truncate_jsonl
 from fmat_jax.train_state import make_mesh
 from fmat_jax.workdir import WorkdirLock
 
@@ -136,15 +137,6 @@ def build_refiner(model_cfg: Mapping[str, Any]) -> refiner_model.Refiner:
     return refiner_model.Refiner(**kw)
 
 
-def _unit_or_uint8(img: np.ndarray) -> np.ndarray:
-    """An image as read: uint8 kept (a quarter of the memory), any other depth as float32 in [0, 1]."""
-    if img.dtype == np.uint8:
-        return img
-    if np.issubdtype(img.dtype, np.integer):
-        return img.astype(np.float32) / np.float32(np.iinfo(img.dtype).max)
-    return np.clip(img.astype(np.float32), 0.0, 1.0)
-
-
 class RefinerData:
     """The pairs of one manifest with their GT-verified SIFT matches, images held in memory (uint8).
 
@@ -167,7 +159,9 @@ class RefinerData:
             if m["points1"].shape[0] < MIN_MATCHES:
                 skipped.append(f"{rec.image1.name} | {rec.image2.name} ({m['points1'].shape[0]})")
                 continue
-            a, b = _unit_or_uint8(read_gray(rec.image1)), _unit_or_uint8(read_gray(rec.image2))
+            # uint8 kept as read (a quarter of the memory), any other depth as float32 in [0, 1]
+            a, b = (img if img.dtype == np.uint8 else to_float_gray(img)
+                    for img in (read_gray(rec.image1), read_gray(rec.image2)))
             for img, path in ((a, rec.image1), (b, rec.image2)):
                 shape = shape or img.shape
                 if img.shape != shape:
@@ -190,10 +184,6 @@ class RefinerData:
     def __len__(self) -> int:
         return len(self.pts1)
 
-    @staticmethod
-    def _float(img: np.ndarray) -> np.ndarray:
-        return img.astype(np.float32) / 255.0 if img.dtype == np.uint8 else img.astype(np.float32)
-
     def example(self, i: int, rng: np.random.Generator, data_cfg: ml_collections.ConfigDict,
                 augment: bool) -> dict[str, np.ndarray]:
         """Pair ``i`` with ``matches_per_pair`` matches drawn from ``rng``, ``pts2`` displaced."""
@@ -209,7 +199,7 @@ class RefinerData:
         unif = rng.uniform(-d, d, (k, 2))
         delta = np.where(rng.uniform(size=(k, 1)) < 0.5, gauss, unif)
         delta = np.clip(delta, -d, d).astype(np.float32)
-        im1, im2 = self._float(self.images1[i]), self._float(self.images2[i])
+        im1, im2 = to_float_gray(self.images1[i]), to_float_gray(self.images2[i])
         s = float(data_cfg.augment_photometric)
         if augment and s > 0:
             im1, im2 = photometric_jitter(im1, rng, s), photometric_jitter(im2, rng, s)
@@ -273,8 +263,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     model or data is an error (resuming would mix two runs); a first start that fails before
     training (bad data) leaves no folder behind.
     """
-    from fmat_jax.train_lib import _append_jsonl, _truncate_jsonl
-
     check_config(config)
     workdir = Path(workdir)
     created = not workdir.exists()
@@ -297,7 +285,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         started = True
         store = CheckpointStore(workdir / "checkpoints", max_to_keep=int(config.train.keep_checkpoints),
                                 best_metric="val/median_px", best_mode="min")
-        return _train(config, workdir, store, train_data, val_data, _append_jsonl, _truncate_jsonl)
+        return _train(config, workdir, store, train_data, val_data)
     finally:
         if store is not None:
             store.close()
@@ -307,8 +295,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
                 workdir.rmdir()  # only if empty: a failed first start leaves no folder behind
 
 
-def _train(config, workdir: Path, store: CheckpointStore, train_data: RefinerData, val_data: RefinerData,
-           append_jsonl, truncate_jsonl) -> dict[str, Any]:
+def _train(config, workdir: Path, store: CheckpointStore, train_data: RefinerData,
+           val_data: RefinerData) -> dict[str, Any]:
     from tqdm import tqdm
 
     model = build_refiner(config.model)
@@ -328,7 +316,7 @@ def _train(config, workdir: Path, store: CheckpointStore, train_data: RefinerDat
         log.info("resuming %s at step %d", workdir, start)
     state = jax.device_put(state, repl)
     metrics_path = workdir / "metrics.jsonl"
-    truncate_jsonl(metrics_path, start)
+    _truncate_jsonl(metrics_path, start)
 
     @functools.partial(jax.jit, donate_argnums=0)
     def train_step(state, batch):
@@ -357,15 +345,15 @@ def _train(config, workdir: Path, store: CheckpointStore, train_data: RefinerDat
         done += 1
         bar.update(1)
         bar.set_postfix(loss=f"{loss:.3f}")
-        if step % int(config.train.log_every) == 0 or step == num_steps:
-            append_jsonl(metrics_path, {"step": step, "train/loss": loss,
+        if _due(step, config.train.log_every, num_steps):
+            _append_jsonl(metrics_path, {"step": step, "train/loss": loss,
                                         "steps_per_s": done / max(time.time() - t0, 1e-9)})
-        eval_now = step % int(config.train.eval_every) == 0 or step == num_steps
+        eval_now = _due(step, config.train.eval_every, num_steps)
         if eval_now:
             vals = evaluate(model, state["params"], val_data, config, apply_fn)
-            append_jsonl(metrics_path, {"step": step, **vals})
+            _append_jsonl(metrics_path, {"step": step, **vals})
             bar.write(f"step {step}: " + ", ".join(f"{k}={v:.4g}" for k, v in vals.items()))
-        if step % int(config.train.checkpoint_every) == 0 or step == num_steps:
+        if _due(step, config.train.checkpoint_every, num_steps):
             store.save(step, jax.device_get(state), metrics=vals if eval_now else None,
                        metadata={"config": config.to_dict(), "kind": "refiner"})
     bar.close()

@@ -57,12 +57,6 @@ def sample_image(image: jax.Array, xy: jax.Array) -> jax.Array:
     return sum(wt * flat[i] for i, wt in zip(idx, wts))
 
 
-def _offsets(r: int) -> jax.Array:
-    o = jnp.arange(-r, r + 1, dtype=jnp.float32)
-    gy, gx = jnp.meshgrid(o, o, indexing="ij")
-    return jnp.stack([gx, gy], -1).reshape(-1, 2)  # ((2r+1)², 2), row-major over (dy, dx)
-
-
 def _parabola(left: jax.Array, centre: jax.Array, right: jax.Array) -> jax.Array:
     """Vertex offset in ``[-0.5, 0.5]`` of the parabola through (−1, left), (0, centre), (1, right)."""
     curv = left - 2.0 * centre + right
@@ -114,7 +108,7 @@ def refine_matches(image1: jax.Array, image2: jax.Array, pts1: jax.Array, pts2: 
         raise ValueError(f"refine_matches: radius and search must be >= 1, got radius={radius}, search={search}")
     if not 0.0 <= fine_step <= 0.5:
         raise ValueError(f"refine_matches: fine_step must be in [0, 0.5] pixels, got {fine_step}")
-    patch = _offsets(radius)  # (P, 2)
+    patch = sampling.window_offsets(radius)  # (P, 2)
 
     def standardize(v):
         v = v - jnp.mean(v, axis=-1, keepdims=True)
@@ -127,7 +121,7 @@ def refine_matches(image1: jax.Array, image2: jax.Array, pts1: jax.Array, pts2: 
     def peak(t, b, half, step):
         """Best of the ``(2 half + 1)²`` shifts ``step`` apart around ``b``, parabola-refined."""
         side = 2 * half + 1
-        shifts = _offsets(half) * step
+        shifts = sampling.window_offsets(half) * step
         c = standardize(sample_image(image2, b + shifts[:, None] + patch[None]))  # (S, P)
         s = jnp.mean(c * t[None], axis=-1).reshape(side, side)  # [dy, dx]
         k = jnp.argmax(s)

@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 
-from fmat_jax.models.sampling import unit_normalize
+from fmat_jax.models.sampling import unit_normalize, window_offsets
 
 __all__ = ["Refiner", "default_config", "gather_patches"]
 
@@ -126,9 +126,6 @@ class Refiner(nn.Module):
         p2 = gather_patches(image2, centre.astype(jnp.int32) - s - m, 2 * (s + m) + 1)
         d2 = self.describe(p2).reshape(pts2.shape[0], -1, self.descriptor_dim)  # (N, (2s+1)^2, D)
         corr = jnp.einsum("nd,nkd->nk", d1, d2)
-        o = jnp.arange(-s, s + 1, dtype=jnp.float32)
-        gy, gx = jnp.meshgrid(o, o, indexing="ij")
-        offsets = jnp.stack([gx, gy], -1).reshape(-1, 2)  # row-major over (dy, dx), as the patch
         prob = jax.nn.softmax(jnp.exp(self.log_inv_temp) * corr, axis=-1)
-        refined = centre + prob @ offsets
+        refined = centre + prob @ window_offsets(s)  # row-major over (dy, dx), as the patch
         return refined, corr.max(axis=-1)

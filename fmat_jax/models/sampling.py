@@ -129,3 +129,10 @@ def soft_argmax(logits: jax.Array, positions: jax.Array) -> jax.Array:
     if positions.ndim == 2:
         return p @ positions
     return jnp.einsum("...k,...kd->...d", p, positions)
+
+
+def window_offsets(r: int) -> jax.Array:
+    """``((2r+1)², 2)`` float32 whole-pixel offsets ``(dx, dy)`` in ``[-r, r]²``, row-major over ``(dy, dx)``."""
+    o = jnp.arange(-r, r + 1, dtype=jnp.float32)
+    gy, gx = jnp.meshgrid(o, o, indexing="ij")
+    return jnp.stack([gx, gy], -1).reshape(-1, 2)
