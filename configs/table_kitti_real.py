@@ -18,6 +18,9 @@ from configs import base
 # the learned refiner's inference settings, chosen on kitti_val.jsonl (docs/INFERENCE.md)
 REFINER = {"subpix_refiner": "kitti_refiner", "subpix_min_score": 0.5, "subpix_min_matches": 16,
            "subpix_threshold_px": 1, "subpix_min_sv_ratio": 0.4}
+# the matcher's coarse read-out as trained (the soft-argmax over all cells); kitti_fine's card reads the
+# 3x3 cells around the peak instead (coarse_readout="peak", chosen on kitti_val.jsonl)
+EXPECTATION = {"coarse_readout": "expectation"}
 
 
 def get_config():
@@ -32,9 +35,12 @@ def get_config():
         {"name": "e2e_kitti_real", "path": "kitti", "options": {"keypoint_stride": 0, "consensus_hypotheses": 0}},
         {"name": "e2e_kitti_real_kp4+cons", "path": "kitti"},
         # the same with the learned fine-matching stage (configs/e2e_kitti_real_fine.py)
-        {"name": "e2e_kitti_real_fine_kp4+cons", "path": "kitti_fine"},
+        {"name": "e2e_kitti_real_fine_kp4+cons", "path": "kitti_fine", "options": EXPECTATION},
         # and its matches refined by the learned full-resolution refiner (configs/refiner/kitti_real.py)
-        {"name": "e2e_kitti_real_fine_kp4+cons+refiner", "path": "kitti_fine", "options": REFINER},
+        {"name": "e2e_kitti_real_fine_kp4+cons+refiner", "path": "kitti_fine", "options": {**REFINER, **EXPECTATION}},
+        # both with the card's peak read-out of the coarse matches
+        {"name": "e2e_kitti_real_fine_kp4+cons+peak", "path": "kitti_fine"},
+        {"name": "e2e_kitti_real_fine_kp4+cons+peak+refiner", "path": "kitti_fine", "options": REFINER},
         {"name": "sift_pointcn_kitti_real", "path": "kitti_sift_pointcn", "options": {"consensus_hypotheses": 0}},
         {"name": "sift_pointcn_kitti_real+cons", "path": "kitti_sift_pointcn"},
         # trained on the synthetic world only: what real training adds

@@ -4,11 +4,14 @@
     opts = InferenceOptions.parse("consensus_hypotheses=512&subpix_radius=5")
     predictor = load_predictor("runs/quickstart", overrides=opts)
 
-Three groups, all validated here (type and range, naming the field):
+Four groups, all validated here (type and range, naming the field):
 
 * the w8pt / consensus F head's model fields (``models.w8pt_head.W8PT_HEAD_FIELDS``: reweighting,
   rank-2, the consensus head of ``geometry.consensus_eight_point``); ``None`` runs the value the
   checkpoint was trained with.
+* the matcher's read-out (:data:`MATCHER_FIELDS`, E2E only): ``coarse_readout`` "expectation" (the
+  soft-argmax over all cells, as trained) or "peak" (the soft-argmax over the 3×3 cells around the
+  most probable one, ``models.e2e.peak_soft_argmax``); ``None`` runs the model's own.
 * ``keypoint_stride``: where the E2E network looks for matches. 0 = its own keypoints (the centres
   of the stride-8 cells, ``H W / 64`` of them); s > 0 = a grid of every s-th pixel at
   ``(s j + (s - 1)/2, s i + (s - 1)/2)`` of the model input (``predict.keypoint_grid``), given as
@@ -46,14 +49,20 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from fmat_jax.models import default_model_config, w8pt_head
+from fmat_jax.models.e2e import COARSE_READOUTS
 
-__all__ = ["InferenceOptions", "INFERENCE_FIELDS", "SUBPIX_DEFAULTS", "KEYPOINT_DEFAULTS", "parse_overrides",
-           "head_fields"]
+__all__ = ["InferenceOptions", "INFERENCE_FIELDS", "SUBPIX_DEFAULTS", "KEYPOINT_DEFAULTS", "MATCHER_FIELDS",
+           "MODEL_FIELDS", "parse_overrides", "head_fields"]
+
+#: the E2E matcher's fields that can change after training (no parameter depends on them)
+MATCHER_FIELDS = ("coarse_readout",)
+#: the model fields an option overrides: the F head's, then the matcher's
+MODEL_FIELDS = w8pt_head.W8PT_HEAD_FIELDS + MATCHER_FIELDS
 
 
 @dataclasses.dataclass(frozen=True)
 class InferenceOptions:
-    """How to run a trained network: F head fields, keypoint grid, sub-pixel refinement (module docstring).
+    """How to run a trained network: F head and matcher fields, keypoint grid, sub-pixel refinement (module docstring).
 
     Construction validates every field (``ValueError`` naming the field, what it expected and what
     it found); ints given for float fields are stored as floats.
@@ -68,6 +77,8 @@ class InferenceOptions:
     consensus_top: int | None = None
     consensus_refine_iters: int | None = None
     consensus_seed: int | None = None
+    # the E2E matcher's coarse read-out (MATCHER_FIELDS); None: as trained
+    coarse_readout: str | None = None
     # the keypoint grid (0: the model's own keypoints)
     keypoint_stride: int = 0
     # the sub-pixel refinement (subpix_radius 0: off)
@@ -111,15 +122,16 @@ class InferenceOptions:
         return cls.from_overrides(_parse_items(text, where), where)
 
     def as_overrides(self) -> dict[str, Any]:
-        """The fields that differ from ``InferenceOptions()`` (the head fields that are set):
+        """The fields that differ from ``InferenceOptions()`` (the model fields that are set):
         ``from_overrides(o.as_overrides()) == o``."""
         default = InferenceOptions()
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
                 if getattr(self, f.name) != getattr(default, f.name)}
 
-    def head_overrides(self) -> dict[str, Any]:
-        """The F head's model fields that are set (not ``None``), to run instead of the trained values."""
-        return {name: getattr(self, name) for name in w8pt_head.W8PT_HEAD_FIELDS if getattr(self, name) is not None}
+    def model_overrides(self) -> dict[str, Any]:
+        """The model fields (:data:`MODEL_FIELDS`: the F head's, the matcher's read-out) that are set (not
+        ``None``), to run instead of the trained values."""
+        return {name: getattr(self, name) for name in MODEL_FIELDS if getattr(self, name) is not None}
 
     @property
     def refines(self) -> bool:
@@ -132,7 +144,7 @@ class InferenceOptions:
         model without matches or the w8pt head, a keypoint stride beyond the input."""
         name, head = model_cfg.name, model_cfg.get("head", "w8pt")
         fields = default_model_config(name)
-        for key in self.head_overrides():
+        for key in self.model_overrides():
             if key not in fields:
                 raise ValueError(f"{where}: the {name} model has no field {key!r} to override")
         if self.refines and (name not in ("e2e", "sift_pointcn") or head != "w8pt"):
@@ -187,16 +199,18 @@ _SPEC: dict[str, tuple[str, Any, str]] = {
     "subpix_min_sv_ratio": ("float", lambda v: 0.0 <= v < 1.0, "a singular-value ratio in [0, 1) (0: no "
                             "degeneracy test)"),
     "subpix_refiner": ("str", None, "a refiner run folder or shipped refiner name ('': the ZNCC search)"),
+    "coarse_readout": ("str", lambda v: v in COARSE_READOUTS, f"one of {COARSE_READOUTS} (the E2E matcher's "
+                       "coarse read-out)"),
 }
 
 
 def _validated(values: Mapping[str, Any], where: str) -> dict[str, Any]:
-    """``values`` checked against ``_SPEC`` (``None`` allowed for the head fields), ints of float
+    """``values`` checked against ``_SPEC`` (``None`` allowed for the model fields), ints of float
     fields as floats."""
     out = {}
     for name, value in values.items():
         kind, in_range, expected = _SPEC[name]
-        if value is None and name in w8pt_head.W8PT_HEAD_FIELDS:
+        if value is None and name in MODEL_FIELDS:
             out[name] = None
             continue
         ok = {"int": _is_int, "float": _is_number, "bool": lambda v: isinstance(v, bool),
@@ -250,5 +264,5 @@ _DEFAULTS = {f.name: f.default for f in dataclasses.fields(InferenceOptions)}
 SUBPIX_DEFAULTS = {k: v for k, v in _DEFAULTS.items() if k.startswith("subpix_")}
 #: the keypoint grid's field and default
 KEYPOINT_DEFAULTS = {"keypoint_stride": _DEFAULTS["keypoint_stride"]}
-#: every field of :class:`InferenceOptions`: the F head's model fields, the keypoint grid, the refinement
+#: every field of :class:`InferenceOptions`: the model fields, the keypoint grid, the refinement
 INFERENCE_FIELDS = tuple(_DEFAULTS)

@@ -123,7 +123,7 @@ class Predictor:
 
     def __init__(self, params: Any, config: ml_collections.ConfigDict, step: int | None = None,
                  overrides: Mapping[str, Any] | InferenceOptions | None = None, *, where: str = "Predictor"):
-        """``config``'s model runs with the head fields of ``overrides`` (a copy of ``config`` is changed).
+        """``config``'s model runs with the model fields of ``overrides`` (a copy of ``config`` is changed).
 
         Raises:
           ValueError: bad ``overrides`` (:meth:`InferenceOptions.from_overrides`) or options the
@@ -135,9 +135,9 @@ class Predictor:
             self.overrides = dict(overrides or {})
             self.options = InferenceOptions.from_overrides(self.overrides, where)
         self.options.check_model(config.model, config.data.image_size, where)
-        if self.options.head_overrides():
+        if self.options.model_overrides():
             config = copy.deepcopy(config)
-            for key, value in self.options.head_overrides().items():
+            for key, value in self.options.model_overrides().items():
                 config.model[key] = value
         self.config = config
         self.params = params

@@ -11,7 +11,15 @@ import ml_collections
 import pytest
 
 from fmat_jax import inference, predict
-from fmat_jax.inference import INFERENCE_FIELDS, KEYPOINT_DEFAULTS, SUBPIX_DEFAULTS, InferenceOptions, parse_overrides
+from fmat_jax.inference import (
+    INFERENCE_FIELDS,
+    KEYPOINT_DEFAULTS,
+    MATCHER_FIELDS,
+    MODEL_FIELDS,
+    SUBPIX_DEFAULTS,
+    InferenceOptions,
+    parse_overrides,
+)
 from fmat_jax.models import default_model_config, w8pt_head
 
 
@@ -20,12 +28,13 @@ def test_defaults_are_the_documented_ones():
                                "subpix_min_matches": 16, "subpix_levels": -1, "subpix_threshold_px": 0.0,
                                "subpix_min_sv_ratio": 0.0, "subpix_refiner": ""}
     assert KEYPOINT_DEFAULTS == {"keypoint_stride": 0}
-    assert INFERENCE_FIELDS == w8pt_head.W8PT_HEAD_FIELDS + ("keypoint_stride",) + tuple(SUBPIX_DEFAULTS)
+    assert MATCHER_FIELDS == ("coarse_readout",) and MODEL_FIELDS == w8pt_head.W8PT_HEAD_FIELDS + MATCHER_FIELDS
+    assert INFERENCE_FIELDS == MODEL_FIELDS + ("keypoint_stride",) + tuple(SUBPIX_DEFAULTS)
     opts = InferenceOptions()
     assert {k: getattr(opts, k) for k in SUBPIX_DEFAULTS} == SUBPIX_DEFAULTS
     assert opts.keypoint_stride == 0 and not opts.refines
-    assert all(getattr(opts, k) is None for k in w8pt_head.W8PT_HEAD_FIELDS)  # as trained
-    assert opts.as_overrides() == {} and opts.head_overrides() == {}
+    assert all(getattr(opts, k) is None for k in MODEL_FIELDS)  # as trained
+    assert opts.as_overrides() == {} and opts.model_overrides() == {}
     # the names predict has always exported are these
     assert (predict.SUBPIX_DEFAULTS, predict.KEYPOINT_DEFAULTS, predict.INFERENCE_FIELDS) == (
         SUBPIX_DEFAULTS, KEYPOINT_DEFAULTS, INFERENCE_FIELDS)
@@ -35,7 +44,7 @@ def test_defaults_are_the_documented_ones():
 def test_the_models_own_head_values_are_valid_options():
     """Every head field's model default passes the options' type and range test, so the two agree."""
     opts = InferenceOptions(**w8pt_head.W8PT_HEAD_DEFAULTS)
-    assert opts.head_overrides() == w8pt_head.W8PT_HEAD_DEFAULTS
+    assert opts.model_overrides() == w8pt_head.W8PT_HEAD_DEFAULTS
     for name, value in w8pt_head.W8PT_HEAD_DEFAULTS.items():
         assert type(getattr(opts, name)) is type(value), name
 
@@ -51,7 +60,8 @@ def test_the_models_own_head_values_are_valid_options():
     ("rank2", 1, "true or false"), ("consensus_hypotheses", True, "an integer >= 0"),
     ("consensus_top", 0, "an integer >= 1"), ("consensus_threshold_px", 0.0, "a threshold > 0"),
     ("consensus_threshold_px", math.inf, "a threshold > 0"), ("reweight_sigma", -0.01, "a number > 0"),
-    ("reweight_iters", 1.5, "an integer >= 0"), ("consensus_seed", -1, "an integer >= 0")])
+    ("reweight_iters", 1.5, "an integer >= 0"), ("consensus_seed", -1, "an integer >= 0"),
+    ("coarse_readout", "argmax", r"one of \('expectation', 'peak'\)"), ("coarse_readout", 1, "one of")])
 def test_bad_values_raise_naming_the_field_expected_and_found(field, value, expected):
     for make, where in ((lambda: InferenceOptions.from_overrides({field: value}, where="entry X"), "entry X"),
                         (lambda: InferenceOptions(**{field: value}), "InferenceOptions")):
@@ -76,7 +86,14 @@ def test_ints_of_float_fields_are_floats_and_values_are_kept():
     assert type(opts.subpix_threshold_px) is float and opts.subpix_threshold_px == 1.0
     assert type(opts.consensus_threshold_px) is float and type(opts.subpix_radius) is int
     assert opts.rank2 is False and opts.refines
-    assert opts.head_overrides() == {"rank2": False, "consensus_threshold_px": 2.0}
+    assert opts.model_overrides() == {"rank2": False, "consensus_threshold_px": 2.0}
+
+
+def test_the_matcher_readout_is_a_model_override():
+    opts = InferenceOptions.parse("coarse_readout=peak&keypoint_stride=4", "q")
+    assert opts.coarse_readout == "peak" and opts.model_overrides() == {"coarse_readout": "peak"}
+    assert parse_overrides("coarse_readout=expectation") == {"coarse_readout": "expectation"}
+    assert not opts.refines
 
 
 def test_parse_round_trip_and_the_dict_form():
@@ -126,6 +143,9 @@ def test_check_model():
     InferenceOptions(consensus_hypotheses=64).check_model(fc, (64, 96))  # a field it has (unused by fc)
     with pytest.raises(ValueError, match="^w: the deepf model has no field 'consensus_hypotheses' to override$"):
         InferenceOptions(consensus_hypotheses=64).check_model(_model_cfg("deepf"), (64, 96), "w")
+    InferenceOptions(coarse_readout="peak").check_model(e2e, (64, 96))
+    with pytest.raises(ValueError, match="^w: the sift_pointcn model has no field 'coarse_readout' to override$"):
+        InferenceOptions(coarse_readout="peak").check_model(_model_cfg("sift_pointcn"), (64, 96), "w")
     with pytest.raises(ValueError, match="subpix_radius / subpix_refiner: refinement needs a model with matches"):
         InferenceOptions(subpix_radius=3).check_model(fc, (64, 96))
     with pytest.raises(ValueError, match="keypoint_stride: a keypoint grid needs the e2e model with the w8pt head"):

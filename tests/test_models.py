@@ -849,3 +849,63 @@ def test_fine_stage_replaces_pts2_and_is_off_by_default():
         with pytest.raises(ValueError, match="model.fine_window"):
             models.build_model(models.tiny_model_config("e2e", fine_window=bad)).init(
                 _key(), models.dummy_inputs(off.model, (H, W)))
+
+
+def _peak_numpy(logits, positions, cols):
+    """float64 reference of e2e.peak_soft_argmax for one (N, C) / (C, 2) example."""
+    out = np.zeros((logits.shape[0], 2))
+    rows = np.arange(logits.shape[1]) // cols
+    cs = np.arange(logits.shape[1]) % cols
+    for n, row in enumerate(logits.astype(np.float64)):
+        k = int(np.argmax(row))
+        near = (np.abs(rows - k // cols) <= 1) & (np.abs(cs - k % cols) <= 1)
+        p = np.where(near, np.exp(row - row.max()), 0.0)
+        out[n] = (p / p.sum()) @ positions.astype(np.float64)
+    return out
+
+
+def test_peak_soft_argmax_against_numpy_and_a_second_mode():
+    """The 3x3-cell soft-argmax around the best cell against a float64 loop; two far modes pull the
+    full expectation between them, not it; jit == eager, vmap == loop, finite gradients."""
+    rows, cols = 4, 6
+    rng = np.random.default_rng(3)
+    pos = np.asarray(coords.feature_positions(rows, cols, 8), np.float32)
+    logits = rng.normal(size=(2, 5, rows * cols)).astype(np.float32) * 3
+    logits[0, 0] = -30.0
+    logits[0, 0, 0], logits[0, 0, rows * cols - 1] = 10.0, 9.5  # opposite corners
+    positions = np.stack([pos, pos + 1.0])
+    got = np.asarray(models.e2e.peak_soft_argmax(jnp.asarray(logits), jnp.asarray(positions), cols))
+    for b in range(2):
+        np.testing.assert_allclose(got[b], _peak_numpy(logits[b], positions[b], cols), rtol=1e-5, atol=1e-4)
+    full = np.einsum("nc,cd->nd", np.asarray(jax.nn.softmax(logits[0], -1)), pos)
+    np.testing.assert_allclose(got[0, 0], pos[0], atol=1e-3)  # the stronger mode alone
+    assert np.abs(full[0] - pos[0]).max() > 10  # the expectation sits between the two
+    jitted = jax.jit(models.e2e.peak_soft_argmax, static_argnums=2)(logits, positions, cols)
+    np.testing.assert_allclose(jitted, got, rtol=1e-6, atol=1e-5)
+    g = jax.grad(lambda lg, p: models.e2e.peak_soft_argmax(lg, p, cols).sum(), argnums=(0, 1))(
+        jnp.asarray(logits), jnp.asarray(positions))
+    assert all(np.isfinite(np.asarray(x)).all() for x in g)
+    assert np.asarray(g[0])[0, 0, rows * cols - 1] == 0.0  # a cell outside the 3x3 has no say
+
+
+def test_coarse_readout_peak_in_the_model():
+    """coarse_readout='peak' changes only pts2_coarse's read-out (same parameters, finite output);
+    a sharp softmax gives the same match either way; a bad value is refused naming the field."""
+    built = _BUILT.get("e2e_w8pt") or _Built("e2e", {})
+    assert models.default_model_config("e2e").coarse_readout == "expectation"
+    peak = models.build_model(models.tiny_model_config("e2e", coarse_readout="peak"))
+    inputs = _inputs("e2e", seed=4)
+    out_p = peak.apply({"params": built.params}, inputs)
+    out_e = built.apply(built.params, inputs)
+    np.testing.assert_allclose(out_p["match_logits"], out_e["match_logits"], rtol=1e-5, atol=1e-5)
+    assert all(np.isfinite(np.asarray(out_p[k])).all() for k in ("F", "pts2", "pts2_coarse"))
+    logits = np.asarray(out_p["match_logits"])
+    want = models.e2e.peak_soft_argmax(jnp.asarray(logits), out_p["cell_pos"], W // 8)
+    np.testing.assert_allclose(out_p["pts2_coarse"], want, rtol=1e-5, atol=1e-4)
+    sharp = {**built.params, "corr_log_inv_temp": jnp.log(1e4)}
+    d = np.abs(np.asarray(peak.apply({"params": sharp}, inputs)["pts2_coarse"])
+               - np.asarray(built.apply(sharp, inputs)["pts2_coarse"])).max(axis=-1)
+    assert (d < 0.05).mean() > 0.9  # (up to near-ties between far cells, which the two read differently)
+    with pytest.raises(ValueError, match="model.coarse_readout: expected one of"):
+        models.build_model(models.tiny_model_config("e2e", coarse_readout="argmax")).init(
+            _key(), models.dummy_inputs(built.model, (H, W)))

@@ -283,6 +283,24 @@ def test_overrides_switch_on_the_consensus_head(trained_run, test_pair):
     assert plain.config.model.get("consensus_hypotheses", 0) == 0  # the saved config is untouched
 
 
+def test_coarse_readout_override_runs_the_peak_read_out(trained_run, test_pair):
+    """``coarse_readout=peak`` changes the model the predictor runs (not its parameters): its coarse
+    matches are models.e2e.peak_soft_argmax of the same logits, the saved config keeps the expectation."""
+    from fmat_jax.models import e2e
+
+    workdir, _ = trained_run
+    plain, peak = load_predictor(workdir), load_predictor(workdir, overrides={"coarse_readout": "peak"})
+    assert peak.model.coarse_readout == "peak" and plain.config.model.get("coarse_readout", "expectation") == \
+        "expectation"
+    inputs = _inputs(peak, test_pair["image1"], test_pair["image2"])[0]
+    a, b = plain.forward(inputs), peak.forward(inputs)
+    np.testing.assert_allclose(a["match_logits"], b["match_logits"], rtol=1e-5, atol=1e-5)
+    want = e2e.peak_soft_argmax(jax.numpy.asarray(b["match_logits"]), b["cell_pos"],
+                                peak.image_size[1] // e2e.CELL)
+    np.testing.assert_allclose(b["pts2_coarse"], np.asarray(want), rtol=1e-5, atol=1e-3)
+    assert np.isfinite(peak.predict(test_pair["image1"], test_pair["image2"])).all()
+
+
 def test_overrides_as_inference_options(trained_run, test_pair, tiny_cache):
     """``load_predictor`` and ``Predictor`` take an ``InferenceOptions`` as well as a dict: the same
     network, the same estimates; ``predictor.options`` runs the same again; the caller's config is kept."""

@@ -147,6 +147,10 @@ def default_config() -> ml_collections.ConfigDict:
     c.corr_inv_temperature = 30.0
     # side of the stride-4 refinement window in stride-4 steps (odd)
     c.refine_window = 5
+    # the coarse match read from the cell softmax: "expectation" (the softmax-weighted mean of all cells'
+    # positions, the paper's soft-argmax) or "peak" (the same mean over the 3x3 cells around the most
+    # probable cell only: a multi-modal softmax, e.g. repeated texture, does not pull it between modes)
+    c.coarse_readout = "expectation"
     # initial inverse temperature of the refinement softmax (learned)
     c.refine_inv_temperature = 30.0
     # fine stage (models/fine.py): side of its window in stride-2 steps (odd; 0 = off, the paper's matcher)
@@ -189,6 +193,7 @@ class E2E(W8ptHeadFields):
     descriptor_dim: int = 64
     corr_inv_temperature: float = 30.0
     refine_window: int = 5
+    coarse_readout: str = "expectation"
     refine_inv_temperature: float = 30.0
     fine_window: int = 0
     fine_dim: int = 16
@@ -220,6 +225,8 @@ class E2E(W8ptHeadFields):
                              "taken under, e.g. the training prior: scripts/prior_f.py)")
         if self.refine_window < 1 or self.refine_window % 2 == 0:
             raise ValueError(f"model.refine_window: expected an odd number >= 1, got {self.refine_window}")
+        if self.coarse_readout not in COARSE_READOUTS:
+            raise ValueError(f"model.coarse_readout: expected one of {COARSE_READOUTS}, got {self.coarse_readout!r}")
         if self.fine_window < 0 or (self.fine_window and self.fine_window % 2 == 0):
             raise ValueError(f"model.fine_window: expected 0 (off) or an odd number >= 1, got {self.fine_window}")
 
@@ -263,7 +270,10 @@ class E2E(W8ptHeadFields):
         s_c = jnp.exp(self.param("corr_log_inv_temp", _const(jnp.log(self.corr_inv_temperature)), ()))
         match_logits = s_c * jnp.einsum("bnd,bcd->bnc", d1, cell_desc)
         prob = jax.nn.softmax(match_logits, axis=-1)
-        pts2_coarse = jnp.einsum("bnc,bcd->bnd", prob, cell_pos)
+        if self.coarse_readout == "peak":
+            pts2_coarse = peak_soft_argmax(match_logits, cell_pos, w8)
+        else:
+            pts2_coarse = jnp.einsum("bnc,bcd->bnd", prob, cell_pos)
         conf = jnp.max(prob, axis=-1)
 
         # refinement: windowed soft-argmax on the stride-4 correlation
@@ -315,6 +325,27 @@ class E2E(W8ptHeadFields):
             "cell_xy": grid,
             "cell_pos": cell_pos,
         }
+
+
+COARSE_READOUTS = ("expectation", "peak")
+
+
+def peak_soft_argmax(logits: jax.Array, positions: jax.Array, cols: int) -> jax.Array:
+    """Soft-argmax restricted to the 3×3 cells around each row's most probable cell.
+
+    ``logits``: ``(B, N, C)`` over a row-major grid of ``C`` cells with ``cols`` columns;
+    ``positions``: ``(B, C, 2)``. Returns ``(B, N, 2)``: the softmax of ``logits`` over the cells
+    within one row and one column of the arg-max, times their positions. Unlike the full
+    expectation, a second mode far away (repeated texture) does not drag the match between the
+    two; differentiable in ``logits`` and ``positions`` (the arg-max itself is piecewise constant).
+    """
+    c = logits.shape[-1]
+    k = jnp.argmax(logits, axis=-1)  # (B, N)
+    idx = jnp.arange(c).reshape((1,) * k.ndim + (c,))
+    near = ((jnp.abs(idx // cols - (k // cols)[..., None]) <= 1)
+            & (jnp.abs(idx % cols - (k % cols)[..., None]) <= 1))
+    p = jax.nn.softmax(jnp.where(near, logits, -jnp.inf), axis=-1)
+    return jnp.einsum("bnc,bcd->bnd", p, positions)
 
 
 FC_INPUTS = ("paper", "prior_residual")
