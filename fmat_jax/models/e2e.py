@@ -24,6 +24,10 @@ and the design below is our choice.
      ``corr_inv_temperature``); ``pts2_coarse`` = soft-argmax: the softmax-weighted mean of
      the cells' LAP positions. A soft-argmax keeps the match differentiable and gives a
      supervisable distribution (cross-entropy against the GT cell: the ``match_ce`` loss term).
+     ``coarse_readout = "peak"`` (not in the paper; an inference option, no parameter depends on it)
+     takes that mean over the 3×3 cells around the most probable cell only
+     (:func:`peak_soft_argmax`): on repeated texture the softmax has far modes, and their mean lies
+     between them.
    * Refinement at stride 4: the correlation of ``d1`` with image 2's stride-4 descriptor
      map, bilinearly interpolated on a ``refine_window²`` grid of stride-4 steps centred on
      ``pts2_coarse`` (:func:`~fmat_jax.models.sampling.window_correlation`: only a small patch
