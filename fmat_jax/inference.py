@@ -140,8 +140,8 @@ class InferenceOptions:
 
     def check_model(self, model_cfg: Any, image_size: Sequence[int], where: str = "InferenceOptions") -> None:
         """Raise ``ValueError`` for options that the model of ``model_cfg`` at input ``image_size``
-        ``(H, W)`` cannot run: a head field it does not have, refinement or a keypoint grid on a
-        model without matches or the w8pt head, a keypoint stride beyond the input."""
+        ``(H, W)`` cannot run: a model field (F head, matcher) it does not have, refinement or a keypoint
+        grid on a model without matches or the w8pt head, a keypoint stride beyond the input."""
         name, head = model_cfg.name, model_cfg.get("head", "w8pt")
         fields = default_model_config(name)
         for key in self.model_overrides():

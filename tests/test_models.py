@@ -866,7 +866,7 @@ def _peak_numpy(logits, positions, cols):
 
 def test_peak_soft_argmax_against_numpy_and_a_second_mode():
     """The 3x3-cell soft-argmax around the best cell against a float64 loop; two far modes pull the
-    full expectation between them, not it; jit == eager, vmap == loop, finite gradients."""
+    full expectation between them, not it; jit == eager, the batch == the per-example loop, finite gradients."""
     rows, cols = 4, 6
     rng = np.random.default_rng(3)
     pos = np.asarray(coords.feature_positions(rows, cols, 8), np.float32)
