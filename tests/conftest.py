@@ -5,9 +5,10 @@ A test is an ``integration`` test when it starts a subprocess, trains, or runs a
 (see :data:`INTEGRATION_CALLS` and :data:`INTEGRATION_FIXTURES`): ``pytest -m "not integration and
 not slow"`` is the quick loop over the units, the plain ``pytest`` (CI) runs both (not the slow ones).
 
-Most of the suite's time is XLA compiling the same tiny programs again (in every test that builds a
-model, in every ``train.py`` subprocess): one persistent compilation cache, shared by the test workers
-and the subprocesses they start, compiles each once per run (see :func:`pytest_configure`).
+Most of the suite's time is XLA compiling tiny programs: one persistent compilation cache, shared by
+the test workers and the subprocesses they start, compiles each once per run, and XLA's CPU backend
+optimizations are off (:data:`TEST_XLA_FLAGS`: the tests' programs run on a few small arrays, so LLVM's
+passes cost far more than they save; see :func:`pytest_configure`).
 """
 
 from __future__ import annotations
@@ -56,6 +57,12 @@ def load_script(relpath: str, name: str):
     return mod
 
 
+# XLA flags for the test run (appended to XLA_FLAGS unless the caller set a backend optimization level):
+# a tiny train.py run takes 31 s with them against 55 s without (docs/NOTES.md, "Test suite"). They
+# change how fast the compiled code runs, not the float semantics (fast-math stays off); jit == eager
+# checks compare programs compiled alike.
+TEST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+
 # the cache folder this process made (and removes at the end); None where it was inherited or given
 _OWN_CACHE: str | None = None
 
@@ -69,8 +76,12 @@ def pytest_configure(config):
     reading it back. A cache the caller set (``JAX_COMPILATION_CACHE_DIR`` in the environment) is used
     as it is and kept. Entries are keyed by the program, the JAX version and the devices, so a hit is
     the same executable a compile would give; an unreadable entry is compiled again (JAX warns).
+    :data:`TEST_XLA_FLAGS` reach the workers and subprocesses the same way.
     """
     global _OWN_CACHE
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_backend_optimization_level" not in flags:  # read when the backend starts, after this hook
+        os.environ["XLA_FLAGS"] = f"{flags} {TEST_XLA_FLAGS}".strip()
     if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
         _OWN_CACHE = tempfile.mkdtemp(prefix="fmat_jax_test_xla_cache_")
         os.environ["JAX_COMPILATION_CACHE_DIR"] = _OWN_CACHE

@@ -701,7 +701,7 @@ print("OK", flush=True)
 def test_restore_onto_two_device_named_sharding(tmp_path):
     script = tmp_path / "child.py"
     script.write_text(textwrap.dedent(_SHARDED_CHILD))
-    env = _child_env(XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env = _child_env(XLA_FLAGS=os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2")
     result = subprocess.run(
         [sys.executable, str(script), str(tmp_path / "ckpt")],
         capture_output=True, text=True, env=env, timeout=180,

@@ -263,7 +263,7 @@ def test_non_finite_loss_stops_the_run(tmp_path, tiny_config, monkeypatch):
 TWO_DEVICE_SCRIPT = textwrap.dedent(
     """
     import os, sys, json
-    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
     sys.path.insert(0, {root!r})
     import jax, numpy as np
     from jax.sharding import NamedSharding, PartitionSpec as P
