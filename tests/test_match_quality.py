@@ -36,6 +36,30 @@ def test_match_stats_counts(mq):
     assert empty["matches"] == 0 and np.isnan(empty["median_error_within_1px"])
 
 
+def test_weight_stats_by_hand(mq):
+    # rectified: the error is |y1 - y2|; weights 3 on the two correct matches, 1 on the three wrong ones
+    p1 = np.array([[0.0, 0.0], [10.0, 10.0], [20.0, 20.0], [30.0, 30.0], [40.0, 40.0]])
+    p2 = p1 + np.array([[3.0, 0.5], [4.0, 0.0], [0.0, 5.0], [0.0, 5.0], [0.0, 9.0]])
+    w = np.array([3.0, 3.0, 1.0, 1.0, 1.0])
+    # a wrong F for which y2 = y1 + 5 lies on the lines: x2ᵀ F x1 = y1 + 5 - y2
+    F_wrong = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 5.0]])
+    s = mq.weight_stats(RECTIFIED, F_wrong, p1, p2, w)
+    assert s["weight_within_1px"] == pytest.approx(6.0 / 9.0)
+    assert s["wrong_fitting_estimate"] == pytest.approx(2.0 / 3.0)  # two of the three wrong ones fit it
+    assert s["median_displacement_px"] == pytest.approx(5.0)  # |(0, 5)|, the middle of 3.04, 4, 5, 5, 9
+    assert np.isnan(mq.weight_stats(RECTIFIED, None, p1, p2, w)["wrong_fitting_estimate"])
+    assert all(np.isnan(v) for v in mq.weight_stats(RECTIFIED, F_wrong, p1, p2, 0 * w).values())
+
+
+def test_spearman_against_a_hand_ranking(mq):
+    assert mq.spearman([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
+    assert mq.spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
+    # ranks (0, 1, 2, 3) against (1, 0, 3, 2): 1 - 6·Σd²/(n(n²-1)) = 1 - 6·4/60 = 0.6
+    assert mq.spearman([1, 2, 3, 4], [2, 1, 4, 3]) == pytest.approx(0.6)
+    assert mq.spearman([1, 2, np.nan, 3, 4], [2, 1, 0, 4, 3]) == pytest.approx(0.6)  # NaN pairs dropped
+    assert np.isnan(mq.spearman([1, 2], [1, 2]))
+
+
 def test_bad_run_fails_with_its_message(mq, tmp_path):
     with pytest.raises(SystemExit, match="does not exist|no checkpoint"):
         mq.main(["--run", str(tmp_path / "nope")])

@@ -9,6 +9,10 @@ epipolar error under F_gt, ``sqrt(d²/2)`` with ``d²`` the squared symmetric ep
 and 3 px, and the median error of those within 1 px. Then the run's F, and MAGSAC++ and PoseLib
 run on the run's F-head input (the matches with a non-zero final weight), beside the same
 estimators on SIFT's matches, with the eval's metrics (``fmat_jax.evaluation.pair_metrics``).
+Where the weight goes (``weight_stats``): the share of the F-head weight on correct matches beside
+SIFT's inlier fraction, whether the wrong matches agree on the F that was fitted (coherent, as on a
+repeated texture) or scatter, the displacement of each set, and the rank correlation over pairs of the
+run's M_ED with SIFT's displacement and with that weight share.
 
 Usage::
 
@@ -37,6 +41,9 @@ from fmat_jax.inference import parse_overrides
 from fmat_jax.predict import load_predictor
 
 MATCH_SETS = ("network, all", "network, weight > 0", "network, F-head input", "SIFT ratio test")
+# where the weight goes (weight_stats): the F-head input with its weights and the run's F; SIFT's
+# matches, each weight 1, with SIFT + MAGSAC++'s F
+WEIGHT_SETS = ("network, F-head input (its weights, the run's F)", "SIFT ratio test (weight 1, SIFT + MAGSAC++)")
 ESTIMATES = ("run's F", "MAGSAC++ on the run's F-head input", "PoseLib on the run's F-head input",
              "SIFT + MAGSAC++", "SIFT + PoseLib")
 METRIC_COLS = (("M_ED_median", "M_ED med"), ("M_ED", "M_ED mean"), ("M_EA", "M_EA"),
@@ -91,7 +98,38 @@ def score_pair(pred, pair, bc, num_points: int) -> tuple[dict[str, dict], dict[s
         ests[name] = (r.F if r.ok else None, r.reason)
     for name, (F, reason) in ests.items():
         rows[name] = E.pair_metrics(E.checked_estimate(F, reason, 0.0), pair, num_points)
+    stats[WEIGHT_SETS[0]] = weight_stats(pair.F, np.asarray(res["F"], np.float64), res["pts1"][head],
+                                         res["pts2"][head], res["weights"][head])
+    stats[WEIGHT_SETS[1]] = weight_stats(pair.F, ests["SIFT + MAGSAC++"][0], q1, q2, np.ones(len(q1)))
     return stats, rows
+
+
+def weight_stats(F_gt: np.ndarray, F_est: np.ndarray | None, pts1: np.ndarray, pts2: np.ndarray,
+                 weights: np.ndarray) -> dict[str, float]:
+    """Where a match set's weight goes: the share of ``weights`` (``(N,)``, >= 0) on matches within 1 px
+    of the true epipolar lines; of the matches more than 3 px off them, the fraction within 1 px of
+    ``F_est``'s lines (near 1: the wrong matches agree on one wrong F, as on a repeated texture; near the
+    inliers' own rate: scattered); the median displacement ``|pts2 - pts1|`` (px)."""
+    nan = float("nan")
+    if len(pts1) == 0 or not np.sum(weights) > 0:
+        return {"weight_within_1px": nan, "wrong_fitting_estimate": nan, "median_displacement_px": nan}
+    e = epipolar_error(F_gt, pts1, pts2)
+    wrong = e > 3.0
+    fit = nan
+    if F_est is not None and wrong.any():
+        fit = float(np.mean(epipolar_error(F_est, pts1[wrong], pts2[wrong]) < 1.0))
+    return {"weight_within_1px": float(np.sum(weights[e < 1.0]) / np.sum(weights)), "wrong_fitting_estimate": fit,
+            "median_displacement_px": float(np.median(np.linalg.norm(pts2 - pts1, axis=1)))}
+
+
+def spearman(a, b) -> float:
+    """Spearman's rank correlation of two equal-length sequences (NaNs dropped pairwise; ties broken by order)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    ok = np.isfinite(a) & np.isfinite(b)
+    if ok.sum() < 3:
+        return float("nan")
+    ra, rb = (np.argsort(np.argsort(x[ok])).astype(np.float64) for x in (a, b))
+    return float(np.corrcoef(ra, rb)[0, 1])
 
 
 def print_summary(stats: dict[str, list[dict]], rows: dict[str, list[dict]], summary: dict) -> None:
@@ -100,12 +138,30 @@ def print_summary(stats: dict[str, list[dict]], rows: dict[str, list[dict]], sum
     print("\nMatches (median over pairs; error = RMS distance to the true epipolar lines)\n")
     print("| matches | count | within 1 px | within 3 px | median error within 1 px (px) |\n|---|---:|---:|---:|---:|")
     for name, s in stats.items():
-        if not s:
+        if not s or name in WEIGHT_SETS:
             continue
         med = {k: float(np.nanmedian([x[k] for x in s])) for k in s[0]}
         summary["matches"][name] = med
         print(f"| {name} | {med['matches']:.0f} | {med['within_1px']:.0f} | {med['within_3px']:.0f} | "
               f"{med['median_error_within_1px']:.3g} |")
+    print("\nWhere the weight goes (median over pairs; 'wrong' = more than 3 px off the true lines)\n")
+    print("| matches | weight within 1 px | wrong ones within 1 px of the set's F | median displacement (px) |\n"
+          "|---|---:|---:|---:|")
+    for name in WEIGHT_SETS:
+        s = stats.get(name)
+        if not s:
+            continue
+        med = {k: float(np.nanmedian([x[k] for x in s])) for k in s[0]}
+        summary["matches"][name] = med
+        print(f"| {name} | {med['weight_within_1px']:.3f} | {med['wrong_fitting_estimate']:.3f} | "
+              f"{med['median_displacement_px']:.1f} |")
+    run_med = [r.get("M_ED", float("nan")) for r in rows.get(ESTIMATES[0], [])]
+    if run_med and stats.get(WEIGHT_SETS[0]):
+        rho_d = spearman(run_med, [x["median_displacement_px"] for x in stats[WEIGHT_SETS[1]]])
+        rho_w = spearman(run_med, [x["weight_within_1px"] for x in stats[WEIGHT_SETS[0]]])
+        summary["spearman_run_M_ED"] = {"sift_displacement": rho_d, "head_weight_within_1px": rho_w}
+        print(f"\nAcross pairs, Spearman's rho of the run's M_ED with SIFT's median displacement: {rho_d:.2f}; "
+              f"with the F-head input's weight within 1 px: {rho_w:.2f}")
     print("\nEstimates (the eval's metrics)\n")
     print("| estimate | " + " | ".join(c for _, c in METRIC_COLS) + " |\n|---|" + "---:|" * len(METRIC_COLS))
     for name, r in rows.items():
@@ -149,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{args.run} ({'with' if refined else 'without'} the refinement) on {len(records)} pairs of {where}",
           flush=True)
 
-    stats: dict[str, list[dict]] = {k: [] for k in MATCH_SETS}
+    stats: dict[str, list[dict]] = {k: [] for k in MATCH_SETS + WEIGHT_SETS}
     rows: dict[str, list[dict]] = {k: [] for k in ESTIMATES}
     t0 = time.perf_counter()
     for i, rec in enumerate(records):
@@ -164,7 +220,8 @@ def main(argv: list[str] | None = None) -> int:
                "matches": {}, "estimates": {}}
     print_summary(stats, rows, summary)
     if args.out:
-        Path(args.out).write_text(json.dumps({**summary, "per_pair": stats}, indent=1))
+        Path(args.out).write_text(json.dumps({**summary, "per_pair": stats, "per_pair_estimates": rows}, indent=1,
+                                             default=float))
     return 0
 
 
