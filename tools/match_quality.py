@@ -108,8 +108,8 @@ def weight_stats(F_gt: np.ndarray, F_est: np.ndarray | None, pts1: np.ndarray, p
                  weights: np.ndarray) -> dict[str, float]:
     """Where a match set's weight goes: the share of ``weights`` (``(N,)``, >= 0) on matches within 1 px
     of the true epipolar lines; of the matches more than 3 px off them, the fraction within 1 px of
-    ``F_est``'s lines (near 1: the wrong matches agree on one wrong F, as on a repeated texture; near the
-    inliers' own rate: scattered); the median displacement ``|pts2 - pts1|`` (px)."""
+    ``F_est``'s lines (near 1: the wrong matches agree on one wrong F, as on a repeated texture; near 0:
+    they scatter); the median displacement ``|pts2 - pts1|`` (px). NaN where a quantity has no matches."""
     nan = float("nan")
     if len(pts1) == 0 or not np.sum(weights) > 0:
         return {"weight_within_1px": nan, "wrong_fitting_estimate": nan, "median_displacement_px": nan}
