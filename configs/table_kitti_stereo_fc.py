@@ -6,6 +6,7 @@ The rows are these runs (E2E: staged on the frozen matcher and PointCN of the sh
 ``quickstart`` model; DeepF: trained whole, it has no matcher), each about 7 minutes on 2 cores::
 
     python train.py --config configs/e2e_kitti.py --workdir runs/fc/prior_res_normalized   # the recipe
+    python train.py --config configs/e2e_kitti.py --workdir runs/fc/le10 --config.loss.epipolar=0.01  # l_e x10
     PIX="--config.loss.f_frame=pixels"                           # the F loss in pixels (the other rows)
     python train.py --config configs/e2e_kitti.py --workdir runs/fc/pivot1_prior_res_lr1e-4 $PIX
     python train.py --config configs/e2e_no_le.py --workdir runs/fc/no_le_res $PIX    # without l_e
@@ -29,6 +30,7 @@ from configs import quickstart
 
 RUNS = (
     ("e2e_fc_pivot1_prior_residual_normalized", "runs/fc/prior_res_normalized"),
+    ("e2e_fc_le10", "runs/fc/le10"),
     ("e2e_fc_pivot1_prior", "runs/fc/pivot1_prior"),
     ("e2e_fc_svd_prior", "runs/fc/svd_prior"),
     ("e2e_fc_pivot1_prior_residual", "runs/fc/pivot1_prior_res_lr1e-4"),
