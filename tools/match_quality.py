@@ -132,6 +132,11 @@ def spearman(a, b) -> float:
     return float(np.corrcoef(ra, rb)[0, 1])
 
 
+def _medians(per_pair: list[dict]) -> dict[str, float]:
+    """The median over pairs of each field of ``per_pair`` (NaNs ignored)."""
+    return {k: float(np.nanmedian([x[k] for x in per_pair])) for k in per_pair[0]}
+
+
 def print_summary(stats: dict[str, list[dict]], rows: dict[str, list[dict]], summary: dict) -> None:
     """Print the match and estimate tables (medians / the eval's aggregates) and fill ``summary``'s
     ``matches`` and ``estimates`` with them."""
@@ -140,8 +145,7 @@ def print_summary(stats: dict[str, list[dict]], rows: dict[str, list[dict]], sum
     for name, s in stats.items():
         if not s or name in WEIGHT_SETS:
             continue
-        med = {k: float(np.nanmedian([x[k] for x in s])) for k in s[0]}
-        summary["matches"][name] = med
+        med = summary["matches"][name] = _medians(s)
         print(f"| {name} | {med['matches']:.0f} | {med['within_1px']:.0f} | {med['within_3px']:.0f} | "
               f"{med['median_error_within_1px']:.3g} |")
     print("\nWhere the weight goes (median over pairs; 'wrong' = more than 3 px off the true lines)\n")
@@ -151,8 +155,7 @@ def print_summary(stats: dict[str, list[dict]], rows: dict[str, list[dict]], sum
         s = stats.get(name)
         if not s:
             continue
-        med = {k: float(np.nanmedian([x[k] for x in s])) for k in s[0]}
-        summary["matches"][name] = med
+        med = summary["matches"][name] = _medians(s)
         print(f"| {name} | {med['weight_within_1px']:.3f} | {med['wrong_fitting_estimate']:.3f} | "
               f"{med['median_displacement_px']:.1f} |")
     run_med = [r.get("M_ED", float("nan")) for r in rows.get(ESTIMATES[0], [])]
