@@ -8,8 +8,9 @@ Trained in stages (docs/RESULTS.md, "The paper's fc head": it beats the training
 worse than the prior): the matcher and
 PointCN are the shipped ``quickstart`` model's (E2E trained with the weighted 8-point head and the
 matcher losses on the same preset), frozen (``train.trainable``); the fc head (``[m, m', w]`` of
-the grid cells flattened → 512 → 256 → 8) is trained on them with the paper's loss only
-(0.1 L1 + 0.01 L2 + 0.001 l_e). Its reconstruction layer is the paper's ``[f1, f2, α f1 + β f2]``
+the grid cells flattened → 512 → 256 → 8) is trained on them with the paper's loss terms only,
+l_e weighted ten times the paper's (0.1 L1 + 0.01 L2 + 0.01 l_e, chosen on val among 0.001, 0.01 and
+0.1; ``--config.loss.epipolar=0.001`` gives the paper's weights). Its reconstruction layer is the paper's ``[f1, f2, α f1 + β f2]``
 with the dependent column moved to the first (``pivot1``: a near-rectified stereo F, whose
 epipole is far along x, needs ``|α|`` in the hundreds in the paper's own layer), started at the
 training set's prior F (``python scripts/prior_f.py --config configs/e2e_kitti.py``). Beside the
@@ -25,7 +26,7 @@ The same head on the paper's flatten alone: ``--config.model.fc_input=paper
 --config.optim.learning_rate=1e-3 --config.train.num_steps=1500``. The paper's literal layer, from its
 default start: add ``--config.model.fc_parametrization=paper --config.model.fc_init_F="()"`` to that;
 fully end to end from a random initialization, as the paper trains it: add also
-``--config.train.init_from="" --config.train.trainable="()"``.
+``--config.train.init_from="" --config.train.trainable="()" --config.loss.epipolar=0.001``.
 """
 
 from configs import base
@@ -47,6 +48,9 @@ def get_config():
     c.train.trainable = ("fc_head",)
     c.model.fc_input = "prior_residual"
     c.loss.f_frame = "normalized"
+    # l_e at 10x the paper's 0.001: on 400 val pairs M_ED median / mean 0.0551 / 0.0904 px² against
+    # 0.0614 / 0.115 (docs/RESULTS.md, "The paper's fc head")
+    c.loss.epipolar = 0.01
     c.optim.learning_rate = 1e-4
     c.train.num_steps = 750
     c.train.eval_every = 250

@@ -24,6 +24,9 @@ def get_config():
     c.data.preset = "kitti_odometry"
     c.model.fc_parametrization = "paper"
     c.model.fc_init_F = KITTI_ODOMETRY_PRIOR_F
+    # the paper's l_e weight: its table row was trained with it (e2e_kitti's 0.01 was chosen on
+    # kitti_stereo and not re-run here)
+    c.loss.epipolar = 0.001
     c.eval.checkpoints = ({"name": "e2e_w8pt_quickstart", "path": "quickstart"},)
     c.eval.classical = ("sift_8point", "sift_ransac", "sift_magsac", "poselib")
     c.eval.resolutions = ("native",)

@@ -5,16 +5,16 @@
 The rows are these runs (E2E: staged on the frozen matcher and PointCN of the shipped
 ``quickstart`` model; DeepF: trained whole, it has no matcher), each about 7 minutes on 2 cores::
 
-    python train.py --config configs/e2e_kitti.py --workdir runs/fc/prior_res_normalized   # the recipe
-    python train.py --config configs/e2e_kitti.py --workdir runs/fc/le10 --config.loss.epipolar=0.01  # l_e x10
-    PIX="--config.loss.f_frame=pixels"                           # the F loss in pixels (the other rows)
-    python train.py --config configs/e2e_kitti.py --workdir runs/fc/pivot1_prior_res_lr1e-4 $PIX
+    python train.py --config configs/e2e_kitti.py --workdir runs/fc/le10          # the recipe (l_e 0.01)
+    E2E="configs/e2e_kitti.py --config.loss.epipolar=0.001"      # the paper's l_e weight (its other rows)
+    python train.py --config $E2E --workdir runs/fc/prior_res_normalized
+    PIX="--config.loss.f_frame=pixels"                           # the F loss in pixels
+    python train.py --config $E2E --workdir runs/fc/pivot1_prior_res_lr1e-4 $PIX
     python train.py --config configs/e2e_no_le.py --workdir runs/fc/no_le_res $PIX    # without l_e
     FLAT="$PIX --config.model.fc_input=paper --config.optim.learning_rate=1e-3 --config.train.num_steps=1500"
-    python train.py --config configs/e2e_kitti.py --workdir runs/fc/pivot1_prior $FLAT  # the paper's flatten
-    python train.py --config configs/e2e_kitti.py --workdir runs/fc/svd_prior $FLAT \\
-        --config.model.fc_parametrization=svd
-    python train.py --config configs/e2e_kitti.py --workdir runs/fc/paper_staged $FLAT \\
+    python train.py --config $E2E --workdir runs/fc/pivot1_prior $FLAT  # the paper's flatten
+    python train.py --config $E2E --workdir runs/fc/svd_prior $FLAT --config.model.fc_parametrization=svd
+    python train.py --config $E2E --workdir runs/fc/paper_staged $FLAT \\
         --config.model.fc_parametrization=paper --config.model.fc_init_F="()"          # the literal layer
     python train.py --config configs/e2e_no_le.py --workdir runs/fc/no_le $FLAT
     python train.py --config configs/deepf_le.py --workdir runs/fc/deepf_le_pivot1_prior

@@ -48,7 +48,8 @@ def test_paper_faithful_configs_have_no_auxiliary_terms():
         loss = _load(name).loss
         assert loss.match_ce == loss.match_l1 == loss.inlier_bce == loss.geometric == 0.0, name
         assert loss.l1 == 0.1 and loss.l2 == 0.01
-    assert _load("e2e_kitti").loss.epipolar == 0.001
+    # the staged recipe weights l_e 10x the paper's (chosen on val); the odometry row keeps the paper's
+    assert _load("e2e_kitti").loss.epipolar == 0.01 and _load("e2e_kitti_odometry_fc").loss.epipolar == 0.001
     assert _load("e2e_no_le").loss.epipolar == 0.0
     assert _load("deepf").loss.epipolar == 0.0 and _load("deepf_le").loss.epipolar == 0.001
     # the staged recipe compares F in [-1, 1] coordinates; the literal end-to-end rows in pixels

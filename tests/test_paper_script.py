@@ -275,6 +275,8 @@ def test_fine_tune_overrides_start_from_the_source_run_at_the_scaled_size(paper)
     # the paper's fc-head rows: its literal recipe, from scratch
     assert all(tum.train_overrides("e2e")[k] == v for k, v in common.PAPER_LITERAL.items())
     assert tum.train_overrides("e2e")["loss.f_frame"] == "pixels"  # as the paper's rows were trained
+    assert tum.train_overrides("e2e")["loss.epipolar"] == 0.001  # the paper's weight, not e2e_kitti's
+    assert "loss.epipolar" not in paper.TABLES["stereo"].train_overrides("e2e_no_le")  # its config's 0 stands
 
 
 def test_tum_rich_is_the_tum_recipe_on_the_rich_world(paper):

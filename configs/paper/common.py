@@ -37,6 +37,8 @@ PAPER_LITERAL = {"model.fc_parametrization": "paper", "model.fc_init_F": (), "tr
 # (configs/e2e_kitti.py adds the prior-residual input, which needs the prior F, at a tenth of it, and
 # compares F in [-1, 1] coordinates)
 PAPER_LITERAL_E2E = {"model.fc_input": "paper", "optim.learning_rate": 1e-3, "loss.f_frame": "pixels"}
+# and the paper's l_e weight for the E2E row (configs/e2e_kitti.py weights it 10x; e2e_no_le keeps 0)
+PAPER_LITERAL_LE = {"loss.epipolar": 0.001}
 LITERAL_ROWS = ("e2e", "e2e_no_le", "deepf", "deepf_le")
 
 
@@ -227,6 +229,8 @@ class Table:
             out.update(PAPER_LITERAL)
             if CONFIGS.get(row, "").endswith(("e2e_kitti.py", "e2e_no_le.py")):
                 out.update(PAPER_LITERAL_E2E)
+            if CONFIGS.get(row, "").endswith("e2e_kitti.py"):
+                out.update(PAPER_LITERAL_LE)
         if row in self.fine_tunes:
             ft = self.fine_tunes[row]
             out["data.image_size"] = self.input_size(ft.factor)
