@@ -306,14 +306,9 @@ def test_two_devices_give_the_same_loss_as_one(tiny_config, tiny_cache):
     np.testing.assert_allclose(out["1"], out["2"], rtol=2e-4)
 
 
-def test_init_from_fine_tunes_at_another_input_size(tmp_path, tiny_config):
+def test_init_from_fine_tunes_at_another_input_size(tmp_path, tiny_trained_run):
     """train.init_from: a w8pt run continued at 2x its input size starts from its parameters."""
-    c = tiny_config
-    c.train.num_steps = 2
-    c.train.eval_every = 2
-    c.train.checkpoint_every = 2
-    first = tmp_path / "first"
-    train_lib.train_and_evaluate(c, first)
+    first, c = tiny_trained_run
     trained, _ = restore_for_inference(first)
     ft = copy.deepcopy(c)
     H, W = (int(v) for v in c.data.image_size)
@@ -334,10 +329,10 @@ def test_init_from_fine_tunes_at_another_input_size(tmp_path, tiny_config):
         train_lib.train_and_evaluate(bad, tmp_path / "bad")
 
 
-def test_resume_of_a_run_saved_before_a_field_existed(tmp_path, tiny_config):
-    c = tiny_config
-    c.train.num_steps = 2
-    train_lib.train_and_evaluate(c, tmp_path)
+def test_resume_of_a_run_saved_before_a_field_existed(tmp_path, tiny_trained_run):
+    src, c = tiny_trained_run
+    c = copy.deepcopy(c)
+    shutil.copytree(src, tmp_path, dirs_exist_ok=True)
     saved = json.loads((tmp_path / "config.json").read_text())
     del saved["train"]["init_from"]
     (tmp_path / "config.json").write_text(json.dumps(saved))
@@ -411,13 +406,9 @@ def test_init_new_starts_a_new_part_from_its_initialization(tmp_path, tiny_train
     assert set(got) - set(src) == {"fine", "fine_log_inv_temp"}
 
 
-def test_trainable_names_checked_and_init_from_fills_the_trainable_head(tmp_path, tiny_config):
+def test_trainable_names_checked_and_init_from_fills_the_trainable_head(tiny_trained_run):
     """An fc head started on the matcher and PointCN of a w8pt run (staged training)."""
-    c = tiny_config
-    c.train.num_steps = 1
-    c.train.eval_every = c.train.checkpoint_every = 1
-    w8pt = tmp_path / "w8pt"
-    train_lib.train_and_evaluate(c, w8pt)
+    w8pt, c = tiny_trained_run
     src, _ = restore_for_inference(w8pt)
     fc = copy.deepcopy(c)
     fc.model.head = "fc"
