@@ -10,8 +10,9 @@ PointCN are the shipped ``quickstart`` model's (E2E trained with the weighted 8-
 matcher losses on the same preset), frozen (``train.trainable``); the fc head (``[m, m', w]`` of
 the grid cells flattened → 512 → 256 → 8) is trained on them with the paper's loss terms only,
 l_e weighted ten times the paper's (0.1 L1 + 0.01 L2 + 0.01 l_e, chosen on val among 0.001, 0.01 and
-0.1; ``--config.loss.epipolar=0.001`` gives the paper's weights). Its reconstruction layer is the paper's ``[f1, f2, α f1 + β f2]``
-with the dependent column moved to the first (``pivot1``: a near-rectified stereo F, whose
+0.1; ``--config.loss.epipolar=0.001`` gives the paper's weights). Its reconstruction layer is the
+paper's ``[f1, f2, α f1 + β f2]`` with the dependent column moved to the first (``pivot1``: a
+near-rectified stereo F, whose
 epipole is far along x, needs ``|α|`` in the hundreds in the paper's own layer), started at the
 training set's prior F (``python scripts/prior_f.py --config configs/e2e_kitti.py``). Beside the
 paper's flatten, each cell's weighted signed distance from its epipolar line under that prior

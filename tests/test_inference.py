@@ -28,7 +28,8 @@ def test_defaults_are_the_documented_ones():
                                "subpix_min_matches": 16, "subpix_levels": -1, "subpix_threshold_px": 0.0,
                                "subpix_min_sv_ratio": 0.0, "subpix_refiner": ""}
     assert KEYPOINT_DEFAULTS == {"keypoint_stride": 0}
-    assert MATCHER_FIELDS == ("coarse_readout",) and MODEL_FIELDS == w8pt_head.W8PT_HEAD_FIELDS + MATCHER_FIELDS
+    assert MATCHER_FIELDS == ("coarse_readout", "cycle_check_px")
+    assert MODEL_FIELDS == w8pt_head.W8PT_HEAD_FIELDS + MATCHER_FIELDS
     assert INFERENCE_FIELDS == MODEL_FIELDS + ("keypoint_stride",) + tuple(SUBPIX_DEFAULTS)
     opts = InferenceOptions()
     assert {k: getattr(opts, k) for k in SUBPIX_DEFAULTS} == SUBPIX_DEFAULTS
@@ -61,7 +62,8 @@ def test_the_models_own_head_values_are_valid_options():
     ("consensus_top", 0, "an integer >= 1"), ("consensus_threshold_px", 0.0, "a threshold > 0"),
     ("consensus_threshold_px", math.inf, "a threshold > 0"), ("reweight_sigma", -0.01, "a number > 0"),
     ("reweight_iters", 1.5, "an integer >= 0"), ("consensus_seed", -1, "an integer >= 0"),
-    ("coarse_readout", "argmax", r"one of \('expectation', 'peak'\)"), ("coarse_readout", 1, "one of")])
+    ("coarse_readout", "argmax", r"one of \('expectation', 'peak'\)"), ("coarse_readout", 1, "one of"),
+    ("cycle_check_px", -1.0, "a distance >= 0"), ("cycle_check_px", "4", "a distance >= 0")])
 def test_bad_values_raise_naming_the_field_expected_and_found(field, value, expected):
     for make, where in ((lambda: InferenceOptions.from_overrides({field: value}, where="entry X"), "entry X"),
                         (lambda: InferenceOptions(**{field: value}), "InferenceOptions")):
@@ -93,6 +95,8 @@ def test_the_matcher_readout_is_a_model_override():
     opts = InferenceOptions.parse("coarse_readout=peak&keypoint_stride=4", "q")
     assert opts.coarse_readout == "peak" and opts.model_overrides() == {"coarse_readout": "peak"}
     assert parse_overrides("coarse_readout=expectation") == {"coarse_readout": "expectation"}
+    both = InferenceOptions.parse("cycle_check_px=4&coarse_readout=peak", "q")
+    assert both.model_overrides() == {"coarse_readout": "peak", "cycle_check_px": 4.0}
     assert not opts.refines
 
 

@@ -909,3 +909,40 @@ def test_coarse_readout_peak_in_the_model():
     with pytest.raises(ValueError, match="model.coarse_readout: expected one of"):
         models.build_model(models.tiny_model_config("e2e", coarse_readout="argmax")).init(
             _key(), models.dummy_inputs(built.model, (H, W)))
+
+
+def test_cycle_check_matches_back_with_the_same_matcher():
+    """cycle_check_px > 0: ``cycle_err`` is the distance from each keypoint to its match matched back by
+    the same network with the images swapped (the plain model on (image2, image1) queried at pts2: its
+    stride-4 match); weights are the plain ones zeroed where it exceeds the threshold (a huge threshold
+    changes nothing), F stays finite with finite gradients; a negative threshold is refused."""
+    built = _BUILT.get("e2e_w8pt") or _Built("e2e", {})
+    inputs = _inputs("e2e", seed=5)
+    plain = built.apply(built.params, inputs)
+    assert "cycle_err" not in plain and models.default_model_config("e2e").cycle_check_px == 0.0
+    swapped = built.apply(built.params, {"image1": inputs["image2"], "image2": inputs["image1"],
+                                         "query1": np.asarray(plain["pts2"])})
+    want = np.linalg.norm(np.asarray(swapped["pts2_stride4"], np.float64) - np.asarray(plain["pts1"]), axis=-1)
+
+    def run(tau, params=built.params):
+        return models.build_model(models.tiny_model_config("e2e", cycle_check_px=tau)).apply({"params": params},
+                                                                                            inputs)
+
+    loose, off = run(1e6), run(0.0)  # (both eager: the same float32 ops up to the check)
+    assert "cycle_err" not in off
+    np.testing.assert_allclose(loose["cycle_err"], want, rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(loose["weights"], off["weights"], rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(loose["F"], off["F"], rtol=1e-5, atol=1e-6)
+    tau = float(np.median(want))
+    tight = run(tau)
+    keep = want <= tau
+    assert 0 < keep.mean() < 1
+    sure = np.abs(want - tau) > 1e-2  # (away from the threshold, where float32 could flip the test)
+    np.testing.assert_allclose(np.asarray(tight["weights"])[sure], (np.asarray(off["weights"]) * keep)[sure],
+                               rtol=1e-6, atol=1e-7)
+    assert np.isfinite(np.asarray(tight["F"])).all()
+    g = jax.grad(lambda p: jnp.sum(run(tau, p)["F"] ** 2))(built.params)
+    assert _finite_tree(g)
+    with pytest.raises(ValueError, match=r"model.cycle_check_px: expected a number >= 0"):
+        models.build_model(models.tiny_model_config("e2e", cycle_check_px=-1.0)).init(
+            _key(), models.dummy_inputs(built.model, (H, W)))

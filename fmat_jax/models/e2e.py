@@ -39,6 +39,12 @@ and the design below is our choice.
      stride-4 match (:mod:`fmat_jax.models.fine`), for the sub-pixel precision an F needs;
      ``pts2_stride4`` keeps the match before it.
    * ``conf`` = the maximum coarse softmax probability, in [0, 1].
+   * Forward-backward check (``cycle_check_px > 0``, off by default; not in the paper; an inference
+     option, no parameter depends on it): each final match ``m'`` is matched back to image 1 by the
+     same coarse and stride-4 steps (against image 1's LAP cells), and a match that lands farther than
+     ``cycle_check_px`` model-input pixels from ``m`` gets weight 0 after PointCN (the learned mutual
+     check of dense matchers: a wrong match on repeated texture or at a large motion rarely comes
+     back). ``cycle_err`` holds the distance.
 
 2. **Outlier rejection**: :class:`~fmat_jax.models.pointcn.PointCN` over
    ``[m, m' (both in [-1, 1]), conf]`` → ``logits``; ``weights = relu(tanh(logits))`` (CNe's
@@ -79,7 +85,8 @@ key                shape         meaning
 ``pts2_stride4``   (B, N, 2)     the stride-4 refined matches (= ``pts2`` without the fine stage)
 ``pts2_coarse``    (B, N, 2)     coarse soft-argmax matches
 ``logits``         (B, N)        PointCN outputs
-``weights``        (B, N)        ``relu(tanh(logits))`` (input of the F head)
+``weights``        (B, N)        ``relu(tanh(logits))`` (input of the F head; 0 where the
+                                 forward-backward check fails, when it is on)
 ``weights_final``  (B, N)        weights of the last reweighting round (w8pt; = weights for fc)
 ``conf``           (B, N)        max coarse softmax probability
 ``match_logits``   (B, N, C)     coarse correlation logits against the cells
@@ -89,6 +96,8 @@ key                shape         meaning
                                  :func:`cell_index` ``= ⌊(y + 0.5)/8⌋·W/8 + ⌊(x + 0.5)/8⌋``
 ``cell_pos``       (B, C, 2)     per-example LAP positions of the cells (what the coarse
                                  soft-argmax averages)
+``cycle_err``      (B, N)        only with ``cycle_check_px > 0``: pixels between ``m`` and
+                                 ``m'`` matched back to image 1
 =================  ============  ==========================================================
 """
 
@@ -155,6 +164,10 @@ def default_config() -> ml_collections.ConfigDict:
     # positions, the paper's soft-argmax) or "peak" (the same mean over the 3x3 cells around the most
     # probable cell only: a multi-modal softmax, e.g. repeated texture, does not pull it between modes)
     c.coarse_readout = "expectation"
+    # forward-backward check (not in the paper; an inference option, no parameter depends on it): a match
+    # whose image-2 point, matched back to image 1 by the same matcher, lands farther than this many
+    # model-input pixels from its keypoint gets weight 0 (0 = off)
+    c.cycle_check_px = 0.0
     # initial inverse temperature of the refinement softmax (learned)
     c.refine_inv_temperature = 30.0
     # fine stage (models/fine.py): side of its window in stride-2 steps (odd; 0 = off, the paper's matcher)
@@ -198,6 +211,7 @@ class E2E(W8ptHeadFields):
     corr_inv_temperature: float = 30.0
     refine_window: int = 5
     coarse_readout: str = "expectation"
+    cycle_check_px: float = 0.0
     refine_inv_temperature: float = 30.0
     fine_window: int = 0
     fine_dim: int = 16
@@ -231,6 +245,8 @@ class E2E(W8ptHeadFields):
             raise ValueError(f"model.refine_window: expected an odd number >= 1, got {self.refine_window}")
         if self.coarse_readout not in COARSE_READOUTS:
             raise ValueError(f"model.coarse_readout: expected one of {COARSE_READOUTS}, got {self.coarse_readout!r}")
+        if not self.cycle_check_px >= 0:
+            raise ValueError(f"model.cycle_check_px: expected a number >= 0 (0: off), got {self.cycle_check_px}")
         if self.fine_window < 0 or (self.fine_window and self.fine_window % 2 == 0):
             raise ValueError(f"model.fine_window: expected 0 (off) or an odd number >= 1, got {self.fine_window}")
 
@@ -272,22 +288,25 @@ class E2E(W8ptHeadFields):
 
         # coarse: correlation with the cells, soft-argmax over their LAP positions
         s_c = jnp.exp(self.param("corr_log_inv_temp", _const(jnp.log(self.corr_inv_temperature)), ()))
-        match_logits = s_c * jnp.einsum("bnd,bcd->bnc", d1, cell_desc)
-        prob = jax.nn.softmax(match_logits, axis=-1)
-        if self.coarse_readout == "peak":
-            pts2_coarse = peak_soft_argmax(match_logits, cell_pos, w8)
-        else:
-            pts2_coarse = jnp.einsum("bnc,bcd->bnd", prob, cell_pos)
-        conf = jnp.max(prob, axis=-1)
-
-        # refinement: windowed soft-argmax on the stride-4 correlation
         s_r = jnp.exp(self.param("refine_log_inv_temp", _const(jnp.log(self.refine_inv_temperature)), ()))
-        uv_c = pixels_to_feature(pts2_coarse, STRIDE)
         radius = self.refine_window // 2
-        vals, uv_k = jax.vmap(lambda d, f, uv: window_correlation(d, f, uv, radius))(
-            d1, desc2, uv_c
-        )  # (B, N, K), (B, N, K, 2)
-        pts2 = pts2_stride4 = soft_argmax(s_r * vals, uv_k * STRIDE + (STRIDE - 1) / 2.0)
+
+        def match(d_query, cells, positions, desc_map):
+            """Coarse soft-argmax over the cells, then the stride-4 windowed refinement."""
+            logits_c = s_c * jnp.einsum("bnd,bcd->bnc", d_query, cells)
+            if self.coarse_readout == "peak":
+                coarse = peak_soft_argmax(logits_c, positions, w8)
+            else:
+                coarse = jnp.einsum("bnc,bcd->bnd", jax.nn.softmax(logits_c, axis=-1), positions)
+            # refinement: windowed soft-argmax on the stride-4 correlation
+            vals, uv_k = jax.vmap(lambda d, f, uv: window_correlation(d, f, uv, radius))(
+                d_query, desc_map, pixels_to_feature(coarse, STRIDE)
+            )  # (B, N, K), (B, N, K, 2)
+            return logits_c, coarse, soft_argmax(s_r * vals, uv_k * STRIDE + (STRIDE - 1) / 2.0)
+
+        match_logits, pts2_coarse, pts2 = match(d1, cell_desc, cell_pos, desc2)
+        pts2_stride4 = pts2
+        conf = jnp.max(jax.nn.softmax(match_logits, axis=-1), axis=-1)
         if self.fine_window:
             fine = FineFeatures(self.fine_dim, name="fine")(feat_s2)
             s_f = jnp.exp(self.param("fine_log_inv_temp", _const(jnp.log(self.fine_inv_temperature)), ()))
@@ -301,6 +320,14 @@ class E2E(W8ptHeadFields):
         cn_in = jnp.concatenate([p1n, p2n, conf[..., None]], axis=-1)
         logits = PointCN(self.pointcn_channels, self.pointcn_blocks, self.cn_eps, name="pointcn")(cn_in)
         weights = nn.relu(jnp.tanh(logits))
+        cycle_err = None
+        if self.cycle_check_px > 0:
+            # the same matcher from image 2 back to image 1 (image 1's LAP cells), from the final matches
+            cells1, cell_pos1 = soft_location_pool(desc1, score[:b], STRIDE)
+            d2 = jax.vmap(sample_unit)(desc2, pixels_to_feature(pts2, STRIDE))
+            _, _, pts1_back = match(d2, cells1.reshape(b, n_grid, -1), cell_pos1.reshape(b, n_grid, 2), desc1)
+            cycle_err = jnp.linalg.norm(pts1_back - pts1, axis=-1)
+            weights = weights * jax.lax.stop_gradient(cycle_err <= self.cycle_check_px).astype(weights.dtype)
 
         # 3. F head
         if self.head == "fc":
@@ -328,7 +355,7 @@ class E2E(W8ptHeadFields):
             "match_logits": match_logits,
             "cell_xy": grid,
             "cell_pos": cell_pos,
-        }
+        } | ({} if cycle_err is None else {"cycle_err": cycle_err})
 
 
 COARSE_READOUTS = ("expectation", "peak")
