@@ -4,24 +4,23 @@
     python eval.py --config configs/table_kitti_stereo_fc.py --only_checkpoints --out runs/tables/kitti_stereo_fc
 
 Trained in stages (docs/RESULTS.md, "The paper's fc head": it beats the training prior F and SIFT +
-8-point and comes within 1.5× of SIFT + RANSAC's median, where end to end from scratch it stays far
-worse than the prior): the matcher and
-PointCN are the shipped ``quickstart`` model's (E2E trained with the weighted 8-point head and the
-matcher losses on the same preset), frozen (``train.trainable``); the fc head (``[m, m', w]`` of
-the grid cells flattened → 512 → 256 → 8) is trained on them with the paper's loss terms only,
-l_e weighted ten times the paper's (0.1 L1 + 0.01 L2 + 0.01 l_e, chosen on val among 0.001, 0.01 and
-0.1; ``--config.loss.epipolar=0.001`` gives the paper's weights). Its reconstruction layer is the
-paper's ``[f1, f2, α f1 + β f2]`` with the dependent column moved to the first (``pivot1``: a
-near-rectified stereo F, whose
-epipole is far along x, needs ``|α|`` in the hundreds in the paper's own layer), started at the
-training set's prior F (``python scripts/prior_f.py --config configs/e2e_kitti.py``). Beside the
-paper's flatten, each cell's weighted signed distance from its epipolar line under that prior
-(``model.fc_input = "prior_residual"``: a correction to the prior is linear in those), at a tenth of
-the base learning rate for 750 steps. The L1 and L2 terms compare F in the [-1, 1] coordinates
-of the input (``loss.f_frame = "normalized"``): in pixels they barely see the entries that set the
-epipolar lines' slopes, and the head stayed near the prior. Chosen on a 400-pair val split
-(docs/RESULTS.md, "The paper's fc head"); ``--config.loss.f_frame=pixels`` gives the loss in
-pixels, as in the other fc rows of that table.
+8-point on the M_ED median and mean and ties SIFT + RANSAC's median, 0.577 against 0.554 px², where
+end to end from scratch it stays far worse than the prior): the matcher and PointCN are the shipped
+``quickstart`` model's (E2E trained with the weighted 8-point head and the matcher losses on the same
+preset), frozen (``train.trainable``); the fc head (``[m, m', w]`` of the grid cells flattened → 512 →
+256 → 8) is trained on them with the paper's loss terms only, l_e weighted ten times the paper's (0.1
+L1 + 0.01 L2 + 0.01 l_e, chosen on val among 0.001, 0.01 and 0.1; ``--config.loss.epipolar=0.001``
+gives the paper's weights). Its reconstruction layer is the paper's ``[f1, f2, α f1 + β f2]`` with the
+dependent column moved to the first (``pivot1``: a near-rectified stereo F, whose epipole is far along
+x, needs ``|α|`` in the hundreds in the paper's own layer), started at the training set's prior F
+(``python scripts/prior_f.py --config configs/e2e_kitti.py``). Beside the paper's flatten, each cell's
+weighted signed distance from its epipolar line under that prior (``model.fc_input =
+"prior_residual"``: a correction to the prior is linear in those), at a tenth of the base learning
+rate for 750 steps. The L1 and L2 terms compare F in the [-1, 1] coordinates of the input
+(``loss.f_frame = "normalized"``): in pixels they barely see the entries that set the epipolar lines'
+slopes, and the head stayed near the prior. Chosen on a 400-pair val split (docs/RESULTS.md, "The
+paper's fc head"); ``--config.loss.f_frame=pixels`` gives the loss in pixels, as in the other fc rows
+of that table.
 
 The same head on the paper's flatten alone: ``--config.model.fc_input=paper
 --config.optim.learning_rate=1e-3 --config.train.num_steps=1500``. The paper's literal layer, from its
