@@ -292,21 +292,23 @@ class E2E(W8ptHeadFields):
         radius = self.refine_window // 2
 
         def match(d_query, cells, positions, desc_map):
-            """Coarse soft-argmax over the cells, then the stride-4 windowed refinement."""
+            """Coarse soft-argmax over the cells, then the stride-4 windowed refinement: the logits and
+            softmax over the cells, the coarse and the refined matches."""
             logits_c = s_c * jnp.einsum("bnd,bcd->bnc", d_query, cells)
+            prob = jax.nn.softmax(logits_c, axis=-1)
             if self.coarse_readout == "peak":
                 coarse = peak_soft_argmax(logits_c, positions, w8)
             else:
-                coarse = jnp.einsum("bnc,bcd->bnd", jax.nn.softmax(logits_c, axis=-1), positions)
+                coarse = jnp.einsum("bnc,bcd->bnd", prob, positions)
             # refinement: windowed soft-argmax on the stride-4 correlation
             vals, uv_k = jax.vmap(lambda d, f, uv: window_correlation(d, f, uv, radius))(
                 d_query, desc_map, pixels_to_feature(coarse, STRIDE)
             )  # (B, N, K), (B, N, K, 2)
-            return logits_c, coarse, soft_argmax(s_r * vals, uv_k * STRIDE + (STRIDE - 1) / 2.0)
+            return logits_c, prob, coarse, soft_argmax(s_r * vals, uv_k * STRIDE + (STRIDE - 1) / 2.0)
 
-        match_logits, pts2_coarse, pts2 = match(d1, cell_desc, cell_pos, desc2)
+        match_logits, prob, pts2_coarse, pts2 = match(d1, cell_desc, cell_pos, desc2)
         pts2_stride4 = pts2
-        conf = jnp.max(jax.nn.softmax(match_logits, axis=-1), axis=-1)
+        conf = jnp.max(prob, axis=-1)
         if self.fine_window:
             fine = FineFeatures(self.fine_dim, name="fine")(feat_s2)
             s_f = jnp.exp(self.param("fine_log_inv_temp", _const(jnp.log(self.fine_inv_temperature)), ()))
@@ -325,7 +327,7 @@ class E2E(W8ptHeadFields):
             # the same matcher from image 2 back to image 1 (image 1's LAP cells), from the final matches
             cells1, cell_pos1 = soft_location_pool(desc1, score[:b], STRIDE)
             d2 = jax.vmap(sample_unit)(desc2, pixels_to_feature(pts2, STRIDE))
-            _, _, pts1_back = match(d2, cells1.reshape(b, n_grid, -1), cell_pos1.reshape(b, n_grid, 2), desc1)
+            *_, pts1_back = match(d2, cells1.reshape(b, n_grid, -1), cell_pos1.reshape(b, n_grid, 2), desc1)
             cycle_err = jnp.linalg.norm(pts1_back - pts1, axis=-1)
             weights = weights * jax.lax.stop_gradient(cycle_err <= self.cycle_check_px).astype(weights.dtype)
 
