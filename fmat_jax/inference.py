@@ -13,7 +13,10 @@ Four groups, all validated here (type and range, naming the field):
   soft-argmax over all cells, as trained) or "peak" (the soft-argmax over the 3×3 cells around the
   most probable one, ``models.e2e.peak_soft_argmax``), and ``cycle_check_px``: the forward-backward
   check (a match that, matched back to image 1, lands farther than this from its keypoint gets weight 0;
-  0 = off); ``None`` runs the model's own.
+  0 = off), and ``guide_band_px``: epipolar-guided matching in a second pass (``predict.Predictor`` runs the
+  network and the refinement once, then the network again with its coarse matches sought only within this
+  many model-input pixels of the epipolar lines of the first estimate, then the refinement again; 0 = one
+  pass); ``None`` runs the model's own.
 * ``keypoint_stride``: where the E2E network looks for matches. 0 = its own keypoints (the centres
   of the stride-8 cells, ``H W / 64`` of them); s > 0 = a grid of every s-th pixel at
   ``(s j + (s - 1)/2, s i + (s - 1)/2)`` of the model input (``predict.keypoint_grid``), given as
@@ -57,7 +60,7 @@ __all__ = ["InferenceOptions", "INFERENCE_FIELDS", "SUBPIX_DEFAULTS", "KEYPOINT_
            "MODEL_FIELDS", "parse_overrides", "head_fields"]
 
 #: the E2E matcher's fields that can change after training (no parameter depends on them)
-MATCHER_FIELDS = ("coarse_readout", "cycle_check_px")
+MATCHER_FIELDS = ("coarse_readout", "cycle_check_px", "guide_band_px")
 #: the model fields an option overrides: the F head's, then the matcher's
 MODEL_FIELDS = w8pt_head.W8PT_HEAD_FIELDS + MATCHER_FIELDS
 
@@ -82,6 +85,7 @@ class InferenceOptions:
     # the E2E matcher's coarse read-out (MATCHER_FIELDS); None: as trained
     coarse_readout: str | None = None
     cycle_check_px: float | None = None
+    guide_band_px: float | None = None
     # the keypoint grid (0: the model's own keypoints)
     keypoint_stride: int = 0
     # the sub-pixel refinement (subpix_radius 0: off)
@@ -206,6 +210,8 @@ _SPEC: dict[str, tuple[str, Any, str]] = {
                        "coarse read-out)"),
     "cycle_check_px": ("float", lambda v: v >= 0, "a distance >= 0 in model-input pixels (0: no forward-backward "
                        "check)"),
+    "guide_band_px": ("float", lambda v: v >= 0, "a distance >= 0 in model-input pixels (0: no guided second "
+                      "pass)"),
 }
 
 

@@ -9,8 +9,9 @@ them), uint8 or float in ``[0, 1]``. They are converted and resized on the host 
 training (``cv2.INTER_AREA`` to the model input); the network runs in one jitted function of
 the fixed model input, so it compiles once whatever the image sizes are; the estimate is mapped
 back to the pixels of the images given (``F = S2ᵀ F' S1``) and max-abs normalized. How the network
-runs (its F head's parameter-free fields, the keypoint grid, the sub-pixel refinement of
-:func:`fmat_jax.subpixel.reestimate`) is an :class:`fmat_jax.inference.InferenceOptions`.
+runs (its F head's parameter-free fields, the matcher's read-out and checks, an epipolar-guided second
+pass, the keypoint grid, the sub-pixel refinement of :func:`fmat_jax.subpixel.reestimate`) is an
+:class:`fmat_jax.inference.InferenceOptions`.
 """
 
 from __future__ import annotations
@@ -235,11 +236,40 @@ class Predictor:
         if len(imgs1) == 0:
             raise ValueError("predict_batch: no image pairs given")
         inputs, S1, S2 = self.prepare(imgs1, imgs2)
-        out = self.forward(inputs)
+        return np.stack([r["F"] for r in self.run(inputs, S1, S2, imgs1, imgs2)])
+
+    @property
+    def guided(self) -> bool:
+        """Whether the network runs a second, epipolar-guided pass (the model's ``guide_band_px > 0``)."""
+        return self.name == "e2e" and float(self.config.model.get("guide_band_px", 0.0)) > 0
+
+    @property
+    def passes(self) -> int:
+        """Network passes per batch of pairs, each its own input signature (2 with the guided pass, else 1)."""
+        return 2 if self.guided else 1
+
+    def run(self, inputs: dict[str, Any], S1: Sequence[np.ndarray], S2: Sequence[np.ndarray], imgs1: Sequence[Any],
+            imgs2: Sequence[Any]) -> list[dict[str, np.ndarray]]:
+        """:meth:`estimate` of every pair of :meth:`prepare`'s ``inputs``: the network (and the refinement of
+        the options), and when :attr:`guided` the network and the refinement again with the first estimates,
+        mapped to the model input, as its ``guide_F`` (:meth:`forward_passes`)."""
+        out = self.forward_passes(inputs, S1, S2, imgs1, imgs2)
         self._warn_degenerate(out)
-        if self.options.refines:
-            return np.stack([self.estimate(out, i, S1[i], S2[i], imgs1[i], imgs2[i])["F"] for i in range(len(S1))])
-        return np.stack([self.to_original(out["F"][i], S1[i], S2[i]) for i in range(len(S1))])
+        return [self.estimate(out, i, S1[i], S2[i], imgs1[i], imgs2[i]) for i in range(len(S1))]
+
+    def forward_passes(self, inputs: dict[str, Any], S1: Sequence[np.ndarray], S2: Sequence[np.ndarray],
+                       imgs1: Sequence[Any], imgs2: Sequence[Any]) -> dict[str, np.ndarray]:
+        """The network's outputs for :meth:`prepare`'s ``inputs``: :meth:`forward`, or when :attr:`guided` the
+        second pass's, guided by the first pass's estimates (with the options' refinement) mapped to the
+        model input (``S2⁻ᵀ F S1⁻¹``, max-abs normalized)."""
+        out = self.forward(inputs)
+        if not self.guided:
+            return out
+        guide = []
+        for i in range(len(S1)):
+            F = self.estimate(out, i, S1[i], S2[i], imgs1[i], imgs2[i])["F"]
+            guide.append(normalize_maxabs_np(np.linalg.inv(S2[i]).T @ F @ np.linalg.inv(S1[i])))
+        return self.forward({**inputs, "guide_F": np.stack(guide).astype(np.float32)})
 
     def predict_with_matches(self, img1: Any, img2: Any) -> dict[str, np.ndarray]:
         """F plus the network's putative correspondences and weights, in original pixels.
@@ -253,9 +283,7 @@ class Predictor:
         :data:`MIN_EFFECTIVE_MATCHES`, the estimate is not meaningful; also logged).
         """
         inputs, S1, S2 = self.prepare([img1], [img2])
-        out = self.forward(inputs)
-        self._warn_degenerate(out)
-        res = self.estimate(out, 0, S1[0], S2[0], img1, img2)
+        res = self.run(inputs, S1, S2, [img1], [img2])[0]
         if "weights" in res:
             res["effective_matches"] = effective_matches(res["weights"])
             res["degenerate"] = res["effective_matches"] < MIN_EFFECTIVE_MATCHES

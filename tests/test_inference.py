@@ -28,7 +28,7 @@ def test_defaults_are_the_documented_ones():
                                "subpix_min_matches": 16, "subpix_levels": -1, "subpix_threshold_px": 0.0,
                                "subpix_min_sv_ratio": 0.0, "subpix_refiner": ""}
     assert KEYPOINT_DEFAULTS == {"keypoint_stride": 0}
-    assert MATCHER_FIELDS == ("coarse_readout", "cycle_check_px")
+    assert MATCHER_FIELDS == ("coarse_readout", "cycle_check_px", "guide_band_px")
     assert MODEL_FIELDS == w8pt_head.W8PT_HEAD_FIELDS + MATCHER_FIELDS
     assert INFERENCE_FIELDS == MODEL_FIELDS + ("keypoint_stride",) + tuple(SUBPIX_DEFAULTS)
     opts = InferenceOptions()
@@ -63,7 +63,8 @@ def test_the_models_own_head_values_are_valid_options():
     ("consensus_threshold_px", math.inf, "a threshold > 0"), ("reweight_sigma", -0.01, "a number > 0"),
     ("reweight_iters", 1.5, "an integer >= 0"), ("consensus_seed", -1, "an integer >= 0"),
     ("coarse_readout", "argmax", r"one of \('expectation', 'peak'\)"), ("coarse_readout", 1, "one of"),
-    ("cycle_check_px", -1.0, "a distance >= 0"), ("cycle_check_px", "4", "a distance >= 0")])
+    ("cycle_check_px", -1.0, "a distance >= 0"), ("cycle_check_px", "4", "a distance >= 0"),
+    ("guide_band_px", -2.0, "a distance >= 0"), ("guide_band_px", math.inf, "a distance >= 0")])
 def test_bad_values_raise_naming_the_field_expected_and_found(field, value, expected):
     for make, where in ((lambda: InferenceOptions.from_overrides({field: value}, where="entry X"), "entry X"),
                         (lambda: InferenceOptions(**{field: value}), "InferenceOptions")):
@@ -95,8 +96,8 @@ def test_the_matcher_readout_is_a_model_override():
     opts = InferenceOptions.parse("coarse_readout=peak&keypoint_stride=4", "q")
     assert opts.coarse_readout == "peak" and opts.model_overrides() == {"coarse_readout": "peak"}
     assert parse_overrides("coarse_readout=expectation") == {"coarse_readout": "expectation"}
-    both = InferenceOptions.parse("cycle_check_px=4&coarse_readout=peak", "q")
-    assert both.model_overrides() == {"coarse_readout": "peak", "cycle_check_px": 4.0}
+    both = InferenceOptions.parse("cycle_check_px=4&coarse_readout=peak&guide_band_px=16", "q")
+    assert both.model_overrides() == {"coarse_readout": "peak", "cycle_check_px": 4.0, "guide_band_px": 16.0}
     assert not opts.refines
 
 
@@ -150,6 +151,8 @@ def test_check_model():
     InferenceOptions(coarse_readout="peak").check_model(e2e, (64, 96))
     with pytest.raises(ValueError, match="^w: the sift_pointcn model has no field 'coarse_readout' to override$"):
         InferenceOptions(coarse_readout="peak").check_model(_model_cfg("sift_pointcn"), (64, 96), "w")
+    with pytest.raises(ValueError, match="^w: the sift_pointcn model has no field 'guide_band_px' to override$"):
+        InferenceOptions(guide_band_px=8.0).check_model(_model_cfg("sift_pointcn"), (64, 96), "w")
     with pytest.raises(ValueError, match="subpix_radius / subpix_refiner: refinement needs a model with matches"):
         InferenceOptions(subpix_radius=3).check_model(fc, (64, 96))
     with pytest.raises(ValueError, match="keypoint_stride: a keypoint grid needs the e2e model with the w8pt head"):

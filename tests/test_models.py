@@ -946,3 +946,80 @@ def test_cycle_check_matches_back_with_the_same_matcher():
     with pytest.raises(ValueError, match=r"model.cycle_check_px: expected a number >= 0"):
         models.build_model(models.tiny_model_config("e2e", cycle_check_px=-1.0)).init(
             _key(), models.dummy_inputs(built.model, (H, W)))
+
+
+def _line_distance_numpy(F, pts1, pts2):
+    """float64 loop: distance of each pts2 point from each epipolar line F x1 (H&Z 9.2.4)."""
+    out = np.zeros((len(pts1), len(pts2)))
+    for n, p in enumerate(pts1):
+        line = np.asarray(F, np.float64) @ np.array([p[0], p[1], 1.0])
+        for c, q in enumerate(pts2):
+            out[n, c] = abs(line @ np.array([q[0], q[1], 1.0])) / np.hypot(line[0], line[1])
+    return out
+
+
+def test_epipolar_line_distance_against_numpy():
+    """Against a float64 loop, scale and sign free; jit == eager; a line with a zero normal is far, not NaN."""
+    rng = np.random.default_rng(7)
+    F = rng.normal(size=(2, 3, 3))
+    F[:, 2, 2] += 3.0
+    p1 = rng.uniform(0, 96, size=(2, 5, 2)).astype(np.float32)
+    p2 = rng.uniform(0, 96, size=(2, 7, 2)).astype(np.float32)
+    d = np.asarray(models.e2e.epipolar_line_distance(jnp.asarray(F, jnp.float32), p1, p2))
+    for b in range(2):
+        np.testing.assert_allclose(d[b], _line_distance_numpy(F[b], p1[b], p2[b]), rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(models.e2e.epipolar_line_distance(jnp.asarray(-3.0 * F, jnp.float32), p1, p2), d,
+                               rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(jax.jit(models.e2e.epipolar_line_distance)(jnp.asarray(F, jnp.float32), p1, p2), d,
+                               rtol=1e-5, atol=1e-4)
+    flat = np.zeros((1, 3, 3), np.float32)
+    flat[0, 2, 2] = 1.0  # F x1 = (0, 0, 1): the line at infinity
+    far = np.asarray(models.e2e.epipolar_line_distance(jnp.asarray(flat), p1[:1], p2[:1]))
+    assert np.isfinite(far).all() and far.min() > 1e6
+
+
+def test_guided_matching_restricts_the_coarse_softmax_to_the_band():
+    """guide_band_px > 0 with a guide_F: each coarse arg-max lies within the band of its keypoint's line
+    (where a cell does), ``conf`` is the unguided one, ``guide_dist`` the final match's distance; without
+    guide_F, or with a band wider than the image, the model is the plain one; finite F and gradients;
+    a bad guide_F shape and a negative band are refused naming the field."""
+    built = _BUILT.get("e2e_w8pt") or _Built("e2e", {})
+    inputs = _inputs("e2e", seed=6)
+    plain = built.apply(built.params, inputs)
+    rng = np.random.default_rng(8)
+    u, _, vt = np.linalg.svd(rng.normal(size=(B, 3, 3)))
+    guide = (u @ np.diag([1.0, 0.02, 0.0]) @ vt).astype(np.float32)  # rank 2, lines across the image
+    guide_in = {**inputs, "guide_F": guide}
+
+    def run(band, params=built.params, batch=guide_in):
+        model = models.build_model(models.tiny_model_config("e2e", guide_band_px=band))
+        return model.apply({"params": params}, batch)
+
+    assert models.default_model_config("e2e").guide_band_px == 0.0
+    for out in (run(4.0, batch=inputs), run(0.0)):  # no guide, or the band off: the plain model
+        assert "guide_dist" not in out
+        np.testing.assert_allclose(out["F"], plain["F"], rtol=1e-5, atol=1e-6)
+    wide = run(1e6)
+    np.testing.assert_allclose(wide["match_logits"], plain["match_logits"], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(wide["pts2"], plain["pts2"], rtol=1e-5, atol=1e-4)
+    band = 6.0
+    tight = run(band)
+    np.testing.assert_allclose(tight["conf"], plain["conf"], rtol=1e-5, atol=1e-6)
+    d = np.stack([_line_distance_numpy(guide[b], np.asarray(plain["pts1"][b]), np.asarray(plain["cell_pos"][b]))
+                  for b in range(B)])  # (B, N, C)
+    k = np.asarray(jnp.argmax(tight["match_logits"], axis=-1))
+    has = (d <= band - 1e-3).any(axis=-1)
+    assert has.mean() > 0.5
+    d_best = np.take_along_axis(d, k[..., None], axis=-1)[..., 0]
+    assert (d_best[has] <= band + 1e-3).all()
+    moved = np.take_along_axis(d, np.asarray(jnp.argmax(plain["match_logits"], axis=-1))[..., None], -1)[..., 0]
+    assert (moved[has] > band).any()  # (the guide changed some matches)
+    want = np.stack([np.diag(_line_distance_numpy(guide[b], np.asarray(tight["pts1"][b]),
+                                                  np.asarray(tight["pts2"][b]))) for b in range(B)])
+    np.testing.assert_allclose(tight["guide_dist"], want, rtol=1e-3, atol=1e-2)
+    assert np.isfinite(np.asarray(tight["F"])).all()
+    assert _finite_tree(jax.grad(lambda p: jnp.sum(run(band, p)["F"] ** 2))(built.params))
+    with pytest.raises(ValueError, match=r"inputs\['guide_F'\]: expected shape \(2, 3, 3\)"):
+        run(band, batch={**inputs, "guide_F": guide[0]})
+    with pytest.raises(ValueError, match=r"model.guide_band_px: expected a number >= 0"):
+        run(-1.0)

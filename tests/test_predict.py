@@ -301,6 +301,33 @@ def test_coarse_readout_override_runs_the_peak_read_out(trained_run, test_pair):
     assert np.isfinite(peak.predict(test_pair["image1"], test_pair["image2"])).all()
 
 
+def test_guided_pass_runs_the_network_twice_guided_by_its_first_estimate(trained_run, test_pair, monkeypatch):
+    """``guide_band_px``: the predictor runs the network, maps its estimate to the model input as the
+    second pass's ``guide_F`` (``S2⁻ᵀ F S1⁻¹``), and returns the second pass's estimate; a band wider than
+    the image gives the plain estimate; two compiled input shapes, ``passes == 2``."""
+    workdir, _ = trained_run
+    img1, img2 = test_pair["image1"], test_pair["image2"]
+    plain = load_predictor(workdir)
+    wide, tight = (load_predictor(workdir, overrides={"guide_band_px": v}) for v in (1e6, 4.0))
+    assert (plain.passes, wide.passes) == (1, 2) and wide.guided and not plain.guided
+    np.testing.assert_allclose(wide.predict(img1, img2), plain.predict(img1, img2), rtol=1e-4, atol=1e-6)
+    assert wide.compiled_sizes() == 2
+    seen = []
+    forward = tight.forward
+    monkeypatch.setattr(tight, "forward", lambda inputs: seen.append(inputs) or forward(inputs))
+    res = tight.predict_with_matches(img1, img2)
+    assert len(seen) == 2 and "guide_F" not in seen[0]
+    _, S1, S2 = _inputs(tight, img1, img2)
+    first = plain.predict(img1, img2)
+    want = np.linalg.inv(S2).T @ first @ np.linalg.inv(S1)
+    got = seen[1]["guide_F"][0]
+    np.testing.assert_allclose(got / got.flat[np.argmax(np.abs(got))], want / want.flat[np.argmax(np.abs(want))],
+                               rtol=1e-4, atol=1e-6)
+    assert np.isfinite(res["F"]).all() and res["pts2"].shape == res["pts1"].shape
+    second = forward(seen[1])
+    np.testing.assert_allclose(res["F"], plain.to_original(second["F"][0], S1, S2), rtol=1e-5, atol=1e-8)
+
+
 def test_overrides_as_inference_options(trained_run, test_pair, tiny_cache):
     """``load_predictor`` and ``Predictor`` take an ``InferenceOptions`` as well as a dict: the same
     network, the same estimates; ``predictor.options`` runs the same again; the caller's config is kept."""

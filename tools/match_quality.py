@@ -74,7 +74,7 @@ def score_pair(pred, pair, bc, num_points: int) -> tuple[dict[str, dict], dict[s
     stats: dict[str, dict] = {}
     rows: dict[str, dict] = {}
     inputs, S1, S2 = pred.prepare([pair.image1], [pair.image2])
-    out = pred.forward(inputs)
+    out = pred.forward_passes(inputs, S1, S2, [pair.image1], [pair.image2])  # (the guided pass's, when on)
     p1 = transform_points_np(np.linalg.inv(S1[0]), np.asarray(out["pts1"][0], np.float64))
     p2 = transform_points_np(np.linalg.inv(S2[0]), np.asarray(out["pts2"][0], np.float64))
     w_net = np.asarray(out["weights"][0])

@@ -223,11 +223,14 @@ def _prior_row(config: ml_collections.ConfigDict, splits: Mapping | None, manife
 
 
 def _compiled_sizes(runs: Sequence[LoadedRun], note: Callable[[str], None]) -> dict[str, int]:
-    """Input shapes each network was compiled for at batch 1 (a note for each run other than 1)."""
+    """Input shapes each network was compiled for at batch 1 (a note for each run other than its number of
+    passes: 1, or 2 with the guided second pass)."""
     compiled = {run.name: run.predictor.compiled_sizes() for run in runs}
-    for name, n in compiled.items():
-        if n != 1:
-            note(f"{name}: the network was compiled for {n} input shapes during the per-pair loop (expected 1).")
+    for run in runs:
+        n, want = compiled[run.name], run.predictor.passes
+        if n != want:
+            note(f"{run.name}: the network was compiled for {n} input shapes during the per-pair loop "
+                 f"(expected {want}).")
     return compiled
 
 

@@ -25,6 +25,7 @@ from fmat_jax.geometry import unit_square_map
 __all__ = [
     "check_images",
     "check_points",
+    "check_fmats",
     "standardize_images",
     "feature_positions",
     "normalization_matrix",
@@ -69,6 +70,16 @@ def check_points(x: jax.Array, name: str, batch: int, n: int | None = None) -> j
         want = f"({batch}, {'N' if n is None else n}, 2)"
         raise ValueError(f"batch inputs[{name!r}]: expected shape {want}, got {shape}")
     return jnp.asarray(x, jnp.float32)
+
+
+def check_fmats(x: jax.Array, name: str, batch: int) -> jax.Array:
+    """Check a ``(B, 3, 3)`` array of fundamental matrices of the batch; float32, max-abs normalized per pair
+    (an all-zero matrix stays zero)."""
+    shape = tuple(jnp.shape(x))
+    if shape != (batch, 3, 3):
+        raise ValueError(f"batch inputs[{name!r}]: expected shape ({batch}, 3, 3), got {shape}")
+    F = jnp.asarray(x, jnp.float32)
+    return F / jnp.maximum(jnp.max(jnp.abs(F), axis=(1, 2), keepdims=True), 1e-30)
 
 
 def standardize_images(images: jax.Array, eps: float = 1e-4) -> jax.Array:

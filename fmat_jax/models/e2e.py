@@ -45,6 +45,14 @@ and the design below is our choice.
      ``cycle_check_px`` model-input pixels from ``m`` gets weight 0 after PointCN (the learned mutual
      check of dense matchers: a wrong match on repeated texture or at a large motion rarely comes
      back). ``cycle_err`` holds the distance.
+   * Epipolar-guided matching (``guide_band_px > 0`` and a ``guide_F`` input, off by default; not in
+     the paper; an inference option, no parameter depends on it): the coarse softmax of keypoint ``m``
+     is restricted to the cells whose LAP position lies within ``guide_band_px`` model-input pixels of
+     its epipolar line ``guide_F m`` (the others' logits lowered by :data:`GUIDE_PENALTY`, so a line
+     that misses every cell still gives a finite softmax): the guided matching of Hartley & Zisserman
+     11.4 / 4.8, with the network's own first estimate as ``guide_F`` (``predict.Predictor`` runs the
+     two passes). ``conf`` stays the unguided softmax's maximum (how distinctive the keypoint is, as
+     PointCN was trained on), ``match_logits`` are the lowered ones.
 
 2. **Outlier rejection**: :class:`~fmat_jax.models.pointcn.PointCN` over
    ``[m, m' (both in [-1, 1]), conf]`` → ``logits``; ``weights = relu(tanh(logits))`` (CNe's
@@ -89,7 +97,8 @@ key                shape         meaning
                                  forward-backward check fails, when it is on)
 ``weights_final``  (B, N)        weights of the last reweighting round (w8pt; = weights for fc)
 ``conf``           (B, N)        max coarse softmax probability
-``match_logits``   (B, N, C)     coarse correlation logits against the cells
+``match_logits``   (B, N, C)     coarse correlation logits against the cells (lowered by
+                                 ``GUIDE_PENALTY`` outside the band when guided)
 ``cell_xy``        (C, 2)        fixed cell centres ``(8j + 3.5, 8i + 3.5)``, row-major; cell
                                  ``(i, j)`` covers the pixel area ``[8j − 0.5, 8j + 7.5)`` ×
                                  ``[8i − 0.5, 8i + 7.5)``, so the GT cell of a point is
@@ -98,6 +107,8 @@ key                shape         meaning
                                  soft-argmax averages)
 ``cycle_err``      (B, N)        only with ``cycle_check_px > 0``: pixels between ``m`` and
                                  ``m'`` matched back to image 1
+``guide_dist``     (B, N)        only with guided matching: pixels between ``m'`` and the
+                                 epipolar line of ``m`` under ``guide_F``
 =================  ============  ==========================================================
 """
 
@@ -112,6 +123,7 @@ import ml_collections
 import numpy as np
 
 from fmat_jax.models.coords import (
+    check_fmats,
     check_images,
     check_points,
     feature_positions,
@@ -168,6 +180,10 @@ def default_config() -> ml_collections.ConfigDict:
     # whose image-2 point, matched back to image 1 by the same matcher, lands farther than this many
     # model-input pixels from its keypoint gets weight 0 (0 = off)
     c.cycle_check_px = 0.0
+    # epipolar-guided matching (not in the paper; an inference option, no parameter depends on it): with a
+    # guide_F input (model-input pixels), the coarse match of a keypoint is sought only among the cells
+    # within this many model-input pixels of its epipolar line under guide_F (0 = off)
+    c.guide_band_px = 0.0
     # initial inverse temperature of the refinement softmax (learned)
     c.refine_inv_temperature = 30.0
     # fine stage (models/fine.py): side of its window in stride-2 steps (odd; 0 = off, the paper's matcher)
@@ -203,7 +219,8 @@ class E2E(W8ptHeadFields):
     """The end-to-end network (see the module docstring for the design and outputs).
 
     Call with the batch dict: ``image1``, ``image2`` ``(B, H, W)`` in [0, 1] (``H``, ``W``
-    multiples of 8) and optional ``query1`` ``(B, Q, 2)`` keypoints in model-input pixels.
+    multiples of 8), optional ``query1`` ``(B, Q, 2)`` keypoints in model-input pixels and optional
+    ``guide_F`` ``(B, 3, 3)`` (model-input pixels, ``x2ᵀ F x1 = 0``; used when ``guide_band_px > 0``).
     """
 
     encoder_channels: Sequence[int] = (16, 32, 64)
@@ -212,6 +229,7 @@ class E2E(W8ptHeadFields):
     refine_window: int = 5
     coarse_readout: str = "expectation"
     cycle_check_px: float = 0.0
+    guide_band_px: float = 0.0
     refine_inv_temperature: float = 30.0
     fine_window: int = 0
     fine_dim: int = 16
@@ -247,6 +265,8 @@ class E2E(W8ptHeadFields):
             raise ValueError(f"model.coarse_readout: expected one of {COARSE_READOUTS}, got {self.coarse_readout!r}")
         if not self.cycle_check_px >= 0:
             raise ValueError(f"model.cycle_check_px: expected a number >= 0 (0: off), got {self.cycle_check_px}")
+        if not self.guide_band_px >= 0:
+            raise ValueError(f"model.guide_band_px: expected a number >= 0 (0: off), got {self.guide_band_px}")
         if self.fine_window < 0 or (self.fine_window and self.fine_window % 2 == 0):
             raise ValueError(f"model.fine_window: expected 0 (off) or an odd number >= 1, got {self.fine_window}")
 
@@ -291,11 +311,20 @@ class E2E(W8ptHeadFields):
         s_r = jnp.exp(self.param("refine_log_inv_temp", _const(jnp.log(self.refine_inv_temperature)), ()))
         radius = self.refine_window // 2
 
-        def match(d_query, cells, positions, desc_map):
-            """Coarse soft-argmax over the cells, then the stride-4 windowed refinement: the logits and
-            softmax over the cells, the coarse and the refined matches."""
+        guide = None
+        if self.guide_band_px > 0 and inputs.get("guide_F") is not None:
+            guide = check_fmats(inputs["guide_F"], "guide_F", b)
+
+        def match(d_query, cells, positions, desc_map, outside=None):
+            """Coarse soft-argmax over the cells, then the stride-4 windowed refinement: the logits over the
+            cells, the maximum of their softmax, the coarse and the refined matches (``outside``: ``(B, N, C)``
+            1 for the cells excluded from each query's softmax, or None; ``conf`` is the unguided one's)."""
             logits_c = s_c * jnp.einsum("bnd,bcd->bnc", d_query, cells)
             prob = jax.nn.softmax(logits_c, axis=-1)
+            conf = jnp.max(prob, axis=-1)  # (unguided: how distinctive the query is)
+            if outside is not None:
+                logits_c = logits_c - GUIDE_PENALTY * outside
+                prob = jax.nn.softmax(logits_c, axis=-1)
             if self.coarse_readout == "peak":
                 coarse = peak_soft_argmax(logits_c, positions, w8)
             else:
@@ -304,11 +333,14 @@ class E2E(W8ptHeadFields):
             vals, uv_k = jax.vmap(lambda d, f, uv: window_correlation(d, f, uv, radius))(
                 d_query, desc_map, pixels_to_feature(coarse, STRIDE)
             )  # (B, N, K), (B, N, K, 2)
-            return logits_c, prob, coarse, soft_argmax(s_r * vals, uv_k * STRIDE + (STRIDE - 1) / 2.0)
+            return logits_c, conf, coarse, soft_argmax(s_r * vals, uv_k * STRIDE + (STRIDE - 1) / 2.0)
 
-        match_logits, prob, pts2_coarse, pts2 = match(d1, cell_desc, cell_pos, desc2)
+        outside = None
+        if guide is not None:
+            outside = jax.lax.stop_gradient(
+                epipolar_line_distance(guide, pts1, cell_pos) > self.guide_band_px).astype(jnp.float32)
+        match_logits, conf, pts2_coarse, pts2 = match(d1, cell_desc, cell_pos, desc2, outside)
         pts2_stride4 = pts2
-        conf = jnp.max(prob, axis=-1)
         if self.fine_window:
             fine = FineFeatures(self.fine_dim, name="fine")(feat_s2)
             s_f = jnp.exp(self.param("fine_log_inv_temp", _const(jnp.log(self.fine_inv_temperature)), ()))
@@ -357,10 +389,34 @@ class E2E(W8ptHeadFields):
             "match_logits": match_logits,
             "cell_xy": grid,
             "cell_pos": cell_pos,
-        } | ({} if cycle_err is None else {"cycle_err": cycle_err})
+        } | ({} if cycle_err is None else {"cycle_err": cycle_err}) | (
+            {} if guide is None else {"guide_dist": jax.vmap(jax.vmap(
+                lambda F, p1, p2: epipolar_line_distance(F[None], p1[None, None], p2[None, None])[0, 0, 0],
+                in_axes=(None, 0, 0)))(guide, pts1, pts2)})
 
 
 COARSE_READOUTS = ("expectation", "peak")
+#: how much the coarse logits of the cells outside the guided band are lowered (a mask that keeps every
+#: softmax finite: a query whose line misses every cell keeps its unguided softmax)
+GUIDE_PENALTY = 1e4
+
+
+def epipolar_line_distance(F: jax.Array, pts1: jax.Array, pts2: jax.Array) -> jax.Array:
+    """Distance in pixels of points of image 2 from the epipolar lines ``F x1`` (Hartley & Zisserman 9.2.4).
+
+    Args:
+      F: ``(B, 3, 3)``, ``x2ᵀ F x1 = 0``, any scale.
+      pts1: ``(B, N, 2)`` points of image 1.
+      pts2: ``(B, C, 2)`` points of image 2, each measured against every line.
+    Returns:
+      ``(B, N, C)``: ``|x2ᵀ F x1| / ‖(F x1)₁,₂‖`` (a line with a zero normal: distance from a tiny
+      normal, i.e. huge, not NaN).
+    """
+    x1 = jnp.concatenate([pts1, jnp.ones_like(pts1[..., :1])], axis=-1)
+    line = jnp.einsum("bij,bnj->bni", F, x1)  # (B, N, 3)
+    norm = jnp.sqrt(jnp.sum(line[..., :2] ** 2, axis=-1) + 1e-20)
+    num = jnp.einsum("bnk,bck->bnc", line[..., :2], pts2) + line[..., 2:3]
+    return jnp.abs(num) / norm[..., None]
 
 
 def peak_soft_argmax(logits: jax.Array, positions: jax.Array, cols: int) -> jax.Array:
