@@ -50,9 +50,9 @@ and the design below is our choice.
      is restricted to the cells whose LAP position lies within ``guide_band_px`` model-input pixels of
      its epipolar line ``guide_F m`` (the others' logits lowered by :data:`GUIDE_PENALTY`, so a line
      that misses every cell still gives a finite softmax): the guided matching of Hartley & Zisserman
-     11.4 / 4.8, with the network's own first estimate as ``guide_F`` (``predict.Predictor`` runs the
-     two passes). ``conf`` stays the unguided softmax's maximum (how distinctive the keypoint is, as
-     PointCN was trained on), ``match_logits`` are the lowered ones.
+     §11.6 (Algorithm 11.4, step v), with the network's own first estimate as ``guide_F``
+     (``predict.Predictor`` runs the two passes). ``conf`` stays the unguided softmax's maximum (how
+     distinctive the keypoint is, as PointCN was trained on), ``match_logits`` are the lowered ones.
 
 2. **Outlier rejection**: :class:`~fmat_jax.models.pointcn.PointCN` over
    ``[m, m' (both in [-1, 1]), conf]`` → ``logits``; ``weights = relu(tanh(logits))`` (CNe's
@@ -138,7 +138,7 @@ from fmat_jax.models.pointcn import PointCN
 from fmat_jax.models.sampling import sample_unit, soft_argmax, unit_normalize, window_correlation
 from fmat_jax.models.w8pt_head import W8ptHeadFields, add_w8pt_head_config
 
-__all__ = ["E2E", "default_config", "cell_index"]
+__all__ = ["E2E", "default_config", "cell_index", "epipolar_line_distance", "peak_soft_argmax"]
 
 STRIDE = 4  # descriptor map stride
 CELL = 8  # LAP cell stride
@@ -390,9 +390,7 @@ class E2E(W8ptHeadFields):
             "cell_xy": grid,
             "cell_pos": cell_pos,
         } | ({} if cycle_err is None else {"cycle_err": cycle_err}) | (
-            {} if guide is None else {"guide_dist": jax.vmap(jax.vmap(
-                lambda F, p1, p2: epipolar_line_distance(F[None], p1[None, None], p2[None, None])[0, 0, 0],
-                in_axes=(None, 0, 0)))(guide, pts1, pts2)})
+            {} if guide is None else {"guide_dist": _matched_line_distance(guide, pts1, pts2)})
 
 
 COARSE_READOUTS = ("expectation", "peak")
@@ -401,8 +399,21 @@ COARSE_READOUTS = ("expectation", "peak")
 GUIDE_PENALTY = 1e4
 
 
+def _lines(F: jax.Array, pts1: jax.Array) -> jax.Array:
+    """``(B, N, 3)`` epipolar lines ``F x1`` of ``pts1`` ``(B, N, 2)`` under ``F`` ``(B, 3, 3)``."""
+    return jnp.einsum("bij,bnj->bni", F, jnp.concatenate([pts1, jnp.ones_like(pts1[..., :1])], axis=-1))
+
+
+def _matched_line_distance(F: jax.Array, pts1: jax.Array, pts2: jax.Array) -> jax.Array:
+    """``(B, N)`` distance of each ``pts2[b, n]`` from the line ``F x1`` of its own ``pts1[b, n]``."""
+    line = _lines(F, pts1)
+    num = jnp.sum(line[..., :2] * pts2, axis=-1) + line[..., 2]
+    return jnp.abs(num) / jnp.sqrt(jnp.sum(line[..., :2] ** 2, axis=-1) + 1e-20)
+
+
 def epipolar_line_distance(F: jax.Array, pts1: jax.Array, pts2: jax.Array) -> jax.Array:
-    """Distance in pixels of points of image 2 from the epipolar lines ``F x1`` (Hartley & Zisserman 9.2.4).
+    """Distance in pixels of points of image 2 from the epipolar lines ``F x1`` (the one-sided term of the
+    symmetric epipolar distance, Hartley & Zisserman §11.4.3).
 
     Args:
       F: ``(B, 3, 3)``, ``x2ᵀ F x1 = 0``, any scale.
@@ -412,8 +423,7 @@ def epipolar_line_distance(F: jax.Array, pts1: jax.Array, pts2: jax.Array) -> ja
       ``(B, N, C)``: ``|x2ᵀ F x1| / ‖(F x1)₁,₂‖`` (a line with a zero normal: distance from a tiny
       normal, i.e. huge, not NaN).
     """
-    x1 = jnp.concatenate([pts1, jnp.ones_like(pts1[..., :1])], axis=-1)
-    line = jnp.einsum("bij,bnj->bni", F, x1)  # (B, N, 3)
+    line = _lines(F, pts1)
     norm = jnp.sqrt(jnp.sum(line[..., :2] ** 2, axis=-1) + 1e-20)
     num = jnp.einsum("bnk,bck->bnc", line[..., :2], pts2) + line[..., 2:3]
     return jnp.abs(num) / norm[..., None]
