@@ -26,6 +26,7 @@ import jax.numpy as jnp
 __all__ = [
     "skew",
     "to_homogeneous",
+    "point_line_distance",
     "transform_points",
     "fundamental_from_pose",
     "fundamental_from_projections",
@@ -622,6 +623,16 @@ def epipolar_lines(F: jax.Array, pts: jax.Array) -> jax.Array:
     """
     F = _float(_check_shape(F, (3, 3), "F"))
     return to_homogeneous(pts) @ F.T
+
+
+def point_line_distance(pts: jax.Array, lines: jax.Array) -> jax.Array:
+    """Distance of each of ``(N, 2)`` points from its own line of ``(N, 3)`` ``(a, b, c)``:
+    ``|a x + b y + c| / sqrt(a² + b²)`` (H&Z 2.2.1; a line with a zero normal: divided by 1e-6, not 0).
+
+    With :func:`epipolar_lines` it is the one-sided term of the symmetric epipolar distance (H&Z 11.4.3).
+    """
+    num = jnp.abs(jnp.sum(to_homogeneous(pts) * lines, axis=1))
+    return num / jnp.sqrt(jnp.maximum(lines[:, 0] ** 2 + lines[:, 1] ** 2, 1e-12))
 
 
 def resize_matrix(size_from: Sequence[float], size_to: Sequence[float]) -> jax.Array:

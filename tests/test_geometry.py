@@ -681,3 +681,18 @@ def test_singular_value_ratio_degenerate_and_bad_input():
         g.singular_value_ratio(np.eye(2), size, size)
     with pytest.raises(ValueError, match="size1"):
         g.singular_value_ratio(np.eye(3), np.array([640.0]), size)
+
+
+def test_point_line_distance_against_numpy():
+    """Against float64 numpy; the same for a rescaled or negated line; jit == eager; a zero-normal line finite."""
+    rng = np.random.default_rng(11)
+    pts = rng.uniform(0, 100, size=(6, 2))
+    lines = rng.normal(size=(6, 3))
+    want = np.abs(pts[:, 0] * lines[:, 0] + pts[:, 1] * lines[:, 1] + lines[:, 2]) / np.hypot(lines[:, 0], lines[:, 1])
+    got = g.point_line_distance(jnp.asarray(pts), jnp.asarray(lines))
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+    np.testing.assert_allclose(g.point_line_distance(jnp.asarray(pts), -4.0 * jnp.asarray(lines)), want, rtol=1e-5)
+    np.testing.assert_allclose(jax.jit(g.point_line_distance)(pts, lines), got, rtol=1e-6)
+    flat = np.zeros((1, 3))
+    flat[0, 2] = 1.0
+    assert np.isfinite(np.asarray(g.point_line_distance(jnp.asarray(pts[:1]), jnp.asarray(flat)))).all()

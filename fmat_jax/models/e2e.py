@@ -122,6 +122,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from fmat_jax import geometry
 from fmat_jax.models.coords import (
     check_fmats,
     check_images,
@@ -399,16 +400,10 @@ COARSE_READOUTS = ("expectation", "peak")
 GUIDE_PENALTY = 1e4
 
 
-def _lines(F: jax.Array, pts1: jax.Array) -> jax.Array:
-    """``(B, N, 3)`` epipolar lines ``F x1`` of ``pts1`` ``(B, N, 2)`` under ``F`` ``(B, 3, 3)``."""
-    return jnp.einsum("bij,bnj->bni", F, jnp.concatenate([pts1, jnp.ones_like(pts1[..., :1])], axis=-1))
-
-
 def _matched_line_distance(F: jax.Array, pts1: jax.Array, pts2: jax.Array) -> jax.Array:
     """``(B, N)`` distance of each ``pts2[b, n]`` from the line ``F x1`` of its own ``pts1[b, n]``."""
-    line = _lines(F, pts1)
-    num = jnp.sum(line[..., :2] * pts2, axis=-1) + line[..., 2]
-    return jnp.abs(num) / jnp.sqrt(jnp.sum(line[..., :2] ** 2, axis=-1) + 1e-20)
+    return jax.vmap(lambda f, p1, p2: geometry.point_line_distance(p2, geometry.epipolar_lines(f, p1)))(
+        F, pts1, pts2)
 
 
 def epipolar_line_distance(F: jax.Array, pts1: jax.Array, pts2: jax.Array) -> jax.Array:
@@ -423,7 +418,7 @@ def epipolar_line_distance(F: jax.Array, pts1: jax.Array, pts2: jax.Array) -> ja
       ``(B, N, C)``: ``|x2ᵀ F x1| / ‖(F x1)₁,₂‖`` (a line with a zero normal: distance from a tiny
       normal, i.e. huge, not NaN).
     """
-    line = _lines(F, pts1)
+    line = jax.vmap(geometry.epipolar_lines)(F, pts1)  # (B, N, 3)
     norm = jnp.sqrt(jnp.sum(line[..., :2] ** 2, axis=-1) + 1e-20)
     num = jnp.einsum("bnk,bck->bnc", line[..., :2], pts2) + line[..., 2:3]
     return jnp.abs(num) / norm[..., None]
