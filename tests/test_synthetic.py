@@ -423,6 +423,50 @@ class TestRichTextures:
         assert symmetric_epipolar_sq(b["F"], b["points1"], b["points2"]).max() < 1e-6
 
 
+class TestCrossPairs:
+    """``Preset.cross_prob``: KITTI's ``cross`` pairs (left camera at k -> the rig's right camera at
+    k + gap) in the forward-motion world, and the ``kitti_odometry_cross`` preset."""
+
+    @staticmethod
+    def _centre(g):
+        return -g["R"].T @ g["t"]  # camera 2's centre in camera 1's frame
+
+    def test_cross_pairs_are_the_base_pairs_with_the_right_camera(self):
+        cross = S.get_preset("kitti_odometry_cross")
+        assert cross.cross_prob == 0.5 and S.get_preset("kitti_odometry").cross_prob == 0.0
+        flags = []
+        for i in range(60):
+            g0, g1 = S.pair_geometry("kitti_odometry", 1, i), S.pair_geometry(cross, 1, i)
+            assert not g0["cross"]
+            flags.append(g1["cross"])
+            np.testing.assert_array_equal(g0["K1"], g1["K1"])
+            if not g1["cross"]:
+                for k in ("K2", "R", "t", "F"):
+                    np.testing.assert_array_equal(g0[k], g1[k])
+                continue
+            # camera 2 moved sideways by the rig's baseline in the moved camera's own frame
+            offset = g0["R"] @ (self._centre(g1) - self._centre(g0))  # in camera 2's (base) axes
+            assert 0.52 < offset[0] < 0.56 and np.abs(offset[1:]).max() < 0.006
+            angle = np.degrees(np.arccos(np.clip((np.trace(g1["R"] @ g0["R"].T) - 1) / 2, -1, 1)))
+            assert angle <= cross.rig_rotation + 1e-9
+            assert np.abs(g1["K2"] - g1["K1"]).max() > 0  # the right camera's own intrinsics
+            assert np.abs(g1["K2"] - g1["K1"]).max() < 0.01 * cross.focal
+        assert 18 <= sum(flags) <= 42  # about half of 60
+
+    def test_rendered_cross_pair_is_exact(self):
+        i = next(i for i in range(20) if S.pair_geometry("kitti_odometry_cross", 0, i)["cross"])
+        b = S.render_pair("kitti_odometry_cross", 0, i, "val", image_scale=0.25, max_points=200, num_queries=50)
+        assert len(b["points1"]) > 50
+        assert symmetric_epipolar_sq(b["F"], b["points1"], b["points2"]).max() < 1e-6
+
+    def test_bad_cross_prob(self):
+        base = S.PRESETS["kitti_odometry"]
+        with pytest.raises(ValueError, match="cross_prob"):
+            dataclasses.replace(base, cross_prob=1.5)
+        with pytest.raises(ValueError, match="cross_prob.*'stereo'"):
+            dataclasses.replace(S.PRESETS["kitti_stereo"], cross_prob=0.5)
+
+
 class TestRenderSet:
     def test_manifest_round_trip(self, tmp_path):
         out = tmp_path / "set"

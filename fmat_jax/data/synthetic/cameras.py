@@ -92,7 +92,7 @@ def _drive_calibration(p: Preset, seed: int, drive: int) -> dict[str, Any]:
     cy = (p.height - 1) / 2.0 + p.principal_offset[1] + rng.uniform(-p.pp_jitter, p.pp_jitter)
     K1 = np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
     out: dict[str, Any] = {"K1": K1}
-    if p.motion == "stereo":
+    if p.motion == "stereo" or p.cross_prob > 0:
         f2 = f * (1.0 + rng.uniform(-p.k2_focal_jitter, p.k2_focal_jitter))
         cx2 = cx + rng.uniform(-p.k2_pp_jitter, p.k2_pp_jitter)
         cy2 = cy + rng.uniform(-p.k2_pp_jitter, p.k2_pp_jitter)
@@ -101,7 +101,8 @@ def _drive_calibration(p: Preset, seed: int, drive: int) -> dict[str, Any]:
         centre = np.array([b, rng.uniform(-0.005, 0.005), rng.uniform(-0.005, 0.005)])
         orient = rodrigues(unit_vector(rng), rng.uniform(0.0, p.rig_rotation))
         out["rig"] = (orient, centre)
-    else:
+    if p.motion != "stereo":
+        out["K2_rig"] = out.get("K2")
         out["K2"] = K1.copy()
     return out
 
@@ -141,12 +142,13 @@ def _orbit_pose(o: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
     return Q @ o["aim"], centre
 
 
-def _pair_motion(p: Preset, rng: np.random.Generator, calib: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
-    """Camera 2's orientation ``R21`` (its axes in camera 1's frame) and centre ``C2`` (metres)."""
+def _pair_motion(p: Preset, rng: np.random.Generator, calib: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Camera 2's orientation ``R21`` (its axes in camera 1's frame), centre ``C2`` (metres), and
+    whether camera 2 is the rig's second camera at a moved pose (a ``cross`` pair)."""
     if p.motion == "stereo":
-        return calib["rig"]
+        return (*calib["rig"], False)
     if p.motion == "orbit":
-        return _orbit_pose(orbit_draw(p, rng))
+        return (*_orbit_pose(orbit_draw(p, rng)), False)
     if p.motion == "forward":
         s = rng.uniform(*p.forward_range)
         yaw = rng.uniform(-p.yaw, p.yaw)
@@ -159,12 +161,16 @@ def _pair_motion(p: Preset, rng: np.random.Generator, calib: Mapping[str, Any]) 
                 s * np.cos(heading),
             ]
         )
-        return orient, centre
+        # the draw comes last and only where the preset asks for it: the other draws stay the base's
+        if p.cross_prob > 0 and rng.random() < p.cross_prob:
+            rig_orient, rig_centre = calib["rig"]  # the right camera in the left camera's frame
+            return orient @ rig_orient, centre + orient @ rig_centre, True
+        return orient, centre, False
     # hand-held
     centre = unit_vector(rng) * rng.uniform(*p.translation_range)
     r = p.rotation
     orient = rot_x(rng.uniform(-r, r)) @ rot_y(rng.uniform(-r, r)) @ rot_z(rng.uniform(-r, r))
-    return orient, centre
+    return orient, centre, False
 
 
 def pair_geometry(preset: str | Preset, seed: int, index: int, image_scale: float = 1.0) -> dict[str, Any]:
@@ -172,7 +178,8 @@ def pair_geometry(preset: str | Preset, seed: int, index: int, image_scale: floa
 
     Returns:
       dict with ``K1``, ``K2`` (3, 3), ``R`` (3, 3), ``t`` (3,), ``F`` (3, 3, max-abs normalized),
-      ``size`` (W, H) at ``image_scale``, ``drive`` (int).
+      ``size`` (W, H) at ``image_scale``, ``drive`` (int), ``cross`` (bool: camera 2 is the stereo
+      rig's second camera at a moved pose, ``Preset.cross_prob``).
     """
     p = get_preset(preset)
     check_ids(seed, index)
@@ -180,14 +187,14 @@ def pair_geometry(preset: str | Preset, seed: int, index: int, image_scale: floa
     drive = int(index) // p.pairs_per_drive
     calib = _drive_calibration(p, seed, drive)
     rngs = pair_rngs(p, seed, index)
-    orient, centre = _pair_motion(p, rngs["pose"], calib)
+    orient, centre, cross = _pair_motion(p, rngs["pose"], calib)
     R = orient.T
     t = -orient.T @ centre
     S = resize_matrix_np(p.size, size)
     K1 = S @ calib["K1"]
-    K2 = S @ calib["K2"]
+    K2 = S @ calib["K2_rig" if cross else "K2"]
     F = fundamental_from_pose_np(K1, K2, R, t, normalize="maxabs")
-    return {"K1": K1, "K2": K2, "R": R, "t": t, "F": F, "size": size, "drive": drive}
+    return {"K1": K1, "K2": K2, "R": R, "t": t, "F": F, "size": size, "drive": drive, "cross": cross}
 
 
 def pair_rngs(p: Preset, seed: int, index: int) -> dict[str, np.random.Generator]:

@@ -41,6 +41,10 @@ class Preset:
     yaw: float = 3.0
     pitch: float = 1.0
     roll: float = 1.0
+    # forward motion only: the probability that camera 2 is the stereo rig's second camera at the
+    # moved pose (KITTI's `cross` pairs: left camera at k -> right camera at k + gap); the rig is drawn
+    # per drive with the stereo fields above. 0 keeps every draw of the preset as without the field.
+    cross_prob: float = 0.0
     # hand-held motion (motion == "handheld"), per pair
     translation_range: tuple[float, float] = (0.05, 0.30)
     rotation: float = 8.0  # max |angle| about each camera axis
@@ -96,6 +100,11 @@ class Preset:
             raise ValueError(
                 f"Preset {self.name!r}: expected 0 <= orbit_angle low <= high <= 40 deg and 0 < orbit_distance "
                 f"low <= high; got {self.orbit_angle}, {self.orbit_distance}"
+            )
+        if not 0.0 <= self.cross_prob <= 1.0 or (self.cross_prob > 0 and self.motion != "forward"):
+            raise ValueError(
+                f"Preset {self.name!r}: cross_prob must be in [0, 1] and is for motion 'forward' only; got "
+                f"{self.cross_prob} with motion {self.motion!r}"
             )
         if self.texture_set not in _textures.TEXTURE_SETS:
             raise ValueError(
@@ -185,6 +194,18 @@ PRESETS: dict[str, Preset] = {
     ),
 }
 
+
+# KITTI odometry with half of the pairs `cross` (left camera -> the rig's right camera at the moved
+# pose): the same random streams as kitti_odometry (seed_name), so a pair that is not cross is the
+# base preset's pair, and a cross pair is the base pair with camera 2 replaced by the right camera.
+PRESETS["kitti_odometry_cross"] = dataclasses.replace(
+    PRESETS["kitti_odometry"],
+    name="kitti_odometry_cross",
+    cross_prob=0.5,
+    seed_name="kitti_odometry",
+    description=PRESETS["kitti_odometry"].description
+    + "; half of the pairs cross (camera 2 = the stereo rig's right camera, baseline≈0.54 m, at the moved pose)",
+)
 
 # The same worlds with photograph-like textures: the same random streams
 # (seed_name), so every pair has the same cameras and pose as in the base preset; the scene's shapes
