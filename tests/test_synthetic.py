@@ -459,6 +459,21 @@ class TestCrossPairs:
         assert len(b["points1"]) > 50
         assert symmetric_epipolar_sq(b["F"], b["points1"], b["points2"]).max() < 1e-6
 
+    def test_kind_in_the_rendered_manifest(self, tmp_path):
+        """The set's manifest names each pair's kind as KITTI's test manifest does, so
+        ``scripts/by_kind.py`` splits a synthetic table the same way."""
+        kinds = [S.pair_kind("kitti_odometry_cross", 2, i) for i in range(12)]
+        assert set(kinds) == {"temporal", "cross"}
+        assert [k == "cross" for k in kinds] == [S.pair_geometry("kitti_odometry_cross", 2, i)["cross"]
+                                                 for i in range(12)]
+        assert S.pair_kind("kitti_stereo", 2, 0) == "stereo" and S.pair_kind("tum_indoor", 2, 0) == "handheld"
+        assert {S.pair_kind("kitti_odometry", 2, i) for i in range(12)} == {"temporal"}
+        i = kinds.index("cross")
+        manifest = R_.render_set("kitti_odometry_cross", i + 1, 2, tmp_path / "set", texture_split="val",
+                                 image_scale=0.1, progress=False, max_points=20, num_queries=20, workers=1)
+        lines = [json.loads(x) for x in manifest.read_text().splitlines()]
+        assert [x["kind"] for x in lines] == kinds[: i + 1]
+
     def test_bad_cross_prob(self):
         base = S.PRESETS["kitti_odometry"]
         with pytest.raises(ValueError, match="cross_prob"):

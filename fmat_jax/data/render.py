@@ -268,6 +268,7 @@ def _record(out_dir: Path, i: int, meta: dict[str, Any], name: str, seed: int, t
             "seed": int(seed),
             "index": i,
             "drive": int(meta["drive"]),
+            "kind": synthetic.pair_kind(name, seed, i),
             "texture_split": texture_split,
             "image_scale": float(image_scale),
             "width": int(meta["width"]),

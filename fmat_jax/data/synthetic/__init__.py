@@ -41,7 +41,7 @@ random streams, :func:`pair_geometry`), :mod:`.scenes` (quads and the scene buil
 effects) and :mod:`.pairs` (:func:`render_pair`: one pair with its exact GT).
 """
 
-from fmat_jax.data.synthetic.cameras import pair_geometry
+from fmat_jax.data.synthetic.cameras import pair_geometry, pair_kind
 from fmat_jax.data.synthetic.pairs import (
     BEHIND_CAMERA,
     SCENE_ATTEMPTS,
@@ -61,5 +61,6 @@ __all__ = [
     "get_preset",
     "render_pair",
     "pair_geometry",
+    "pair_kind",
     "describe_preset",
 ]

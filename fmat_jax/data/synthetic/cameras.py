@@ -29,6 +29,7 @@ __all__ = [
     "check_ids",
     "orbit_draw",
     "pair_geometry",
+    "pair_kind",
     "pair_rngs",
     "scaled_size",
 ]
@@ -195,6 +196,17 @@ def pair_geometry(preset: str | Preset, seed: int, index: int, image_scale: floa
     K2 = S @ calib["K2_rig" if cross else "K2"]
     F = fundamental_from_pose_np(K1, K2, R, t, normalize="maxabs")
     return {"K1": K1, "K2": K2, "R": R, "t": t, "F": F, "size": size, "drive": drive, "cross": cross}
+
+
+def pair_kind(preset: str | Preset, seed: int, index: int) -> str:
+    """The kind of pair ``index``, in the words of KITTI's manifests: ``"stereo"`` (the rig's two
+    cameras at one time), ``"temporal"`` (one camera moved forward), ``"cross"`` (the rig's right
+    camera at the moved pose, ``Preset.cross_prob``); ``"handheld"`` or ``"orbit"`` for the other
+    motions."""
+    p = get_preset(preset)
+    if p.motion != "forward":
+        return p.motion
+    return "cross" if pair_geometry(p, seed, index)["cross"] else "temporal"
 
 
 def pair_rngs(p: Preset, seed: int, index: int) -> dict[str, np.random.Generator]:
