@@ -41,6 +41,9 @@ def get_config():
         # both with the card's peak read-out of the coarse matches
         {"name": "e2e_kitti_real_fine_kp4+cons+peak", "path": "kitti_fine"},
         {"name": "e2e_kitti_real_fine_kp4+cons+peak+refiner", "path": "kitti_fine", "options": REFINER},
+        # kitti_fine trained further with synthetic cross pairs (configs/e2e_kitti_real_cross.py), its
+        # card's options (kitti_fine's) and the refiner
+        {"name": "e2e_kitti_real_cross+peak+refiner", "path": "kitti_cross", "options": REFINER},
         {"name": "sift_pointcn_kitti_real", "path": "kitti_sift_pointcn", "options": {"consensus_hypotheses": 0}},
         {"name": "sift_pointcn_kitti_real+cons", "path": "kitti_sift_pointcn"},
         # trained on the synthetic world only: what real training adds

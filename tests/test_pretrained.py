@@ -15,7 +15,7 @@ from fmat_jax import cli, pretrained
 from fmat_jax.predict import load_predictor
 
 # the models the README and the cards promise
-EXPECTED = {"quickstart", "kitti", "kitti_fine", "tum", "tum_fine", "photo", "kitti_sift_pointcn"}
+EXPECTED = {"quickstart", "kitti", "kitti_fine", "kitti_cross", "tum", "tum_fine", "photo", "kitti_sift_pointcn"}
 
 
 def _pair(tmp_path, h=120, w=160):
@@ -232,3 +232,44 @@ def test_degenerate_input_is_flagged(tmp_path, caplog):
         good = p.predict_with_matches(img, cv2.imread(str(b), 0))
     assert "constant" not in caplog.text and "identical" not in caplog.text
     assert good["effective_matches"] > MIN_EFFECTIVE_MATCHES and not good["degenerate"]
+
+
+def test_draw_pair_draws_any_pair_of_a_results_file(tmp_path, capsys):
+    from conftest import load_script
+    from fmat_jax.data import render
+    from fmat_jax.data.manifest import pair_label, read_manifest
+
+    draw = load_script("scripts/draw_pair.py", "draw_pair")
+    manifest = render.render_set("kitti_odometry_cross", 3, 0, tmp_path / "set", texture_split="val",
+                                 image_scale=0.2, progress=False, max_points=60, num_queries=20)
+    recs = read_manifest(manifest)
+    rng = np.random.default_rng(0)
+
+    def row(i, F, ed):
+        return {"index": i, "label": pair_label(recs[i].image1, recs[i].image2), "F": np.asarray(F).tolist(),
+                "M_ED": ed, "failed": False}
+
+    noisy = [r.F + 0.05 * rng.standard_normal((3, 3)) for r in recs]
+    methods = {"good": {"pairs": [row(i, r.F, 0.01) for i, r in enumerate(recs)]},
+               "bad": {"pairs": [row(i, noisy[i], ed) for i, ed in enumerate([3.0, 40.0, 1.0])]},
+               "GroundTruth": {"pairs": [row(i, r.F, 0.0) for i, r in enumerate(recs)]}}
+    res = tmp_path / "results.json"
+    res.write_text(json.dumps({"resolutions": {"native": {"methods": methods}}}))
+    out = tmp_path / "fig" / "worst.png"
+    assert draw.main([str(res), str(manifest), "--worst", "bad", "--out", str(out)]) == 0
+    assert "pair 1: good, bad" in capsys.readouterr().out  # the largest M_ED; GroundTruth left out
+    img = cv2.imread(str(out))
+    assert img is not None and img.shape[0] > 200 and img.std() > 10
+    assert draw.main([str(res), str(manifest), "--pair", "2", "--rows", "bad", "--out", str(out)]) == 0
+    # errors name what is wrong: an unknown row, a pair the manifest lacks, the wrong manifest
+    assert draw.main([str(res), str(manifest), "--pair", "0", "--rows", "nope", "--out", str(out)]) == 2
+    assert "no row 'nope'" in capsys.readouterr().err
+    assert draw.main([str(res), str(manifest), "--out", str(out)]) == 2
+    assert "--pair" in capsys.readouterr().err
+    other = tmp_path / "other.jsonl"
+    lines = manifest.read_text().splitlines()
+    other.write_text("\n".join([lines[1], lines[0], lines[2]]) + "\n")
+    for x in ("images", "matches"):
+        (tmp_path / x).symlink_to(tmp_path / "set" / x)
+    assert draw.main([str(res), str(other), "--pair", "0", "--out", str(out)]) == 2
+    assert "not the manifest" in capsys.readouterr().err
