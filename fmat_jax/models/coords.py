@@ -20,7 +20,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from fmat_jax.geometry import unit_square_map
+from fmat_jax.geometry import normalize_maxabs, unit_square_map
 
 __all__ = [
     "check_images",
@@ -78,8 +78,7 @@ def check_fmats(x: jax.Array, name: str, batch: int) -> jax.Array:
     shape = tuple(jnp.shape(x))
     if shape != (batch, 3, 3):
         raise ValueError(f"batch inputs[{name!r}]: expected shape ({batch}, 3, 3), got {shape}")
-    F = jnp.asarray(x, jnp.float32)
-    return F / jnp.maximum(jnp.max(jnp.abs(F), axis=(1, 2), keepdims=True), 1e-30)
+    return jax.vmap(normalize_maxabs)(jnp.asarray(x, jnp.float32))
 
 
 def standardize_images(images: jax.Array, eps: float = 1e-4) -> jax.Array:
