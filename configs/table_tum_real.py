@@ -27,6 +27,9 @@ def get_config():
         {"name": "e2e_tum_real_fine_kp4+cons", "path": "tum_fine"},
         # its matches refined by the learned full-resolution refiner (configs/refiner/tum_real.py)
         {"name": "e2e_tum_real_fine_kp4+cons+refiner", "path": "tum_fine", "options": REFINER},
+        # and searched over rotations of image 2 (roll_search_deg; chosen on tum_val, docs/INFERENCE.md)
+        {"name": "e2e_tum_real_fine_kp4+cons+refiner+roll", "path": "tum_fine",
+         "options": {**REFINER, "roll_search_deg": 20}},
         {"name": "kitti_sift_pointcn", "path": "kitti_sift_pointcn"},
         {"name": "quickstart_synthetic_only", "path": "quickstart"},
     )

@@ -110,6 +110,8 @@ def _estimate(predictor, img1: np.ndarray, img2: np.ndarray) -> tuple[dict[str, 
         warnings.append("the estimate is not finite")
     if "effective_matches" in res:
         record["effective_matches"] = round(float(res["effective_matches"]), 1)
+    if "roll_deg" in res:  # the roll search's choice (roll_search_deg)
+        record["roll_deg"] = float(res["roll_deg"])
     if "weights" in res and (n < MIN_WEIGHTED_MATCHES or res.get("degenerate", False)):
         warnings.append(f"{n} weighted matches ({record.get('effective_matches', 0):.1f} effective, fewer than "
                         f"{MIN_WEIGHTED_MATCHES}): the estimate is not meaningful (identical, textureless or "
@@ -141,6 +143,8 @@ def _format_text(record: dict[str, Any], model: str, load_s: float) -> str:
         lines += ["  " + "  ".join(f"{v: .8e}" for v in row) for row in record["F"]]
     lines.append(f"weighted matches: {record['weighted_matches']}"
                  + (f" ({record['effective_matches']:.1f} effective)" if "effective_matches" in record else ""))
+    if "roll_deg" in record:
+        lines.append(f"roll search: image 2 rotated by {record['roll_deg']:g} degrees gave the most inliers")
     lines.append(f"time: {record['time_ms']:.1f} ms (the first pair includes compiling the network)")
     if "warning" in record:
         lines.append(f"warning: {record['warning']}")

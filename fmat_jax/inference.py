@@ -4,7 +4,7 @@
     opts = InferenceOptions.parse("consensus_hypotheses=512&subpix_radius=5")
     predictor = load_predictor("runs/quickstart", overrides=opts)
 
-Four groups, all validated here (type and range, naming the field):
+Five groups, all validated here (type and range, naming the field):
 
 * the w8pt / consensus F head's model fields (``models.w8pt_head.W8PT_HEAD_FIELDS``: reweighting,
   rank-2, the consensus head of ``geometry.consensus_eight_point``); ``None`` runs the value the
@@ -42,8 +42,16 @@ Four groups, all validated here (type and range, naming the field):
   ``subpix_levels`` are then unused (its window is its own ``model.search``, at the images' size),
   ``subpix_min_score`` gates its cosine score; the gate, the fallbacks and the F head are as above.
 
-The defaults are the dataclass's; :data:`SUBPIX_DEFAULTS`, :data:`KEYPOINT_DEFAULTS` and
-:data:`INFERENCE_FIELDS` are derived from it.
+* ``roll_search_*``: a search over in-plane rotations of image 2, off by default (the matcher's
+  descriptors are not rotation invariant). ``roll_search_deg > 0`` runs the whole estimate (network,
+  refinement, F head) on image 2 rotated about its centre by each of :attr:`InferenceOptions.roll_angles`
+  (``roll_search_deg · k / roll_search_steps`` for ``k = -steps … steps``), maps each back (``F = Hᵀ F'``,
+  ``pts2 = H⁻¹ pts2'``) and keeps the one whose final weighted matches have the most inliers of its F
+  (Sampson distance under the F head's threshold in image pixels; ties keep the smaller rotation):
+  ``predict.Predictor.run_images``. (2 steps + 1) times the work of one estimate.
+
+The defaults are the dataclass's; :data:`SUBPIX_DEFAULTS`, :data:`KEYPOINT_DEFAULTS`,
+:data:`ROLL_SEARCH_DEFAULTS` and :data:`INFERENCE_FIELDS` are derived from it.
 """
 
 from __future__ import annotations
@@ -56,7 +64,8 @@ from typing import Any
 from fmat_jax.models import default_model_config, w8pt_head
 from fmat_jax.models.e2e import COARSE_READOUTS
 
-__all__ = ["InferenceOptions", "INFERENCE_FIELDS", "SUBPIX_DEFAULTS", "KEYPOINT_DEFAULTS", "MATCHER_FIELDS",
+__all__ = ["InferenceOptions", "INFERENCE_FIELDS", "SUBPIX_DEFAULTS", "KEYPOINT_DEFAULTS", "ROLL_SEARCH_DEFAULTS",
+           "MATCHER_FIELDS",
            "MODEL_FIELDS", "parse_overrides", "head_fields"]
 
 #: the E2E matcher's fields that can change after training (no parameter depends on them)
@@ -98,6 +107,9 @@ class InferenceOptions:
     subpix_min_sv_ratio: float = 0.0
     # the learned refiner instead of the ZNCC search ("": ZNCC when subpix_radius > 0)
     subpix_refiner: str = ""
+    # the search over in-plane rotations of image 2 (roll_search_deg 0: off)
+    roll_search_deg: float = 0.0
+    roll_search_steps: int = 1
 
     def __post_init__(self):
         for name, value in _validated({f.name: getattr(self, f.name) for f in dataclasses.fields(self)},
@@ -141,6 +153,15 @@ class InferenceOptions:
         return {name: getattr(self, name) for name in MODEL_FIELDS if getattr(self, name) is not None}
 
     @property
+    def roll_angles(self) -> tuple[float, ...]:
+        """The rotations of image 2 the estimate is run with (degrees), the smallest first: ``(0.0,)`` when the
+        roll search is off, else ``roll_search_deg · k / roll_search_steps`` for ``k = 0, -1, 1, …, -steps, steps``."""
+        if self.roll_search_deg == 0:
+            return (0.0,)
+        n = self.roll_search_steps
+        return (0.0,) + tuple(self.roll_search_deg * s * k / n for k in range(1, n + 1) for s in (-1, 1))
+
+    @property
     def refines(self) -> bool:
         """Whether the matches are refined on the images (``subpix_radius > 0`` or a ``subpix_refiner``)."""
         return self.subpix_radius > 0 or bool(self.subpix_refiner)
@@ -158,6 +179,9 @@ class InferenceOptions:
             raise ValueError(f"{where}: subpix_radius / subpix_refiner: refinement needs a model with matches and "
                              f"the w8pt head (e2e with head='w8pt', sift_pointcn), got {name!r} with "
                              f"head={model_cfg.get('head', None)!r}")
+        if self.roll_search_deg > 0 and name not in ("e2e", "sift_pointcn"):
+            raise ValueError(f"{where}: roll_search_deg: the roll search scores each rotation by the inliers of its "
+                             f"matches; a {name!r} model has none (e2e and sift_pointcn have)")
         stride = self.keypoint_stride
         if stride == 0:
             return
@@ -212,6 +236,9 @@ _SPEC: dict[str, tuple[str, Any, str]] = {
                        "check)"),
     "guide_band_px": ("float", lambda v: v >= 0, "a distance >= 0 in model-input pixels (0: no guided second "
                       "pass)"),
+    "roll_search_deg": ("float", lambda v: 0 <= v < 180, "degrees in [0, 180) (the largest rotation of image 2 "
+                        "tried; 0: no roll search)"),
+    "roll_search_steps": ("int", lambda v: 1 <= v <= 8, "an integer in [1, 8] (rotations tried on each side of 0)"),
 }
 
 
@@ -275,5 +302,7 @@ _DEFAULTS = {f.name: f.default for f in dataclasses.fields(InferenceOptions)}
 SUBPIX_DEFAULTS = {k: v for k, v in _DEFAULTS.items() if k.startswith("subpix_")}
 #: the keypoint grid's field and default
 KEYPOINT_DEFAULTS = {"keypoint_stride": _DEFAULTS["keypoint_stride"]}
-#: every field of :class:`InferenceOptions`: the model fields, the keypoint grid, the refinement
+#: the roll search's fields and defaults
+ROLL_SEARCH_DEFAULTS = {k: v for k, v in _DEFAULTS.items() if k.startswith("roll_search_")}
+#: every field of :class:`InferenceOptions`: the model fields, the keypoint grid, the refinement, the roll search
 INFERENCE_FIELDS = tuple(_DEFAULTS)

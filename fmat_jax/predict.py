@@ -22,13 +22,14 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import cv2
 import jax
 import ml_collections
 import numpy as np
 
 from fmat_jax import subpixel
 from fmat_jax.checkpoint import restore_for_inference
-from fmat_jax.data.npgeom import normalize_maxabs_np, resize_matrix_np, transform_points_np
+from fmat_jax.data.npgeom import normalize_maxabs_np, resize_matrix_np, sampson_sq_np, transform_points_np
 from fmat_jax.inference import (
     INFERENCE_FIELDS,
     KEYPOINT_DEFAULTS,
@@ -42,8 +43,8 @@ from fmat_jax.models.e2e import CELL
 
 # INFERENCE_FIELDS, SUBPIX_DEFAULTS, KEYPOINT_DEFAULTS and parse_overrides: fmat_jax.inference's, named here too
 __all__ = ["Predictor", "load_predictor", "preprocess_image", "gray_image", "InferenceOptions", "INFERENCE_FIELDS",
-           "SUBPIX_DEFAULTS", "KEYPOINT_DEFAULTS", "keypoint_grid", "parse_overrides", "effective_matches",
-           "MIN_EFFECTIVE_MATCHES"]
+           "SUBPIX_DEFAULTS", "KEYPOINT_DEFAULTS", "keypoint_grid", "rotate_about_centre", "parse_overrides",
+           "effective_matches", "MIN_EFFECTIVE_MATCHES"]
 
 log = logging.getLogger(__name__)
 
@@ -235,8 +236,53 @@ class Predictor:
             raise ValueError(f"predict_batch: {len(imgs1)} first images but {len(imgs2)} second images")
         if len(imgs1) == 0:
             raise ValueError("predict_batch: no image pairs given")
-        inputs, S1, S2 = self.prepare(imgs1, imgs2)
-        return np.stack([r["F"] for r in self.run(inputs, S1, S2, imgs1, imgs2)])
+        return np.stack([r["F"] for r in self.run_images(imgs1, imgs2)])
+
+    def run_images(self, imgs1: Sequence[Any], imgs2: Sequence[Any]) -> list[dict[str, np.ndarray]]:
+        """:meth:`run` on a list of pairs (:meth:`prepare` first), or with the options' roll search
+        (``roll_search_deg > 0``) once per rotation of image 2 in ``options.roll_angles``, each pair keeping
+        the rotation whose estimate has the most inlier matches (:meth:`roll_support`), mapped back to the
+        images given (``F = Hᵀ F'``, ``pts2 = H⁻¹ pts2'``, ``H`` the rotation about image 2's centre); its
+        result then carries ``roll_deg`` and ``roll_support`` (the inlier count) too."""
+        angles = self.options.roll_angles
+        if len(angles) == 1:
+            inputs, S1, S2 = self.prepare(imgs1, imgs2)
+            return self.run(inputs, S1, S2, imgs1, imgs2)
+        best: list[tuple[int, float, dict] | None] = [None] * len(imgs1)
+        for angle in angles:
+            rolled = [rotate_about_centre(gray_image(b, f"img2[{i}]"), angle) for i, b in enumerate(imgs2)]
+            r2 = [img for img, _ in rolled]
+            inputs, S1, S2 = self.prepare(imgs1, r2)
+            out = self.forward_passes(inputs, S1, S2, imgs1, r2)
+            for i, (_, H) in enumerate(rolled):
+                res = self.estimate(out, i, S1[i], S2[i], imgs1[i], r2[i])
+                support = self.roll_support(res, S2[i])
+                if best[i] is None or support > best[i][0]:  # ties keep the smaller rotation (tried first)
+                    res["F"] = normalize_maxabs_np(H.T @ np.asarray(res["F"], np.float64))
+                    res["pts2"] = transform_points_np(np.linalg.inv(H), res["pts2"])
+                    best[i] = (support, angle, res)
+        results = []
+        for i, (support, angle, res) in enumerate(best):
+            n = effective_matches(res["weights"])
+            if n < MIN_EFFECTIVE_MATCHES:
+                log.warning("pair %d: the F estimate rests on %.1f effective weighted matches (fewer than %g, "
+                            "the eight-point minimum): it is not meaningful", i, n, MIN_EFFECTIVE_MATCHES)
+            results.append({**res, "roll_deg": float(angle), "roll_support": int(support)})
+        return results
+
+    def roll_support(self, res: Mapping[str, np.ndarray], S2: np.ndarray) -> int:
+        """How many of an estimate's weighted matches (``res``: :meth:`estimate`'s, weight > 0) are inliers of
+        its F: Sampson distance (H&Z eq. 11.9) under the F head's threshold in image pixels (the refinement's
+        ``subpix_threshold_px`` when it sets one, else the model's ``consensus_threshold_px`` times the resize
+        of image 2, ``S2``)."""
+        if self.options.refines and self.options.subpix_threshold_px > 0:
+            tau = self.options.subpix_threshold_px
+        else:
+            tau = float(self.config.model.get("consensus_threshold_px", 2.0)) * _resize_scale(S2)
+        keep = (np.asarray(res["weights"]) > 0) & np.all(np.isfinite(res["pts1"]), 1) & np.all(
+            np.isfinite(res["pts2"]), 1)
+        d2 = sampson_sq_np(np.asarray(res["F"], np.float64), res["pts1"][keep], res["pts2"][keep])
+        return int(np.sum(d2 < tau * tau))
 
     @property
     def guided(self) -> bool:
@@ -282,8 +328,7 @@ class Predictor:
         :func:`effective_matches` of those weights) and ``degenerate`` (bool: fewer than
         :data:`MIN_EFFECTIVE_MATCHES`, the estimate is not meaningful; also logged).
         """
-        inputs, S1, S2 = self.prepare([img1], [img2])
-        res = self.run(inputs, S1, S2, [img1], [img2])[0]
+        res = self.run_images([img1], [img2])[0]
         if "weights" in res:
             res["effective_matches"] = effective_matches(res["weights"])
             res["degenerate"] = res["effective_matches"] < MIN_EFFECTIVE_MATCHES
@@ -400,6 +445,21 @@ def load_predictor(path: str | Path, which: str = "auto", image_size: Any = None
 def _resize_scale(S: np.ndarray) -> float:
     """Image pixels per model-input pixel of the resize ``S`` (image → input), its area's square root."""
     return float(np.sqrt(abs(np.linalg.det(np.linalg.inv(S)[:2, :2]))))
+
+
+def rotate_about_centre(img: np.ndarray, angle_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(rotated, H)``: a 2-D image rotated by ``angle_deg`` about its centre (positive: clockwise as
+    shown, x right, y down), the same size and dtype, bilinear, zeros outside; ``H`` ``(3, 3)`` maps
+    its pixels to the rotated image's (``x' = H x``). 0 returns the image itself and the identity."""
+    if float(angle_deg) == 0.0:
+        return img, np.eye(3)
+    h, w = img.shape[:2]
+    a = np.deg2rad(float(angle_deg))
+    C = np.array([[1.0, 0.0, (w - 1) / 2.0], [0.0, 1.0, (h - 1) / 2.0], [0.0, 0.0, 1.0]])
+    Rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    H = C @ Rz @ np.linalg.inv(C)
+    out = cv2.warpPerspective(img, H, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return out, H
 
 
 def keypoint_grid(height: int, width: int, stride: int) -> np.ndarray:

@@ -16,6 +16,7 @@ from fmat_jax.inference import (
     KEYPOINT_DEFAULTS,
     MATCHER_FIELDS,
     MODEL_FIELDS,
+    ROLL_SEARCH_DEFAULTS,
     SUBPIX_DEFAULTS,
     InferenceOptions,
     parse_overrides,
@@ -30,7 +31,9 @@ def test_defaults_are_the_documented_ones():
     assert KEYPOINT_DEFAULTS == {"keypoint_stride": 0}
     assert MATCHER_FIELDS == ("coarse_readout", "cycle_check_px", "guide_band_px")
     assert MODEL_FIELDS == w8pt_head.W8PT_HEAD_FIELDS + MATCHER_FIELDS
-    assert INFERENCE_FIELDS == MODEL_FIELDS + ("keypoint_stride",) + tuple(SUBPIX_DEFAULTS)
+    assert ROLL_SEARCH_DEFAULTS == {"roll_search_deg": 0.0, "roll_search_steps": 1}
+    assert INFERENCE_FIELDS == MODEL_FIELDS + ("keypoint_stride",) + tuple(SUBPIX_DEFAULTS) + tuple(
+        ROLL_SEARCH_DEFAULTS)
     opts = InferenceOptions()
     assert {k: getattr(opts, k) for k in SUBPIX_DEFAULTS} == SUBPIX_DEFAULTS
     assert opts.keypoint_stride == 0 and not opts.refines
@@ -159,6 +162,35 @@ def test_check_model():
         InferenceOptions(keypoint_stride=4).check_model(_model_cfg("sift_pointcn"), (64, 96))
     with pytest.raises(ValueError, match="keypoint_stride: 65 leaves fewer than one keypoint.*expected at most 64"):
         InferenceOptions(keypoint_stride=65).check_model(e2e, (64, 96))
+
+
+def test_roll_angles_smallest_first():
+    assert InferenceOptions().roll_angles == (0.0,)
+    assert InferenceOptions(roll_search_deg=0.0, roll_search_steps=3).roll_angles == (0.0,)
+    assert InferenceOptions(roll_search_deg=20).roll_angles == (0.0, -20.0, 20.0)
+    assert InferenceOptions(roll_search_deg=30, roll_search_steps=2).roll_angles == (0.0, -15.0, 15.0, -30.0, 30.0)
+    assert InferenceOptions.parse("roll_search_deg=20&roll_search_steps=2").as_overrides() == {
+        "roll_search_deg": 20.0, "roll_search_steps": 2}
+
+
+@pytest.mark.parametrize("values, match", [
+    ({"roll_search_deg": -1.0}, r"roll_search_deg: expected degrees in \[0, 180\)"),
+    ({"roll_search_deg": 180.0}, r"roll_search_deg: expected degrees in \[0, 180\)"),
+    ({"roll_search_deg": float("nan")}, "roll_search_deg"),
+    ({"roll_search_steps": 0}, r"roll_search_steps: expected an integer in \[1, 8\]"),
+    ({"roll_search_steps": 9}, "roll_search_steps"),
+    ({"roll_search_steps": 1.5}, "roll_search_steps"),
+])
+def test_bad_roll_search_values_raise(values, match):
+    with pytest.raises(ValueError, match=match):
+        InferenceOptions.from_overrides(values, "o")
+
+
+def test_roll_search_needs_a_model_with_matches():
+    InferenceOptions(roll_search_deg=20).check_model(_model_cfg("e2e"), (64, 96))
+    InferenceOptions(roll_search_deg=20).check_model(_model_cfg("sift_pointcn"), (64, 96))
+    with pytest.raises(ValueError, match="^w: roll_search_deg: the roll search scores each rotation by the inliers"):
+        InferenceOptions(roll_search_deg=20).check_model(_model_cfg("deepf"), (64, 96), "w")
 
 
 def test_head_fields_fill_what_an_old_config_lacks():

@@ -132,6 +132,29 @@ class TestSymmetricEpipolarSq:
         assert np.all(np.isfinite(d)) and np.all(d == 0)
 
 
+class TestSampsonSq:
+    def test_matches_metrics_and_hand_computed(self):
+        rng = np.random.default_rng(7)
+        K1, K2, R, t = random_camera_pair(rng)
+        p1, p2, _ = project_scene(rng, K1, K2, R, t, n=40, noise=0.7)
+        F = fundamental_from_pose(K1, K2, R, t)
+        d = N.sampson_sq_np(F, p1, p2)
+        assert d.shape == (40,) and d.dtype == np.float64
+        from fmat_jax import metrics
+
+        np.testing.assert_allclose(d, np.asarray(metrics.sampson_distance_sq(F, p1, p2)), rtol=1e-9)
+        np.testing.assert_allclose(N.sampson_sq_np(-250.0 * F, p1, p2), d, rtol=1e-10)  # scale, sign
+        # r²/(a + b) against r²(1/a + 1/b): at most a quarter of the symmetric distance, a quarter when a = b
+        sym = N.symmetric_epipolar_sq(F, p1, p2)
+        assert np.all(d <= sym / 4 * (1 + 1e-9)) and np.median(d / sym) > 0.2
+        Fr = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # rectified: y1 = y2
+        np.testing.assert_allclose(N.sampson_sq_np(Fr, np.array([[3.0, 2.0]]), np.array([[1.0, 5.0]])), [9.0 / 2])
+
+    def test_degenerate_and_empty_are_finite(self):
+        assert np.all(N.sampson_sq_np(np.zeros((3, 3)), np.zeros((2, 2)), np.ones((2, 2))) == 0)
+        assert N.sampson_sq_np(np.eye(3), np.zeros((0, 2)), np.zeros((0, 2))).shape == (0,)
+
+
 class TestResize:
     def test_resize_matrix_and_points(self):
         S = N.resize_matrix_np((640, 480), (320, 120))

@@ -10,12 +10,12 @@ import pytest
 from conftest import make_tiny_config
 from fmat_jax.checkpoint import CheckpointStore, restore_for_inference
 from fmat_jax.data.examples import load_native
-from fmat_jax.data.npgeom import fundamental_from_pose_np, symmetric_epipolar_sq, transform_points_np
+from fmat_jax.data.npgeom import fundamental_from_pose_np, sampson_sq_np, symmetric_epipolar_sq, transform_points_np
 from fmat_jax.data.sources import load_splits
 from fmat_jax.data.synthetic import pair_geometry
 from fmat_jax.inference import SUBPIX_DEFAULTS, InferenceOptions
 from fmat_jax.models import build_model
-from fmat_jax.predict import Predictor, load_predictor, preprocess_image
+from fmat_jax.predict import Predictor, gray_image, load_predictor, preprocess_image, rotate_about_centre
 
 
 @pytest.fixture(scope="module")
@@ -648,3 +648,50 @@ def test_keypoint_stride_needs_the_w8pt_head(tmp_path, tiny_cache):
     with pytest.raises(ValueError, match="keypoint_stride: a keypoint grid needs the e2e model with the w8pt head"):
         load_predictor(tmp_path, overrides={"keypoint_stride": 4})
     load_predictor(tmp_path, overrides={"keypoint_stride": 0})  # the own grid: fine
+
+
+def test_rotate_about_centre_moves_pixels_by_its_homography():
+    img = np.zeros((60, 80), np.float32)
+    img[10, 20] = 1.0  # (x, y) = (20, 10)
+    same, eye = rotate_about_centre(img, 0.0)
+    assert same is img and np.array_equal(eye, np.eye(3))
+    for angle in (15.0, -30.0):
+        out, H = rotate_about_centre(img, angle)
+        assert out.shape == img.shape and out.dtype == img.dtype
+        x, y, w = H @ [20.0, 10.0, 1.0]
+        yy, xx = np.unravel_index(np.argmax(out), out.shape)
+        assert abs(xx - x / w) <= 1 and abs(yy - y / w) <= 1
+        np.testing.assert_allclose(H @ [39.5, 29.5, 1.0], [39.5, 29.5, 1.0], atol=1e-9)  # the centre stays
+        assert np.isclose(np.degrees(np.arctan2(H[1, 0], H[0, 0])), angle)
+
+
+def test_roll_search_keeps_the_rotation_with_the_most_inliers(trained_run, test_pair):
+    """``roll_search_deg``: each rotation of image 2 is the plain estimate on the rotated image, mapped back
+    (``F = Hᵀ F'``, ``pts2 = H⁻¹ pts2'``); the pair keeps the one with the most inliers (``roll_support``),
+    and ``predict`` returns the same F; the network compiles once."""
+    workdir, _ = trained_run
+    img1, img2 = test_pair["image1"], test_pair["image2"]
+    head = {"consensus_hypotheses": 16, "consensus_top": 2, "consensus_refine_iters": 1, "consensus_threshold_px": 3}
+    plain = load_predictor(workdir, overrides=head)
+    rs = load_predictor(workdir, overrides={**head, "roll_search_deg": 20, "roll_search_steps": 2})
+    res = rs.predict_with_matches(img1, img2)
+    assert rs.compiled_sizes() == 1
+    _, _, S2 = _inputs(rs, img1, img2)
+    want = {}
+    for angle in (0.0, -10.0, 10.0, -20.0, 20.0):
+        rotated, H = rotate_about_centre(gray_image(img2), angle)
+        r = plain.predict_with_matches(img1, rotated)
+        want[angle] = (rs.roll_support(r, S2), H, r)
+    best = max(want, key=lambda a: (want[a][0], -abs(a)))
+    support, H, r = want[best]
+    assert res["roll_deg"] == best and res["roll_support"] == support == max(v[0] for v in want.values())
+    Fw = H.T @ r["F"]
+    np.testing.assert_allclose(res["F"], Fw / np.abs(Fw).max(), rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(res["pts2"], transform_points_np(np.linalg.inv(H), r["pts2"]), atol=1e-6)
+    np.testing.assert_array_equal(res["pts1"], r["pts1"])
+    np.testing.assert_array_equal(res["weights"], r["weights"])
+    np.testing.assert_array_equal(rs.predict(img1, img2), res["F"])
+    # roll_support counts the weighted matches within the head's threshold (3 model px times the resize)
+    tau = 3.0 * np.sqrt(abs(np.linalg.det(S2[:2, :2]))) ** -1
+    d2 = sampson_sq_np(res["F"], res["pts1"], res["pts2"])
+    assert res["roll_support"] == int(np.sum((res["weights"] > 0) & (d2 < tau**2)))

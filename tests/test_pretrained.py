@@ -82,6 +82,15 @@ def test_cli_text_json_and_draw(tmp_path):
     assert F.shape == (3, 3) and rec["weighted_matches"] >= 0 and rec["time_ms"] > 0
 
 
+def test_cli_reports_the_roll_search_choice(tmp_path, capsys):
+    a, b = _pair(tmp_path)
+    assert cli.main(["estimate", str(a), str(b), "--json", "--overrides", "roll_search_deg=20"]) == 0
+    rec = json.loads(capsys.readouterr().out)
+    assert rec["roll_deg"] in (0.0, -20.0, 20.0) and np.asarray(rec["F"]).shape == (3, 3)
+    assert cli.main(["estimate", str(a), str(b)]) == 0
+    assert "roll search" not in capsys.readouterr().out  # off unless asked for
+
+
 def test_cli_errors_exit_2(tmp_path, capsys):
     a, _ = _pair(tmp_path)
     assert cli.main(["estimate", str(a), str(tmp_path / "missing.png")]) == 2

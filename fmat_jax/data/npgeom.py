@@ -23,6 +23,7 @@ __all__ = [
     "enforce_rank2_np",
     "FUNDAMENTAL_NORMALIZATIONS",
     "fundamental_from_pose_np",
+    "sampson_sq_np",
     "fundamental_from_projections_np",
     "symmetric_epipolar_sq",
     "resize_matrix_np",
@@ -144,6 +145,26 @@ def symmetric_epipolar_sq(F: np.ndarray, pts1: np.ndarray, pts2: np.ndarray) -> 
     tiny = 1e-300
     return r**2 * (1.0 / np.maximum(l2[:, 0] ** 2 + l2[:, 1] ** 2, tiny)
                    + 1.0 / np.maximum(l1[:, 0] ** 2 + l1[:, 1] ** 2, tiny))
+
+
+def sampson_sq_np(F: np.ndarray, pts1: np.ndarray, pts2: np.ndarray) -> np.ndarray:
+    """Squared Sampson distance per point, px² (float64; ``metrics.sampson_distance_sq`` in numpy).
+
+    ``r² / (l2₀² + l2₁² + l1₀² + l1₁²)`` with ``r = x2ᵀ F x1``, ``l2 = F x1``, ``l1 = Fᵀ x2``
+    (H&Z eq. 11.9, the first-order geometric error). Invariant to the scale and sign of F.
+
+    Args:
+      F: ``(3, 3)``; pts1, pts2: ``(N, 2)``.
+    Returns:
+      ``(N,)``.
+    """
+    F = np.asarray(F, np.float64)
+    x1 = np.concatenate([np.asarray(pts1, np.float64).reshape(-1, 2), np.ones((len(pts1), 1))], axis=1)
+    x2 = np.concatenate([np.asarray(pts2, np.float64).reshape(-1, 2), np.ones((len(pts2), 1))], axis=1)
+    l2 = x1 @ F.T
+    l1 = x2 @ F
+    r = np.sum(x2 * l2, axis=1)
+    return r**2 / np.maximum(l2[:, 0] ** 2 + l2[:, 1] ** 2 + l1[:, 0] ** 2 + l1[:, 1] ** 2, 1e-300)
 
 
 def resize_matrix_np(size_from: Sequence[float], size_to: Sequence[float]) -> np.ndarray:
