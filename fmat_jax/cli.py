@@ -82,12 +82,12 @@ def weighted_matches(result: dict[str, np.ndarray]) -> int:
     return 0 if w is None else int(np.count_nonzero(np.asarray(w) > 0))
 
 
-def _load(model: str, overrides: str):
+def _load(model: str, overrides: str, profile: str | None = None):
     from fmat_jax.inference import parse_overrides
     from fmat_jax.predict import load_predictor
 
     try:
-        return load_predictor(model, overrides=parse_overrides(overrides, "--overrides") or None)
+        return load_predictor(model, overrides=parse_overrides(overrides, "--overrides") or None, profile=profile)
     except (ValueError, FileNotFoundError) as e:
         raise UsageError(str(e)) from None
 
@@ -166,7 +166,9 @@ def _cmd_models(args: argparse.Namespace) -> int:
         c = pretrained.card(n)
         size = pretrained.size_bytes(n) / 1e6
         print(f"{n:<{width}}  {size:5.1f} MB  {c.get('summary', '')}  [licence: {c.get('license', 'unknown')}]")
-    print("\nfmat models --json prints every card; fmat estimate IMG1 IMG2 --model NAME uses one.")
+        if c.get("profiles"):
+            print(f"{'':<{width}}  profiles (--profile): {', '.join(sorted(c['profiles']))}")
+    print("\nfmat models --json prints every card; fmat estimate IMG1 IMG2 --model NAME [--profile P] uses one.")
     return 0
 
 
@@ -243,7 +245,7 @@ def _cmd_estimate(args: argparse.Namespace) -> int:
     if not args.pairs:  # read the images before the (slower) model load, so a typo fails at once
         img1, img2 = _read_image(args.images[0]), _read_image(args.images[1])
     t = time.perf_counter()
-    predictor = _load(args.model, args.overrides)
+    predictor = _load(args.model, args.overrides, args.profile)
     load_s = time.perf_counter() - t
     if args.pairs:
         return _cmd_pairs(args, predictor)
@@ -274,7 +276,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--model", default="quickstart",
                    help="a shipped model (fmat models) or a run directory of train.py (default: quickstart)")
     e.add_argument("--overrides", default="", help="inference options 'field=value&...' "
-                   "(fmat_jax.inference.INFERENCE_FIELDS), over the model card's defaults")
+                   "(fmat_jax.inference.INFERENCE_FIELDS), over the model card's defaults and --profile")
+    e.add_argument("--profile", default=None, help="a named option set of the shipped model's card (fmat models "
+                   "lists them, e.g. 'refined': the learned refiner's settings)")
     e.add_argument("--draw", metavar="PNG", help="write the epipolar-line picture of the pair here")
     e.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     e.add_argument("--pairs", metavar="LIST", help="a file of pairs, one 'image1 image2' per line")

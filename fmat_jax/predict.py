@@ -10,8 +10,8 @@ training (``cv2.INTER_AREA`` to the model input); the network runs in one jitted
 the fixed model input, so it compiles once whatever the image sizes are; the estimate is mapped
 back to the pixels of the images given (``F = S2ᵀ F' S1``) and max-abs normalized. How the network
 runs (its F head's parameter-free fields, the matcher's read-out and checks, an epipolar-guided second
-pass, the keypoint grid, the sub-pixel refinement of :func:`fmat_jax.subpixel.reestimate`) is an
-:class:`fmat_jax.inference.InferenceOptions`.
+pass, the keypoint grid, the sub-pixel refinement of :func:`fmat_jax.subpixel.reestimate`, a search over
+rotations of image 2, :meth:`Predictor.run_images`) is an :class:`fmat_jax.inference.InferenceOptions`.
 """
 
 from __future__ import annotations
@@ -384,7 +384,8 @@ def parse_image_size(value: Any, name: str = "image_size") -> tuple[int, int]:
 
 
 def load_predictor(path: str | Path, which: str = "auto", image_size: Any = None,
-                   overrides: Mapping[str, Any] | InferenceOptions | None = None) -> Predictor:
+                   overrides: Mapping[str, Any] | InferenceOptions | None = None, profile: str | None = None
+                   ) -> Predictor:
     """Restore a run, or a model shipped with the package, for inference (no optimizer state needed).
 
     Args:
@@ -403,20 +404,28 @@ def load_predictor(path: str | Path, which: str = "auto", image_size: Any = None
         the test-time sub-pixel refinement of :data:`SUBPIX_DEFAULTS` (e.g. ``{"subpix_radius": 5}``);
         or an :class:`~fmat_jax.inference.InferenceOptions`: the whole set of options (a shipped
         model's card options are not put under it).
+      profile: a named option set of a shipped model's card (``fmat_jax.pretrained.profile``, e.g.
+        ``"refined"``), between the card's defaults and ``overrides`` (a dict).
     Raises:
       FileNotFoundError: the path does not exist or holds no checkpoint.
-      ValueError: not a checkpoint nor a shipped model's name (the message lists the shipped ones),
+      ValueError: not a checkpoint nor a shipped model's name (the message lists the shipped ones), a
+        ``profile`` its card lacks, given for a run directory or with an ``InferenceOptions``,
         its parameters do not fit the model of its config, a bad ``image_size``, or an
         ``image_size`` that the model's parameters cannot run at, bad ``overrides`` or ones the
         model cannot run (:class:`~fmat_jax.inference.InferenceOptions`).
     """
     from fmat_jax import pretrained
 
+    if profile is not None and isinstance(overrides, InferenceOptions):
+        raise ValueError(f"{path}: profile {profile!r} with a complete InferenceOptions: give the overrides as a dict")
     if isinstance(path, str) and pretrained.is_name(path):
         name = path
         path = pretrained.path(name)  # ValueError listing the shipped models
         if not isinstance(overrides, InferenceOptions):
-            overrides = {**pretrained.card(name).get("inference", {}), **dict(overrides or {})}
+            chosen = pretrained.profile(name, profile) if profile is not None else {}
+            overrides = {**pretrained.card(name).get("inference", {}), **chosen, **dict(overrides or {})}
+    elif profile is not None:
+        raise ValueError(f"{path}: profile {profile!r}: profiles belong to shipped models' cards, not to run folders")
     params, meta = restore_for_inference(path, which=which)
     if "config" not in meta:
         raise ValueError(f"{path}: checkpoint metadata has no 'config'; was it written by fmat_jax.train_lib?")

@@ -39,7 +39,22 @@ def read_card(path: Path) -> dict:
     missing = [k for k in _REQUIRED if k not in card]
     if missing:
         raise ValueError(f"{path}: the card needs {', '.join(missing)} (fields: {', '.join(_REQUIRED)})")
+    check_profiles(card, str(path))
     return card
+
+
+def check_profiles(card: dict, where: str) -> None:
+    """``ValueError`` naming ``where`` unless the card's ``profiles`` map bare names to valid inference options
+    (``fmat_jax.inference.InferenceOptions``, over the card's ``inference``)."""
+    from fmat_jax.inference import InferenceOptions
+
+    profiles = card.get("profiles", {})
+    if not isinstance(profiles, dict):
+        raise ValueError(f"{where}: profiles: expected an object of name -> options, got {type(profiles).__name__}")
+    for name, opts in profiles.items():
+        if not name.replace("_", "").isalnum() or not isinstance(opts, dict):
+            raise ValueError(f"{where}: profiles: expected a bare name and an object of options, got {name!r}")
+        InferenceOptions.from_overrides({**card.get("inference", {}), **opts}, f"{where}: profile {name!r}")
 
 
 def result_rows(spec: str) -> tuple[str, dict]:
@@ -80,6 +95,9 @@ def card_markdown(name: str, card: dict) -> str:
              f"- **Recipe**: {card['recipe']}",
              f"- **Inference defaults**: `{json.dumps(card.get('inference', {}))}`"
              + (f" ({card['inference_note']})" if card.get("inference_note") else ""),
+             *(["- **Profiles** (`fmat estimate --profile NAME`, `load_predictor(name, profile=NAME)`; over the "
+                "defaults): " + "; ".join(f"`{k}`: `{json.dumps(v)}`" for k, v in card["profiles"].items())]
+               if card.get("profiles") else []),
              f"- **Checkpoint**: step {card.get('step')}; validation during training ("
              + ("model-input pixels, the trained head" if card.get("input_size") else "the images' pixels")
              + f"): {json.dumps(card.get('val_metrics', {}))}",
@@ -139,6 +157,7 @@ def main(argv: list[str] | None = None) -> int:
                 raise ValueError(f"{target} is not a shipped model; give the run directory to export it")
             tmp = None
             card = json.loads((target / "card.json").read_text())
+            check_profiles(card, str(target / "card.json"))
         commands = dict(c.partition("=")[::2] for c in args.results_command)
         for spec in args.results:
             test_set, rows = result_rows(spec)

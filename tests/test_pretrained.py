@@ -101,6 +101,8 @@ def test_cli_errors_exit_2(tmp_path, capsys):
     assert cli.main(["estimate", str(a), str(a), "--model", "nope"]) == 2
     assert "unknown pretrained model 'nope'" in capsys.readouterr().err
     assert cli.main(["estimate", str(a)]) == 2
+    assert cli.main(["estimate", str(a), str(a), "--model", "tum_fine", "--profile", "nope"]) == 2
+    assert "tum_fine: no profile 'nope' in its card" in capsys.readouterr().err
     assert cli.main(["estimate", "--pairs", str(tmp_path / "none.txt"), "--out", str(tmp_path / "o.jsonl")]) == 2
     assert "none.txt: no such pair list" in capsys.readouterr().err
 
@@ -132,11 +134,58 @@ def test_cli_pairs_resumable_and_bad_pairs_skipped(tmp_path, capsys):
     assert f"{lst}:1: expected two image paths" in capsys.readouterr().err
 
 
+def test_card_profiles_are_valid_options_of_shipped_refiners():
+    from fmat_jax.inference import InferenceOptions
+
+    seen = 0
+    for n in pretrained.names():
+        c = pretrained.card(n)
+        for which, opts in c.get("profiles", {}).items():
+            o = InferenceOptions.from_overrides({**c.get("inference", {}), **opts}, f"{n}: {which}")
+            assert o.subpix_refiner == "" or o.subpix_refiner in pretrained.names()
+            assert pretrained.profile(n, which) == opts
+            seen += 1
+    assert seen >= 4  # kitti_fine, kitti_cross: refined; tum_fine: refined, refined_roll
+
+
+def test_the_tables_refiner_rows_run_the_cards_profiles():
+    """The evaluation tables' refiner rows (configs/table_*_real.py) and the cards' profiles are one setting."""
+    from configs import table_kitti_real, table_tum_real
+
+    assert pretrained.profile("kitti_fine", "refined") == pretrained.profile("kitti_cross", "refined") == \
+        table_kitti_real.REFINER
+    assert pretrained.profile("tum_fine", "refined") == table_tum_real.REFINER
+    rows = {e["name"]: e for e in table_tum_real.get_config().eval.checkpoints}
+    roll = rows["e2e_tum_real_fine_kp4+cons+refiner+roll"]
+    assert pretrained.profile("tum_fine", "refined_roll") == dict(roll["options"])
+
+
+def test_profile_runs_between_the_card_defaults_and_the_overrides(tmp_path):
+    p = load_predictor("tum_fine", profile="refined_roll")
+    card = pretrained.card("tum_fine")
+    assert p.options.keypoint_stride == card["inference"]["keypoint_stride"]  # the card's default, kept
+    assert p.options.subpix_refiner == "tum_refiner" and p.options.roll_search_deg == 20.0
+    q = load_predictor("tum_fine", profile="refined_roll", overrides={"roll_search_deg": 10})
+    assert q.options.roll_search_deg == 10.0 and q.options.subpix_refiner == "tum_refiner"
+    with pytest.raises(ValueError,
+                       match=r"tum_fine: no profile 'nope' in its card \(its profiles: refined, refined_roll\)"):
+        load_predictor("tum_fine", profile="nope")
+    with pytest.raises(ValueError, match="quickstart: no profile 'refined' in its card \\(its profiles: none\\)"):
+        load_predictor("quickstart", profile="refined")
+    with pytest.raises(ValueError, match="profiles belong to shipped models' cards, not to run folders"):
+        load_predictor(str(pretrained.path("tum_fine")), profile="refined")
+    from fmat_jax.inference import InferenceOptions
+
+    with pytest.raises(ValueError, match="give the overrides as a dict"):
+        load_predictor("tum_fine", profile="refined", overrides=InferenceOptions())
+
+
 def test_cli_models_lists_cards(capsys):
     assert cli.main(["models"]) == 0
     text = capsys.readouterr().out
     for n in EXPECTED:
         assert n in text
+    assert "profiles (--profile): refined, refined_roll" in text
     assert cli.main(["models", "--json"]) == 0
     cards = json.loads(capsys.readouterr().out)
     assert EXPECTED <= set(cards) and all("summary" in c for c in cards.values())
@@ -190,6 +239,14 @@ def test_export_model_writes_a_loadable_model_with_its_card(tmp_path, tiny_cache
     assert export.main([str(run), "bad/name", "--card", str(card)]) == 2
     assert export.main(["tinymodel", "--results", f"t={results}:nope"]) == 2
     assert "no row 'nope'" in capsys.readouterr().err
+    # a card's profiles must be valid options over its defaults
+    card.write_text(json.dumps({**json.loads(card.read_text()), "profiles": {"fast": {"consensus_top": 0}}}))
+    assert export.main([str(run), "tinymodel", "--card", str(card)]) == 2
+    assert "profile 'fast': consensus_top: expected an integer >= 1" in capsys.readouterr().err
+    card.write_text(json.dumps({**json.loads(card.read_text()), "profiles": {"fast": {"consensus_top": 2}}}))
+    assert export.main([str(run), "tinymodel", "--card", str(card)]) == 0
+    assert load_predictor("tinymodel", profile="fast").config.model.consensus_top == 2
+    assert "`fast`: `{\"consensus_top\": 2}`" in (root / "tinymodel" / "README.md").read_text()
 
 
 def test_by_kind_splits_the_table(tmp_path, capsys):

@@ -7,8 +7,9 @@ Each model is a folder ``fmat_jax/pretrained/<name>/`` with
   :func:`fmat_jax.predict.load_predictor`;
 * ``card.json``: the model card — one-line ``summary``, ``training_data``, ``license``,
   ``input_size``, ``recipe``, the ``commands`` that trained and exported it, the ``inference``
-  options it runs with by default, and its measured ``results`` per test set (rows of the
-  evaluation tables, with the command and date that produced them);
+  options it runs with by default, optional named ``profiles`` (option sets over those defaults, chosen
+  on val, e.g. ``"refined"``: the learned refiner's settings; :func:`profile`), and its measured
+  ``results`` per test set (rows of the evaluation tables, with the command and date that produced them);
 * ``README.md``: the same card for people (written from ``card.json`` by ``scripts/export_model.py``).
 
 A card whose ``model`` is ``"refiner"`` (``kitti_refiner``, ``tum_refiner``) holds a learned refiner of
@@ -18,6 +19,7 @@ matches, not an F estimator: it runs as the ``subpix_refiner`` option of an E2E 
     from fmat_jax import pretrained
     pretrained.names()            # ['kitti', 'quickstart', ...]
     pretrained.card("kitti")      # the card as a dict
+    pretrained.profile("tum_fine", "refined_roll")   # a named option set of its card
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-__all__ = ["ROOT", "names", "path", "card", "is_name", "size_bytes"]
+__all__ = ["ROOT", "names", "path", "card", "is_name", "size_bytes", "profile"]
 
 #: the folder that holds the shipped models
 ROOT = Path(__file__).resolve().parent
@@ -75,6 +77,20 @@ def card(name: str) -> dict[str, Any]:
         return json.loads(f.read_text())
     except json.JSONDecodeError as e:
         raise ValueError(f"{f}: not valid JSON ({e})") from None
+
+
+def profile(name: str, which: str) -> dict[str, Any]:
+    """The options of the card's profile ``which`` (``card(name)["profiles"][which]``, fields of
+    ``fmat_jax.inference.INFERENCE_FIELDS``), to run over the card's ``inference`` defaults.
+
+    Raises:
+      ValueError: not a shipped model, or it has no such profile (the message lists its profiles).
+    """
+    profiles = card(name).get("profiles", {})
+    if which not in profiles:
+        have = ", ".join(sorted(profiles)) if profiles else "none"
+        raise ValueError(f"{name}: no profile {which!r} in its card (its profiles: {have})")
+    return dict(profiles[which])
 
 
 def size_bytes(name: str) -> int:
