@@ -22,13 +22,13 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import cv2
 import jax
 import ml_collections
 import numpy as np
 
 from fmat_jax import subpixel
 from fmat_jax.checkpoint import restore_for_inference
+from fmat_jax.data.examples import roll_image
 from fmat_jax.data.npgeom import normalize_maxabs_np, resize_matrix_np, sampson_sq_np, transform_points_np
 from fmat_jax.inference import (
     INFERENCE_FIELDS,
@@ -43,7 +43,7 @@ from fmat_jax.models.e2e import CELL
 
 # INFERENCE_FIELDS, SUBPIX_DEFAULTS, KEYPOINT_DEFAULTS and parse_overrides: fmat_jax.inference's, named here too
 __all__ = ["Predictor", "load_predictor", "preprocess_image", "gray_image", "InferenceOptions", "INFERENCE_FIELDS",
-           "SUBPIX_DEFAULTS", "KEYPOINT_DEFAULTS", "keypoint_grid", "rotate_about_centre", "parse_overrides",
+           "SUBPIX_DEFAULTS", "KEYPOINT_DEFAULTS", "keypoint_grid", "parse_overrides",
            "effective_matches", "MIN_EFFECTIVE_MATCHES"]
 
 log = logging.getLogger(__name__)
@@ -242,7 +242,8 @@ class Predictor:
         """:meth:`run` on a list of pairs (:meth:`prepare` first), or with the options' roll search
         (``roll_search_deg > 0``) once per rotation of image 2 in ``options.roll_angles``, each pair keeping
         the rotation whose estimate has the most inlier matches (:meth:`roll_support`), mapped back to the
-        images given (``F = Hᵀ F'``, ``pts2 = H⁻¹ pts2'``, ``H`` the rotation about image 2's centre); its
+        images given (``F = Hᵀ F'``, ``pts2 = H⁻¹ pts2'``, ``H`` the rotation about image 2's centre,
+        :func:`fmat_jax.data.examples.roll_image`); its
         result then carries ``roll_deg`` and ``roll_support`` (the inlier count) too."""
         angles = self.options.roll_angles
         if len(angles) == 1:
@@ -250,7 +251,7 @@ class Predictor:
             return self.run(inputs, S1, S2, imgs1, imgs2)
         best: list[tuple[int, float, dict] | None] = [None] * len(imgs1)
         for angle in angles:
-            rolled = [rotate_about_centre(gray_image(b, f"img2[{i}]"), angle) for i, b in enumerate(imgs2)]
+            rolled = [roll_image(gray_image(b, f"img2[{i}]"), angle) for i, b in enumerate(imgs2)]
             r2 = [img for img, _ in rolled]
             inputs, S1, S2 = self.prepare(imgs1, r2)
             out = self.forward_passes(inputs, S1, S2, imgs1, r2)
@@ -261,14 +262,9 @@ class Predictor:
                     res["F"] = normalize_maxabs_np(H.T @ np.asarray(res["F"], np.float64))
                     res["pts2"] = transform_points_np(np.linalg.inv(H), res["pts2"])
                     best[i] = (support, angle, res)
-        results = []
-        for i, (support, angle, res) in enumerate(best):
-            n = effective_matches(res["weights"])
-            if n < MIN_EFFECTIVE_MATCHES:
-                log.warning("pair %d: the F estimate rests on %.1f effective weighted matches (fewer than %g, "
-                            "the eight-point minimum): it is not meaningful", i, n, MIN_EFFECTIVE_MATCHES)
-            results.append({**res, "roll_deg": float(angle), "roll_support": int(support)})
-        return results
+        for i, (_, _, res) in enumerate(best):
+            _warn_if_degenerate(i, res["weights"])
+        return [{**res, "roll_deg": float(angle), "roll_support": int(support)} for support, angle, res in best]
 
     def roll_support(self, res: Mapping[str, np.ndarray], S2: np.ndarray) -> int:
         """How many of an estimate's weighted matches (``res``: :meth:`estimate`'s, weight > 0) are inliers of
@@ -359,10 +355,15 @@ class Predictor:
             return
         w = np.asarray(out.get("weights_final", out["weights"]))
         for i in range(w.shape[0]):
-            n = effective_matches(w[i])
-            if n < MIN_EFFECTIVE_MATCHES:
-                log.warning("pair %d: the F estimate rests on %.1f effective weighted matches (fewer than %g, "
-                            "the eight-point minimum): it is not meaningful", i, n, MIN_EFFECTIVE_MATCHES)
+            _warn_if_degenerate(i, w[i])
+
+
+def _warn_if_degenerate(i: int, weights: Any) -> None:
+    """Log pair ``i`` when its estimate rests on fewer than :data:`MIN_EFFECTIVE_MATCHES` effective weighted matches."""
+    n = effective_matches(weights)
+    if n < MIN_EFFECTIVE_MATCHES:
+        log.warning("pair %d: the F estimate rests on %.1f effective weighted matches (fewer than %g, "
+                    "the eight-point minimum): it is not meaningful", i, n, MIN_EFFECTIVE_MATCHES)
 
 
 def parse_image_size(value: Any, name: str = "image_size") -> tuple[int, int]:
@@ -454,21 +455,6 @@ def load_predictor(path: str | Path, which: str = "auto", image_size: Any = None
 def _resize_scale(S: np.ndarray) -> float:
     """Image pixels per model-input pixel of the resize ``S`` (image → input), its area's square root."""
     return float(np.sqrt(abs(np.linalg.det(np.linalg.inv(S)[:2, :2]))))
-
-
-def rotate_about_centre(img: np.ndarray, angle_deg: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(rotated, H)``: a 2-D image rotated by ``angle_deg`` about its centre (positive: clockwise as
-    shown, x right, y down), the same size and dtype, bilinear, zeros outside; ``H`` ``(3, 3)`` maps
-    its pixels to the rotated image's (``x' = H x``). 0 returns the image itself and the identity."""
-    if float(angle_deg) == 0.0:
-        return img, np.eye(3)
-    h, w = img.shape[:2]
-    a = np.deg2rad(float(angle_deg))
-    C = np.array([[1.0, 0.0, (w - 1) / 2.0], [0.0, 1.0, (h - 1) / 2.0], [0.0, 0.0, 1.0]])
-    Rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
-    H = C @ Rz @ np.linalg.inv(C)
-    out = cv2.warpPerspective(img, H, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    return out, H
 
 
 def keypoint_grid(height: int, width: int, stride: int) -> np.ndarray:

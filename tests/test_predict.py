@@ -9,13 +9,13 @@ import pytest
 
 from conftest import make_tiny_config
 from fmat_jax.checkpoint import CheckpointStore, restore_for_inference
-from fmat_jax.data.examples import load_native
+from fmat_jax.data.examples import load_native, roll_image
 from fmat_jax.data.npgeom import fundamental_from_pose_np, sampson_sq_np, symmetric_epipolar_sq, transform_points_np
 from fmat_jax.data.sources import load_splits
 from fmat_jax.data.synthetic import pair_geometry
 from fmat_jax.inference import SUBPIX_DEFAULTS, InferenceOptions
 from fmat_jax.models import build_model
-from fmat_jax.predict import Predictor, gray_image, load_predictor, preprocess_image, rotate_about_centre
+from fmat_jax.predict import Predictor, gray_image, load_predictor, preprocess_image
 
 
 @pytest.fixture(scope="module")
@@ -650,13 +650,13 @@ def test_keypoint_stride_needs_the_w8pt_head(tmp_path, tiny_cache):
     load_predictor(tmp_path, overrides={"keypoint_stride": 0})  # the own grid: fine
 
 
-def test_rotate_about_centre_moves_pixels_by_its_homography():
+def test_roll_image_about_the_centre_moves_pixels_by_its_homography():
     img = np.zeros((60, 80), np.float32)
     img[10, 20] = 1.0  # (x, y) = (20, 10)
-    same, eye = rotate_about_centre(img, 0.0)
+    same, eye = roll_image(img, 0.0)
     assert same is img and np.array_equal(eye, np.eye(3))
     for angle in (15.0, -30.0):
-        out, H = rotate_about_centre(img, angle)
+        out, H = roll_image(img, angle)
         assert out.shape == img.shape and out.dtype == img.dtype
         x, y, w = H @ [20.0, 10.0, 1.0]
         yy, xx = np.unravel_index(np.argmax(out), out.shape)
@@ -679,7 +679,7 @@ def test_roll_search_keeps_the_rotation_with_the_most_inliers(trained_run, test_
     _, _, S2 = _inputs(rs, img1, img2)
     want = {}
     for angle in (0.0, -10.0, 10.0, -20.0, 20.0):
-        rotated, H = rotate_about_centre(gray_image(img2), angle)
+        rotated, H = roll_image(gray_image(img2), angle)
         r = plain.predict_with_matches(img1, rotated)
         want[angle] = (rs.roll_support(r, S2), H, r)
     best = max(want, key=lambda a: (want[a][0], -abs(a)))

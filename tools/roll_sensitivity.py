@@ -4,10 +4,11 @@ Each pair of a manifest is evaluated as stored and with camera 2 rolled by each 
 degrees about its optical axis (:func:`fmat_jax.data.examples.roll_camera2` on the images as
 stored: image 2 warped by ``H = K2 Rz K2⁻¹``, ``F' = H⁻ᵀ F``, the GT points of image 2 mapped by
 ``H`` and those leaving the image dropped; an exact new pair). Every row sees the same rolled
-pairs: learned entries as eval.py writes them (``name=path?field=value&...``), classical rows by
-name (``sift_ransac``, ``sift_magsac``, ...). Metrics as the eval's (``fmat_jax.evaluation``,
-native pixels); per angle the M_ED median and mean, EA coverage and R@.05, so a row whose matcher
-is not rotation invariant shows it as a curve over the angle where SIFT's stays flat.
+pairs: learned entries as eval.py writes them (``name=path[@HxW][?field=value&...]``,
+``RunEntry.parse``), classical rows by name (``sift_ransac``, ``sift_magsac``, ...). Metrics as the
+eval's (``fmat_jax.evaluation``, native pixels); per angle the M_ED median and mean, EA coverage and
+R@.05, so a row whose matcher is not rotation invariant shows it as a curve over the angle where
+SIFT's stays flat.
 
 Usage::
 
@@ -29,7 +30,6 @@ import numpy as np
 from fmat_jax import baselines
 from fmat_jax import evaluation as E
 from fmat_jax.data.examples import roll_camera2
-from fmat_jax.inference import parse_overrides
 from fmat_jax.predict import load_predictor
 
 COLUMNS = (("M_ED_median", "M_ED med", "{:.3g}"), ("M_ED", "M_ED mean", "{:.3g}"),
@@ -48,15 +48,6 @@ def rolled_pair(pair, angle_deg: float):
                       t=d.get("t"), size1=pair.size1, size2=pair.size2)
 
 
-def parse_entry(text: str) -> tuple[str, str, str]:
-    """``name=path?overrides`` → ``(name, path, overrides)`` (``ValueError`` naming ``--entry``)."""
-    name, eq, rest = text.partition("=")
-    if not eq or not name or not rest:
-        raise ValueError(f"--entry: expected 'name=path[?field=value&...]', got {text!r}")
-    path, _, overrides = rest.partition("?")
-    return name, path, overrides
-
-
 def parse_angles(text: str) -> list[float]:
     """``"0,10,20"`` → ``[0.0, 10.0, 20.0]`` (``ValueError`` naming ``--angles``)."""
     try:
@@ -71,7 +62,8 @@ def parse_angles(text: str) -> list[float]:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--manifest", required=True, help="pairs.jsonl of real pairs with K2 (e.g. tum_val.jsonl)")
-    ap.add_argument("--entry", action="append", default=[], help="learned row 'name=path?field=value&...'")
+    ap.add_argument("--entry", action="append", default=[],
+                    help="learned row 'name=path[@HxW][?field=value&...]' (eval.py's entry text)")
     ap.add_argument("--classical", default="sift_ransac", help="comma-separated classical rows ('' for none)")
     ap.add_argument("--angles", default="0,10,20,30", help="added roll of camera 2, degrees")
     ap.add_argument("--num_pairs", type=int, default=None, help="first N pairs (default: all)")
@@ -82,13 +74,12 @@ def main(argv=None) -> int:
 
     try:
         angles = parse_angles(args.angles)
-        entries = [parse_entry(e) for e in args.entry]
+        entries = [E.RunEntry.parse(e, "--entry") for e in args.entry]
         classical = [c for c in args.classical.split(",") if c]
         for c in classical:
             if c not in baselines.available_methods():
                 raise ValueError(f"--classical: {c!r} is not one of {baselines.available_methods()}")
-        preds = {name: load_predictor(path, overrides=parse_overrides(ov, f"--entry {name}"))
-                 for name, path, ov in entries}
+        preds = {e.name: load_predictor(e.path, image_size=e.image_size, overrides=e.options) for e in entries}
     except (FileNotFoundError, ValueError) as e:
         raise SystemExit(str(e)) from None
     if not preds and not classical:

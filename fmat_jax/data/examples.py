@@ -44,6 +44,7 @@ __all__ = [
     "prepare_pair",
     "finalize_example",
     "roll_camera2",
+    "roll_image",
     "photometric_jitter",
     "load_example",
     "load_native",
@@ -136,6 +137,36 @@ def prepare_pair(
     return out
 
 
+def _roll_rotation(angle_deg: float) -> np.ndarray:
+    """``Rz``: the rotation by ``angle_deg`` about the z axis (positive: clockwise as an image is shown)."""
+    a = np.deg2rad(float(angle_deg))
+    return np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+
+
+def roll_image(img: np.ndarray, angle_deg: float, K: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(rolled, H)``: a 2-D image as seen by its camera rolled by ``angle_deg`` about the optical axis.
+
+    ``H = K Rz K⁻¹`` (H&Z §8.4.2, a camera rotating about its centre) maps the image's pixels to the
+    rolled image's (``x' = H x``); with ``K`` None, the rotation about the image centre (a camera with
+    square pixels and a centred principal point). Bilinear, zeros outside, the same size and dtype.
+    0 returns the image itself and the identity.
+
+    Args:
+      img: ``(H, W)``.
+      angle_deg: the roll (positive: clockwise as the image is shown, x to the right, y down).
+      K: ``(3, 3)`` intrinsics of the image's camera, or None.
+    """
+    if float(angle_deg) == 0.0:
+        return img, np.eye(3)
+    h, w = img.shape[:2]
+    if K is None:
+        K = np.array([[1.0, 0.0, (w - 1) / 2.0], [0.0, 1.0, (h - 1) / 2.0], [0.0, 0.0, 1.0]])
+    K = np.asarray(K, np.float64)
+    H = K @ _roll_rotation(angle_deg) @ np.linalg.inv(K)
+    out = cv2.warpPerspective(img, H, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return out, H
+
+
 def roll_camera2(prepared: Mapping[str, Any], angle_deg: float) -> dict[str, Any]:
     """The same pair with camera 2 rolled by ``angle_deg`` about its optical axis: an exact new pair.
 
@@ -144,7 +175,7 @@ def roll_camera2(prepared: Mapping[str, Any], angle_deg: float) -> dict[str, Any
     ``F' = H⁻ᵀ F`` (then max-abs normalized), ``R' = Rz R``, ``t' = Rz t`` and ``K2`` is unchanged.
     With ``K2`` unknown, ``H`` is the rotation about the image centre (the roll of a camera with
     square pixels and a centred principal point) and only F and the points are updated. Image 2 is
-    warped with bilinear interpolation and zeros outside (it stays ``(H, W)``); GT points and SIFT
+    warped by :func:`roll_image` (bilinear, zeros outside; it stays ``(H, W)``); GT points and SIFT
     matches whose image-2 point leaves the image are dropped, and dense queries leaving it become
     invisible. Image 1 is untouched.
 
@@ -157,20 +188,12 @@ def roll_camera2(prepared: Mapping[str, Any], angle_deg: float) -> dict[str, Any
     out = dict(prepared)
     if float(angle_deg) == 0.0:
         return out
-    img = prepared["image2"]
-    Hh, Ww = img.shape[:2]
-    a = np.deg2rad(float(angle_deg))
-    Rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    Hh, Ww = prepared["image2"].shape[:2]
     K2 = prepared.get("K2")
-    if K2 is not None:
-        Hm = K2 @ Rz @ np.linalg.inv(K2)
-    else:
-        c = np.array([[1.0, 0.0, (Ww - 1) / 2.0], [0.0, 1.0, (Hh - 1) / 2.0], [0.0, 0.0, 1.0]])
-        Hm = c @ Rz @ np.linalg.inv(c)
-    out["image2"] = cv2.warpPerspective(img, Hm, (Ww, Hh), flags=cv2.INTER_LINEAR,
-                                        borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    out["image2"], Hm = roll_image(prepared["image2"], angle_deg, K2)
     out["F"] = normalize_maxabs_np(np.linalg.inv(Hm).T @ np.asarray(prepared["F"], np.float64))
     if K2 is not None and prepared.get("R") is not None and prepared.get("t") is not None:
+        Rz = _roll_rotation(angle_deg)
         out["R"] = Rz @ np.asarray(prepared["R"], np.float64)
         out["t"] = Rz @ np.asarray(prepared["t"], np.float64).reshape(3)
 

@@ -125,6 +125,16 @@ def fundamental_from_projections_np(P1: np.ndarray, P2: np.ndarray) -> np.ndarra
     return F / np.linalg.norm(F)
 
 
+def _epipolar_terms(F: np.ndarray, pts1: np.ndarray, pts2: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(r, l1, l2)`` float64: the residuals ``x2ᵀ F x1`` ``(N,)`` and the lines ``l1 = Fᵀ x2`` (in image 1),
+    ``l2 = F x1`` (in image 2), ``(N, 3)``."""
+    F = np.asarray(F, np.float64)
+    x1 = np.concatenate([np.asarray(pts1, np.float64), np.ones((len(pts1), 1))], axis=1)
+    x2 = np.concatenate([np.asarray(pts2, np.float64), np.ones((len(pts2), 1))], axis=1)
+    l2 = x1 @ F.T
+    return np.sum(x2 * l2, axis=1), x2 @ F, l2
+
+
 def symmetric_epipolar_sq(F: np.ndarray, pts1: np.ndarray, pts2: np.ndarray) -> np.ndarray:
     """Squared symmetric epipolar distance per point, px² (float64; ``metrics`` M_ED per point).
 
@@ -136,12 +146,7 @@ def symmetric_epipolar_sq(F: np.ndarray, pts1: np.ndarray, pts2: np.ndarray) -> 
     Returns:
       ``(N,)``.
     """
-    F = np.asarray(F, np.float64)
-    x1 = np.concatenate([np.asarray(pts1, np.float64), np.ones((len(pts1), 1))], axis=1)
-    x2 = np.concatenate([np.asarray(pts2, np.float64), np.ones((len(pts2), 1))], axis=1)
-    l2 = x1 @ F.T
-    l1 = x2 @ F
-    r = np.sum(x2 * l2, axis=1)
+    r, l1, l2 = _epipolar_terms(F, pts1, pts2)
     tiny = 1e-300
     return r**2 * (1.0 / np.maximum(l2[:, 0] ** 2 + l2[:, 1] ** 2, tiny)
                    + 1.0 / np.maximum(l1[:, 0] ** 2 + l1[:, 1] ** 2, tiny))
@@ -158,12 +163,7 @@ def sampson_sq_np(F: np.ndarray, pts1: np.ndarray, pts2: np.ndarray) -> np.ndarr
     Returns:
       ``(N,)``.
     """
-    F = np.asarray(F, np.float64)
-    x1 = np.concatenate([np.asarray(pts1, np.float64).reshape(-1, 2), np.ones((len(pts1), 1))], axis=1)
-    x2 = np.concatenate([np.asarray(pts2, np.float64).reshape(-1, 2), np.ones((len(pts2), 1))], axis=1)
-    l2 = x1 @ F.T
-    l1 = x2 @ F
-    r = np.sum(x2 * l2, axis=1)
+    r, l1, l2 = _epipolar_terms(F, pts1, pts2)
     return r**2 / np.maximum(l2[:, 0] ** 2 + l2[:, 1] ** 2 + l1[:, 0] ** 2 + l1[:, 1] ** 2, 1e-300)
 
 
