@@ -182,6 +182,19 @@ def use_real_manifests(c: ml_collections.ConfigDict, name: str) -> ml_collection
     return c
 
 
+def train_further(c: ml_collections.ConfigDict, init_from: str, num_steps: int) -> ml_collections.ConfigDict:
+    """Every module of a trained model (``init_from``) trained further: ``train.trainable`` empty, AdamW
+    1e-4 with 10 warm-up steps, evaluated and checkpointed every 50 steps, ``num_steps`` in all."""
+    c.train.init_from = init_from
+    c.train.trainable = ()
+    c.train.num_steps = num_steps
+    c.train.eval_every = 50
+    c.train.checkpoint_every = 50
+    c.optim.learning_rate = 1e-4
+    c.optim.warmup_steps = 10
+    return c
+
+
 def add_fine_stage(c: ml_collections.ConfigDict, init_from: str, num_steps: int) -> ml_collections.ConfigDict:
     """Staged training of E2E's fine-matching stage on a trained model (``init_from``).
 

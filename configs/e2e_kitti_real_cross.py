@@ -12,18 +12,11 @@ preset (half of them cross, ``Preset.cross_prob``) and trains every module of th
 non-commercial use.
 """
 
-from configs import e2e_kitti_real_fine
+from configs import base, e2e_kitti_real_fine
 
 
 def get_config():
     c = e2e_kitti_real_fine.get_config()
     c.data.mix_preset = "kitti_odometry_cross"
     c.data.mix_fraction = 0.5
-    c.train.init_from = "kitti_fine"
-    c.train.trainable = ()
-    c.train.num_steps = 200
-    c.train.eval_every = 50
-    c.train.checkpoint_every = 50
-    c.optim.learning_rate = 1e-4
-    c.optim.warmup_steps = 10
-    return c
+    return base.train_further(c, init_from="kitti_fine", num_steps=200)

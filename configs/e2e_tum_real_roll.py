@@ -16,17 +16,10 @@ Measured: it does not help (docs/NOTES.md, "Augmentation"): not shipped. The sea
 test time (``roll_search_deg``, docs/INFERENCE.md) is what helps on ``tum_val``.
 """
 
-from configs import e2e_tum_real_fine
+from configs import base, e2e_tum_real_fine
 
 
 def get_config():
     c = e2e_tum_real_fine.get_config()
     c.data.augment_roll_deg = 30.0
-    c.train.init_from = "tum_fine"
-    c.train.trainable = ()
-    c.train.num_steps = 300
-    c.train.eval_every = 50
-    c.train.checkpoint_every = 50
-    c.optim.learning_rate = 1e-4
-    c.optim.warmup_steps = 10
-    return c
+    return base.train_further(c, init_from="tum_fine", num_steps=300)

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from fmat_jax import compare
-from fmat_jax.data.manifest import pair_label
+from fmat_jax.data.manifest import check_pair_label
 
 _COLS = (("M_ED_median", "M_ED med", "{:.3g}"), ("M_ED", "M_ED mean", "{:.3g}"), ("M_EA", "M_EA °", "{:.2f}"),
          ("EA_coverage_points", "EA cov.", "{:.1%}"), ("recall@0.01", "R@.01", "{:.2f}"),
@@ -48,10 +48,7 @@ def load(results_path: Path, manifest_path: Path, field: str, resolution: str):
             if i >= len(lines):
                 raise ValueError(f"{results_path}: pair {i} is not in {manifest_path} ({len(lines)} lines)")
             m = lines[i]
-            label, expected = p.get("label", ""), pair_label(m["image1"], m["image2"])
-            if label and label != expected:
-                raise ValueError(f"{results_path}: pair {i} is {label!r}, but line {i + 1} of {manifest_path} "
-                                 f"is {expected!r}: not the manifest of these pairs")
+            check_pair_label(p.get("label", ""), m["image1"], m["image2"], i, results_path, manifest_path)
             if field not in m:
                 raise ValueError(f"{manifest_path}: line {i + 1} has no field {field!r}")
             values[i] = str(m[field])

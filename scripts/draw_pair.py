@@ -26,7 +26,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from configs import base  # noqa: E402
-from fmat_jax.data.manifest import pair_label  # noqa: E402
+from fmat_jax.data.manifest import check_pair_label  # noqa: E402
 
 _SKIP = ("PriorF", "GroundTruth")
 
@@ -84,10 +84,8 @@ def main(argv: list[str] | None = None) -> int:
         records = load_eval_records(config, manifest=args.manifest, num_pairs=0)
         if not 0 <= i < len(records):
             raise ValueError(f"{args.manifest}: no pair {i} ({len(records)} pairs)")
-        label, expected = rows[names[0]][i].get("label", ""), pair_label(records[i].image1, records[i].image2)
-        if label and label != expected:
-            raise ValueError(f"{args.results}: pair {i} is {label!r}, but line {i + 1} of {args.manifest} is "
-                             f"{expected!r}: not the manifest of these pairs")
+        expected = check_pair_label(rows[names[0]][i].get("label", ""), records[i].image1, records[i].image2, i,
+                                    args.results, args.manifest)
         pair = native_pair(records[i], i, int(config.data.num_points))
         estimates = {}
         for n in names:

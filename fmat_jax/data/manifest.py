@@ -30,6 +30,7 @@ from fmat_jax.io import atomic_write_bytes, to_jsonable
 __all__ = [
     "PairRecord",
     "pair_label",
+    "check_pair_label",
     "check_geometry",
     "read_manifest",
     "write_manifest",
@@ -205,6 +206,18 @@ def pair_label(image1: str | os.PathLike[str], image2: str | os.PathLike[str]) -
     """How evaluations name a pair (``label`` of a results.json pair row): the last two path
     components of each image, ``"set/a.png | set/b.png"``, the same for a relative or an absolute path."""
     return " | ".join("/".join(Path(p).parts[-2:]) for p in (image1, image2))
+
+
+def check_pair_label(label: str, image1: str | os.PathLike[str], image2: str | os.PathLike[str], index: int,
+                     results: Any, manifest: Any) -> str:
+    """The manifest line's :func:`pair_label` (``image1``, ``image2``); ``ValueError`` unless a results pair
+    row's ``label`` (empty: not checked) is that of the line of its ``index``: a results file read with
+    another manifest (``results``, ``manifest``: the files, for the message)."""
+    expected = pair_label(image1, image2)
+    if label and label != expected:
+        raise ValueError(f"{results}: pair {index} is {label!r}, but line {index + 1} of {manifest} is "
+                         f"{expected!r}: not the manifest of these pairs")
+    return expected
 
 
 def _resolve(base: Path, value: Any, where: str, field: str) -> Path:
