@@ -9,10 +9,14 @@ images' own resolution. Each training example is one pair, ``data.matches_per_pa
 ``data.displacement_sigma_px``, half uniformly within ``±data.displacement_px`` (what the network's
 matches look like at the images' size: mostly sub-pixel, some pixels off) — and images jittered
 photometrically (``data.augment_photometric``). The loss is the L1 distance of the refined
-``pts2`` from the true one. Example ``s`` of a run is a pure function of ``(train.seed, s)``, so a
-run killed and restarted trains exactly as the uninterrupted one; validation uses the val
-manifest's matches with fixed displacements (metrics ``val/median_px``: median distance of the
-refined matches from the true ones, ``val/init_median_px`` before refinement, ``val/within_0.5px``).
+``pts2`` from the true one. With ``data.augment_roll_deg > 0`` image 2 of each training example is also
+rolled about its centre by an angle uniform in ``±augment_roll_deg`` (``data.examples.roll_image``; its
+true matches follow by the same homography, those leaving the image masked), so the refiner sees the
+patches of a camera that turned about its optical axis (0: off). Example ``s`` of a run is a pure
+function of ``(train.seed, s)``, so a run killed and restarted trains exactly as the uninterrupted
+one; validation uses the val manifest's matches with fixed displacements (metrics ``val/median_px``:
+median distance of the refined matches from the true ones, ``val/init_median_px`` before refinement,
+``val/within_0.5px``).
 
 The batch is sharded over ``jax.devices()`` (``"data"`` axis), parameters replicated, as in
 :mod:`fmat_jax.train_lib`; checkpoints, ``metrics.jsonl``, ``config.json`` and the workdir lock are
@@ -42,7 +46,7 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from fmat_jax.checkpoint import CheckpointStore, restore_for_inference
-from fmat_jax.data.examples import photometric_jitter
+from fmat_jax.data.examples import photometric_jitter, roll_image
 from fmat_jax.data.features import read_gray, to_float_gray
 from fmat_jax.data.gt_matches import ensure_gt_matches
 from fmat_jax.data.manifest import load_matches, read_manifest
@@ -75,6 +79,8 @@ def default_config() -> ml_collections.ConfigDict:
     c.data.displacement_px = 3.0
     c.data.displacement_sigma_px = 0.75
     c.data.augment_photometric = 0.5
+    # image 2 rolled about its centre by up to this many degrees in training (0: off)
+    c.data.augment_roll_deg = 0.0
     c.data.num_val_pairs = 0  # 0: every val pair
     c.train = ml_collections.ConfigDict()
     c.train.batch_size = 8
@@ -113,6 +119,8 @@ def check_config(config: ml_collections.ConfigDict) -> None:
         errors.append(f"data.displacement_sigma_px: expected pixels >= 0, got {d.displacement_sigma_px}")
     if not (0.0 <= d.augment_photometric <= 1.0):
         errors.append(f"data.augment_photometric: expected a strength in [0, 1], got {d.augment_photometric}")
+    if not (0.0 <= d.get("augment_roll_deg", 0.0) <= 180.0):
+        errors.append(f"data.augment_roll_deg: expected degrees in [0, 180], got {d.augment_roll_deg}")
     n = jax.device_count()
     if int(t.batch_size) < 1 or int(t.batch_size) % n:
         errors.append(f"train.batch_size: expected a positive multiple of the {n} devices, got {t.batch_size}")
@@ -200,6 +208,13 @@ class RefinerData:
         delta = np.where(rng.uniform(size=(k, 1)) < 0.5, gauss, unif)
         delta = np.clip(delta, -d, d).astype(np.float32)
         im1, im2 = to_float_gray(self.images1[i]), to_float_gray(self.images2[i])
+        roll = float(data_cfg.get("augment_roll_deg", 0.0))
+        if augment and roll > 0:
+            im2, H = roll_image(im2, float(rng.uniform(-roll, roll)))
+            q = np.c_[p2, np.ones(k)] @ H.T
+            p2 = (q[:, :2] / q[:, 2:]).astype(np.float32)
+            h, w = im2.shape
+            mask = mask * ((p2[:, 0] >= 0) & (p2[:, 0] <= w - 1) & (p2[:, 1] >= 0) & (p2[:, 1] <= h - 1))
         s = float(data_cfg.augment_photometric)
         if augment and s > 0:
             im1, im2 = photometric_jitter(im1, rng, s), photometric_jitter(im2, rng, s)

@@ -279,3 +279,45 @@ def test_data_reads_16_bit_images_into_the_unit_range(tmp_path):
     ex16 = sixteen.example(0, np.random.default_rng(0), config.data, augment=False)
     assert ex16["image1"].dtype == np.float32 and 0.5 < ex16["image1"].max() <= 1.0
     np.testing.assert_allclose(ex16["image1"], ex8["image1"], atol=1e-6)
+
+
+def _bilinear(img, pts):
+    """``img`` ``(H, W)`` at ``pts`` ``(N, 2)`` ``(x, y)``, bilinear (cv2.remap)."""
+    xy = np.asarray(pts, np.float32)
+    return cv2.remap(img, xy[:, :1], xy[:, 1:], cv2.INTER_LINEAR)[:, 0]
+
+
+def test_roll_augmentation_moves_image_2_and_its_matches_together(tmp_path):
+    """``data.augment_roll_deg``: image 2 rolled about its centre, its true matches moved by the same
+    homography (the rolled image at a moved match is the original at the match), the draws of matches and
+    displacements unchanged, matches leaving the image masked; off at 0 and without ``augment``."""
+    a, b = homography_pair()
+    config = refiner_lib.default_config()
+    config.data.gt_matches_dir = str(tmp_path / "gt")
+    config.data.gt_num = 64
+    config.data.augment_photometric = 0.0
+    data = refiner_lib.RefinerData(_manifest(tmp_path, "roll", [(a, b)]), config.data, progress=False)
+    plain = data.example(0, np.random.default_rng(3), config.data, augment=False)
+    off = data.example(0, np.random.default_rng(3), config.data, augment=True)  # augment_roll_deg 0: off
+    for key in plain:
+        np.testing.assert_array_equal(off[key], plain[key])
+    config.data.augment_roll_deg = 25.0
+    assert data.example(0, np.random.default_rng(3), config.data, augment=False)["target2"].tolist() == \
+        plain["target2"].tolist()
+    rolled = data.example(0, np.random.default_rng(3), config.data, augment=True)
+    np.testing.assert_array_equal(rolled["pts1"], plain["pts1"])
+    np.testing.assert_allclose(rolled["init2"] - rolled["target2"], plain["init2"] - plain["target2"], atol=1e-4)
+    moved = np.linalg.norm(rolled["target2"] - plain["target2"], axis=1)
+    assert np.median(moved) > 5.0  # a roll of up to 25 degrees moves most matches by pixels
+    inside = rolled["mask"] > 0
+    assert inside.sum() >= 0.5 * (plain["mask"] > 0).sum() and np.all(inside <= (plain["mask"] > 0))
+    h, w = rolled["image2"].shape
+    assert np.all((rolled["target2"][inside] >= 0) & (rolled["target2"][inside] <= [w - 1, h - 1]))
+    diff = np.abs(_bilinear(rolled["image2"], rolled["target2"][inside]) -
+                  _bilinear(plain["image2"], plain["target2"][inside]))
+    assert np.median(diff) < 0.02, np.median(diff)
+    bad = config.copy_and_resolve_references()
+    bad.data.manifest_train = bad.data.manifest_val = "x.jsonl"
+    bad.data.augment_roll_deg = 200.0
+    with pytest.raises(ValueError, match=r"data.augment_roll_deg: expected degrees in \[0, 180\], got 200"):
+        refiner_lib.check_config(bad)
