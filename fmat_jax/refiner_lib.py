@@ -50,6 +50,7 @@ from fmat_jax.data.examples import photometric_jitter, roll_image
 from fmat_jax.data.features import read_gray, to_float_gray
 from fmat_jax.data.gt_matches import ensure_gt_matches
 from fmat_jax.data.manifest import load_matches, read_manifest
+from fmat_jax.data.npgeom import transform_points_np
 from fmat_jax.io import atomic_write_text
 from fmat_jax.models import refiner as refiner_model
 from fmat_jax.train_lib import _append_jsonl, _due, _truncate_jsonl
@@ -211,8 +212,7 @@ class RefinerData:
         roll = float(data_cfg.get("augment_roll_deg", 0.0))
         if augment and roll > 0:
             im2, H = roll_image(im2, float(rng.uniform(-roll, roll)))
-            q = np.c_[p2, np.ones(k)] @ H.T
-            p2 = (q[:, :2] / q[:, 2:]).astype(np.float32)
+            p2 = transform_points_np(H, p2).astype(np.float32)  # H = K Rz K⁻¹ is affine
             h, w = im2.shape
             mask = mask * ((p2[:, 0] >= 0) & (p2[:, 0] <= w - 1) & (p2[:, 1] >= 0) & (p2[:, 1] <= h - 1))
         s = float(data_cfg.augment_photometric)
