@@ -13,7 +13,9 @@ training (``configs/e2e_kitti_real_cross.py``): the real train sequence has no `
 ``kitti_test`` is. KITTI is CC BY-NC-SA 3.0: non-commercial use.
 
 Measured: worse on ``kitti_val`` than ``configs/e2e_kitti_real_fc.py`` (docs/NOTES.md, "F heads"), so
-not tested and not in the tables.
+not tested. With the head applied three times (``--config.model.fc_iterations=3``, a workdir of its own) it
+is still worse on ``kitti_val`` than ``configs/e2e_kitti_real_fc_iter.py`` (6.88 vs 4.78 px²) but better on
+synthetic ``cross`` val pairs, and on ``kitti_test`` (55.5 vs 83.4; docs/RESULTS.md, "The paper's fc head").
 """
 
 from configs import e2e_kitti_real_cross, e2e_kitti_real_fc

@@ -777,6 +777,56 @@ def test_fc_input_prior_residual_widens_the_flatten_and_needs_a_prior():
         params(fc_init_F=tuple(F_FORWARD.ravel()), fc_input="residual")
 
 
+def test_fc_iterations_reapply_the_head_under_the_last_passes_f():
+    """fc_iterations=K: the same layers K times, pass k reading the residuals under pass k-1's F and adding its
+    output less the start to pass k-1's parameters; against a float64 NumPy loop over the model's own
+    matches, weights and fc parameters (the last layer scaled up so the passes differ)."""
+    F0 = tuple(F_FORWARD.ravel())
+    cfg = dict(head="fc", fc_init_F=F0, fc_input="prior_residual")
+    one = models.build_model(models.tiny_model_config("e2e", **cfg))
+    three = models.build_model(models.tiny_model_config("e2e", fc_iterations=3, **cfg))
+    inputs = _inputs("e2e")
+    variables = one.init(_key(), inputs)
+    head = dict(variables["params"]["fc_head"])
+    head["params_out"] = {**head["params_out"], "kernel": head["params_out"]["kernel"] * 300.0}
+    variables = {**variables, "params": {**variables["params"], "fc_head": head}}
+    out1, out3 = one.apply(variables, inputs), three.apply(variables, inputs)
+    init = np.asarray(fc_head.fc_init_params(F0, "paper", W, H), np.float64)
+
+    def dense(x, k):
+        return x @ np.asarray(head[k]["kernel"], np.float64) + np.asarray(head[k]["bias"], np.float64)
+
+    def mlp(x):
+        for k in sorted(k for k in head if k != "params_out"):
+            x = np.maximum(dense(x, k), 0)
+        return dense(x, "params_out")
+
+    def residuals(F, p1, p2):  # signed point-line distance in pixels, clipped
+        line = np.concatenate([p1, np.ones((len(p1), 1))], 1) @ F.T
+        r = np.sum(np.concatenate([p2, np.ones((len(p2), 1))], 1) * line, 1) / np.linalg.norm(line[:, :2], axis=1)
+        return np.clip(r, -10, 10)
+
+    p1, p2 = np.asarray(out3["pts1"], np.float64), np.asarray(out3["pts2"], np.float64)
+    w = np.asarray(out3["weights"], np.float64)
+    for i in range(B):
+        n1 = np.asarray(coords.normalize_points(jnp.asarray(p1[i]), W, H), np.float64)
+        n2 = np.asarray(coords.normalize_points(jnp.asarray(p2[i]), W, H), np.float64)
+        F, theta, Fs = F_FORWARD, init, []
+        for _ in range(3):
+            x = np.concatenate([n1, n2, w[i][:, None], (w[i] * residuals(F, p1[i], p2[i]) / 10)[:, None]], 1)
+            theta = theta + mlp(x.reshape(-1)) - init
+            F = np.asarray(fc_head.fc_head_to_pixels(jnp.asarray(theta[None], jnp.float32), W, H)[0], np.float64)
+            Fs.append(F)
+        assert _same_F(Fs[0], np.asarray(out1["F"][i])) < 1e-4
+        assert _same_F(Fs[2], np.asarray(out3["F"][i])) < 1e-3
+        assert _same_F(Fs[0], Fs[2]) > 1e-3  # the passes do move the estimate
+    assert _finite_tree(jax.grad(lambda v: _scalar(three.apply(v, inputs)))(variables))
+    with pytest.raises(ValueError, match=r"model.fc_iterations=2 needs model.fc_input='prior_residual'"):
+        models.build_model(models.tiny_model_config("e2e", head="fc", fc_iterations=2)).init(_key(), inputs)
+    with pytest.raises(ValueError, match=r"model.fc_iterations: expected an integer >= 1"):
+        models.build_model(models.tiny_model_config("e2e", fc_iterations=0, **cfg)).init(_key(), inputs)
+
+
 def _np_fine_match(f1, f2, p1, p2, radius, s):
     """NumPy loop reference of models.fine.fine_match (float64, bilinear, border clamped)."""
     def sample(fmap, x, y):  # pixel -> stride-2 feature coordinates, bilinear, clamped

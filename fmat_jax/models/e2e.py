@@ -73,7 +73,10 @@ and the design below is our choice.
      complete ``U diag(1, s, 0) Vᵀ``); ``tools/paper_head_expressiveness.py`` measures it.
      ``fc_input = "prior_residual"`` adds one number per cell to the flatten: ``w ·`` the match's
      signed distance from its epipolar line under ``fc_init_F`` (:func:`prior_residuals`, divided
-     by its ±10 px clip), in which a correction to that F is linear.
+     by its ±10 px clip), in which a correction to that F is linear. With ``fc_iterations = K > 1``
+     the same layers run ``K`` times: pass ``k`` reads the residuals under pass ``k − 1``'s F (not
+     differentiated through) and adds its output less the start to pass ``k − 1``'s parameters, so
+     ``K = 1`` is the single pass and an untrained head still outputs ``fc_init_F``.
    * ``"w8pt"`` — the weighted 8-point problem the paper says its FC layers approximate:
      :func:`~fmat_jax.models.w8pt_head.weighted_eight_point_head` (``geometry.weighted_eight_point``
      plus ``reweight_iters`` rounds of Sampson-residual reweighting with scale
@@ -211,6 +214,10 @@ def default_config() -> ml_collections.ConfigDict:
     # fc head input per grid cell: "paper" ([m, m', w]) or "prior_residual" (also w·r/10: the match's
     # distance in pixels from its epipolar line under fc_init_F, clipped to ±10; needs fc_init_F)
     c.fc_input = "paper"
+    # fc head passes (fc_input="prior_residual" only): 1 = the head once at fc_init_F; K > 1: the same layers
+    # applied K times, each adding its correction to the last pass's parameters, the residuals taken under
+    # the last pass's F (a learned iterative solver)
+    c.fc_iterations = 1
     # the w8pt head's fields (w8pt_head.W8PT_HEAD_FIELDS: reweighting, rank-2, consensus head; unused by fc)
     add_w8pt_head_config(c)
     return c
@@ -243,6 +250,7 @@ class E2E(W8ptHeadFields):
     fc_parametrization: str = "paper"
     fc_init_F: Sequence[float] = ()
     fc_input: str = "paper"
+    fc_iterations: int = 1
     # (and the w8pt head's fields, w8pt_head.W8PT_HEAD_FIELDS, from W8ptHeadFields)
 
     def _check_fields(self) -> None:
@@ -260,6 +268,11 @@ class E2E(W8ptHeadFields):
         if self.fc_input == "prior_residual" and not self.fc_init_F:
             raise ValueError("model.fc_input='prior_residual' needs model.fc_init_F (the F the residuals are "
                              "taken under, e.g. the training prior: scripts/prior_f.py)")
+        if not (isinstance(self.fc_iterations, int) and self.fc_iterations >= 1):
+            raise ValueError(f"model.fc_iterations: expected an integer >= 1, got {self.fc_iterations!r}")
+        if self.fc_iterations > 1 and self.fc_input != "prior_residual":
+            raise ValueError(f"model.fc_iterations={self.fc_iterations} needs model.fc_input='prior_residual' "
+                             f"(each pass reads the residuals under the last pass's F), got {self.fc_input!r}")
         if self.refine_window < 1 or self.refine_window % 2 == 0:
             raise ValueError(f"model.refine_window: expected an odd number >= 1, got {self.refine_window}")
         if self.coarse_readout not in COARSE_READOUTS:
@@ -366,14 +379,19 @@ class E2E(W8ptHeadFields):
 
         # 3. F head
         if self.head == "fc":
-            cols = [p1n, p2n, weights[..., None]]
-            if self.fc_input == "prior_residual":
-                r = prior_residuals(self.fc_init_F, pts1, pts2) / RESIDUAL_CLIP_PX  # in [-1, 1] as the rest
-                cols.append(weights[..., None] * r[..., None])
-            fc_in = jnp.concatenate(cols, axis=-1).reshape(b, -1)
             init = fc_init_params(self.fc_init_F, self.fc_parametrization, w, h) if self.fc_init_F else None
             head = FCHead(tuple(self.fc_hidden), self.fc_parametrization, init, name="fc_head")
-            F = fc_head_to_pixels(head(fc_in), w, h, self.fc_parametrization)
+            F, theta = None, None
+            for k in range(self.fc_iterations):  # one pass unless fc_iterations > 1 (same layers each pass)
+                cols = [p1n, p2n, weights[..., None]]
+                if self.fc_input == "prior_residual":
+                    r = (prior_residuals(self.fc_init_F, pts1, pts2) if k == 0
+                         else epipolar_residuals(jax.lax.stop_gradient(F), pts1, pts2))
+                    cols.append(weights[..., None] * (r / RESIDUAL_CLIP_PX)[..., None])  # in [-1, 1] as the rest
+                out = head(jnp.concatenate(cols, axis=-1).reshape(b, -1))
+                # pass k adds its correction (its output less the start) to pass k-1's parameters
+                theta = out if k == 0 else theta + out - jnp.asarray(init, out.dtype)[None]
+                F = fc_head_to_pixels(theta, w, h, self.fc_parametrization)
             weights_final = weights
         else:
             F, weights_final = self.w8pt_head(pts1, pts2, weights, width=w, height=h)
@@ -456,9 +474,15 @@ def prior_residuals(F0: Sequence[float], pts1: jax.Array, pts2: jax.Array) -> ja
     layer read a correction to the prior from them. ``pts1``, ``pts2``: ``(B, N, 2)``; returns ``(B, N)``.
     """
     F = jnp.asarray(np.asarray(F0, np.float64).reshape(3, 3) / np.abs(np.asarray(F0, np.float64)).max(), jnp.float32)
+    return epipolar_residuals(jnp.broadcast_to(F, (pts1.shape[0], 3, 3)), pts1, pts2)
+
+
+def epipolar_residuals(F: jax.Array, pts1: jax.Array, pts2: jax.Array) -> jax.Array:
+    """:func:`prior_residuals` under one F per pair: ``F`` ``(B, 3, 3)`` (model-input pixels, any scale),
+    ``pts1``, ``pts2`` ``(B, N, 2)``; returns ``(B, N)``, clipped to ±:data:`RESIDUAL_CLIP_PX`."""
     x1 = jnp.concatenate([pts1, jnp.ones_like(pts1[..., :1])], axis=-1)
     x2 = jnp.concatenate([pts2, jnp.ones_like(pts2[..., :1])], axis=-1)
-    line = jnp.einsum("ij,bnj->bni", F, x1)
+    line = jnp.einsum("bij,bnj->bni", F, x1)
     r = jnp.sum(x2 * line, axis=-1) / jnp.sqrt(jnp.sum(line[..., :2] ** 2, axis=-1) + 1e-12)
     return jnp.clip(r, -RESIDUAL_CLIP_PX, RESIDUAL_CLIP_PX)
 
