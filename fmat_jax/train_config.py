@@ -39,8 +39,8 @@ RESUMABLE_FIELDS = (
 
 # fields added after runs were made, with the value that means "as before" (resume still works)
 ADDED_FIELDS = {"train.init_from": "", "model.fc_parametrization": "paper", "model.fc_init_F": [],
-                "train.trainable": [], "model.fc_input": "paper", "model.fc_iterations": 1, "model.fine_window": 0,
-                "model.fine_dim": 16,
+                "train.trainable": [], "model.fc_input": "paper", "model.fc_iterations": 1,
+                "model.fc_residual_clip_px": 10.0, "model.fine_window": 0, "model.fine_dim": 16,
                 "model.fine_inv_temperature": 20.0, "loss.match_epipolar": 0.0, "loss.match_epipolar_clamp_px": 2.0,
                 "train.init_new": [], "loss.f_frame": "pixels"}
 

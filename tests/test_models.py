@@ -758,6 +758,14 @@ def test_prior_residuals_against_numpy():
     neg = np.asarray(e2e.prior_residuals(tuple((-3.0 * F0).ravel()), jnp.asarray(p1, jnp.float32),
                                          jnp.asarray(p2, jnp.float32)))
     np.testing.assert_allclose(np.abs(neg), np.abs(got), rtol=1e-4, atol=1e-4)
+    # another cap (model.fc_residual_clip_px), and one F per pair (the later passes of fc_iterations)
+    wide = np.asarray(e2e.prior_residuals(tuple(F0.ravel()), jnp.asarray(p1, jnp.float32), jnp.asarray(p2, jnp.float32),
+                                          clip_px=25.0))
+    unclipped = np.sum(x2 * line, -1) / np.linalg.norm(line[..., :2], axis=-1)
+    np.testing.assert_allclose(wide, np.clip(unclipped, -25, 25), rtol=1e-4, atol=1e-4)
+    per_pair = np.asarray(e2e.epipolar_residuals(jnp.asarray(np.stack([Fn, -2.0 * Fn]), jnp.float32),
+                                                 jnp.asarray(p1, jnp.float32), jnp.asarray(p2, jnp.float32)))
+    np.testing.assert_allclose(np.abs(per_pair), np.abs(want), rtol=1e-4, atol=1e-4)
 
 
 def test_fc_input_prior_residual_widens_the_flatten_and_needs_a_prior():
@@ -825,6 +833,8 @@ def test_fc_iterations_reapply_the_head_under_the_last_passes_f():
         models.build_model(models.tiny_model_config("e2e", head="fc", fc_iterations=2)).init(_key(), inputs)
     with pytest.raises(ValueError, match=r"model.fc_iterations: expected an integer >= 1"):
         models.build_model(models.tiny_model_config("e2e", fc_iterations=0, **cfg)).init(_key(), inputs)
+    with pytest.raises(ValueError, match=r"model.fc_residual_clip_px: expected a number > 0"):
+        models.build_model(models.tiny_model_config("e2e", fc_residual_clip_px=0.0, **cfg)).init(_key(), inputs)
 
 
 def _np_fine_match(f1, f2, p1, p2, radius, s):

@@ -73,10 +73,11 @@ and the design below is our choice.
      complete ``U diag(1, s, 0) Vᵀ``); ``tools/paper_head_expressiveness.py`` measures it.
      ``fc_input = "prior_residual"`` adds one number per cell to the flatten: ``w ·`` the match's
      signed distance from its epipolar line under ``fc_init_F`` (:func:`prior_residuals`, divided
-     by its ±10 px clip), in which a correction to that F is linear. With ``fc_iterations = K > 1``
-     the same layers run ``K`` times: pass ``k`` reads the residuals under pass ``k − 1``'s F (not
-     differentiated through) and adds its output less the start to pass ``k − 1``'s parameters, so
-     ``K = 1`` is the single pass and an untrained head still outputs ``fc_init_F``.
+     by its clip, ``fc_residual_clip_px``, 10 px by default), in which a correction to that F is
+     linear. With ``fc_iterations = K > 1`` the same layers run ``K`` times: pass ``k`` reads the
+     residuals under pass ``k − 1``'s F (not differentiated through) and adds its output less the
+     start to pass ``k − 1``'s parameters, so ``K = 1`` is the single pass and an untrained head
+     still outputs ``fc_init_F``.
    * ``"w8pt"`` — the weighted 8-point problem the paper says its FC layers approximate:
      :func:`~fmat_jax.models.w8pt_head.weighted_eight_point_head` (``geometry.weighted_eight_point``
      plus ``reweight_iters`` rounds of Sampson-residual reweighting with scale
@@ -218,9 +219,16 @@ def default_config() -> ml_collections.ConfigDict:
     # applied K times, each adding its correction to the last pass's parameters, the residuals taken under
     # the last pass's F (a learned iterative solver)
     c.fc_iterations = 1
+    # |residual| cap (model-input pixels) of the prior_residual input; the input is w·r/cap, in [-1, 1]
+    c.fc_residual_clip_px = 10.0
     # the w8pt head's fields (w8pt_head.W8PT_HEAD_FIELDS: reweighting, rank-2, consensus head; unused by fc)
     add_w8pt_head_config(c)
     return c
+
+
+# |residual| cap (pixels) of the prior_residual fc input, the default of ``fc_residual_clip_px``: an outlier's
+# residual says nothing more
+RESIDUAL_CLIP_PX = 10.0
 
 
 class E2E(W8ptHeadFields):
@@ -251,6 +259,7 @@ class E2E(W8ptHeadFields):
     fc_init_F: Sequence[float] = ()
     fc_input: str = "paper"
     fc_iterations: int = 1
+    fc_residual_clip_px: float = RESIDUAL_CLIP_PX
     # (and the w8pt head's fields, w8pt_head.W8PT_HEAD_FIELDS, from W8ptHeadFields)
 
     def _check_fields(self) -> None:
@@ -273,6 +282,9 @@ class E2E(W8ptHeadFields):
         if self.fc_iterations > 1 and self.fc_input != "prior_residual":
             raise ValueError(f"model.fc_iterations={self.fc_iterations} needs model.fc_input='prior_residual' "
                              f"(each pass reads the residuals under the last pass's F), got {self.fc_input!r}")
+        if not self.fc_residual_clip_px > 0:
+            raise ValueError(f"model.fc_residual_clip_px: expected a number > 0 (pixels), "
+                             f"got {self.fc_residual_clip_px}")
         if self.refine_window < 1 or self.refine_window % 2 == 0:
             raise ValueError(f"model.refine_window: expected an odd number >= 1, got {self.refine_window}")
         if self.coarse_readout not in COARSE_READOUTS:
@@ -385,9 +397,10 @@ class E2E(W8ptHeadFields):
             for k in range(self.fc_iterations):  # one pass unless fc_iterations > 1 (same layers each pass)
                 cols = [p1n, p2n, weights[..., None]]
                 if self.fc_input == "prior_residual":
-                    r = (prior_residuals(self.fc_init_F, pts1, pts2) if k == 0
-                         else epipolar_residuals(jax.lax.stop_gradient(F), pts1, pts2))
-                    cols.append(weights[..., None] * (r / RESIDUAL_CLIP_PX)[..., None])  # in [-1, 1] as the rest
+                    clip = self.fc_residual_clip_px
+                    r = (prior_residuals(self.fc_init_F, pts1, pts2, clip) if k == 0
+                         else epipolar_residuals(jax.lax.stop_gradient(F), pts1, pts2, clip))
+                    cols.append(weights[..., None] * (r / clip)[..., None])  # in [-1, 1] as the rest
                 out = head(jnp.concatenate(cols, axis=-1).reshape(b, -1))
                 # pass k adds its correction (its output less the start) to pass k-1's parameters
                 theta = out if k == 0 else theta + out - jnp.asarray(init, out.dtype)[None]
@@ -461,12 +474,12 @@ def peak_soft_argmax(logits: jax.Array, positions: jax.Array, cols: int) -> jax.
 
 
 FC_INPUTS = ("paper", "prior_residual")
-# |residual| cap (pixels) of the prior_residual fc input: an outlier's residual says nothing more
-RESIDUAL_CLIP_PX = 10.0
 
 
-def prior_residuals(F0: Sequence[float], pts1: jax.Array, pts2: jax.Array) -> jax.Array:
-    """``x2ᵀ F0 x1 / ‖(F0 x1)₁,₂‖`` per match, clipped to ±:data:`RESIDUAL_CLIP_PX`: the signed distance in
+def prior_residuals(F0: Sequence[float], pts1: jax.Array, pts2: jax.Array,
+                    clip_px: float = RESIDUAL_CLIP_PX) -> jax.Array:
+    """``x2ᵀ F0 x1 / ‖(F0 x1)₁,₂‖`` per match, clipped to ±``clip_px`` (the model's ``fc_residual_clip_px``,
+    default :data:`RESIDUAL_CLIP_PX`): the signed distance in
     pixels of ``x2`` from its epipolar line under the fixed ``F0`` (9 numbers, model-input pixels).
 
     For ``F = F0 + ΔF`` near ``F0`` these residuals are linear in ``ΔF`` (Hartley & Zisserman
@@ -474,17 +487,18 @@ def prior_residuals(F0: Sequence[float], pts1: jax.Array, pts2: jax.Array) -> ja
     layer read a correction to the prior from them. ``pts1``, ``pts2``: ``(B, N, 2)``; returns ``(B, N)``.
     """
     F = jnp.asarray(np.asarray(F0, np.float64).reshape(3, 3) / np.abs(np.asarray(F0, np.float64)).max(), jnp.float32)
-    return epipolar_residuals(jnp.broadcast_to(F, (pts1.shape[0], 3, 3)), pts1, pts2)
+    return epipolar_residuals(jnp.broadcast_to(F, (pts1.shape[0], 3, 3)), pts1, pts2, clip_px)
 
 
-def epipolar_residuals(F: jax.Array, pts1: jax.Array, pts2: jax.Array) -> jax.Array:
+def epipolar_residuals(F: jax.Array, pts1: jax.Array, pts2: jax.Array,
+                       clip_px: float = RESIDUAL_CLIP_PX) -> jax.Array:
     """:func:`prior_residuals` under one F per pair: ``F`` ``(B, 3, 3)`` (model-input pixels, any scale),
-    ``pts1``, ``pts2`` ``(B, N, 2)``; returns ``(B, N)``, clipped to ±:data:`RESIDUAL_CLIP_PX`."""
+    ``pts1``, ``pts2`` ``(B, N, 2)``; returns ``(B, N)``, clipped to ±``clip_px``."""
     x1 = jnp.concatenate([pts1, jnp.ones_like(pts1[..., :1])], axis=-1)
     x2 = jnp.concatenate([pts2, jnp.ones_like(pts2[..., :1])], axis=-1)
     line = jnp.einsum("bij,bnj->bni", F, x1)
     r = jnp.sum(x2 * line, axis=-1) / jnp.sqrt(jnp.sum(line[..., :2] ** 2, axis=-1) + 1e-12)
-    return jnp.clip(r, -RESIDUAL_CLIP_PX, RESIDUAL_CLIP_PX)
+    return jnp.clip(r, -clip_px, clip_px)
 
 
 def _const(value):
