@@ -212,8 +212,8 @@ def default_config() -> ml_collections.ConfigDict:
     # fc head start: () = fc_head.FC_INIT_PARAMS_BY_PARAMETRIZATION, or 9 numbers: row-major F in
     # model-input pixels (a prior)
     c.fc_init_F = ()
-    # fc head input per grid cell: "paper" ([m, m', w]) or "prior_residual" (also w·r/10: the match's
-    # distance in pixels from its epipolar line under fc_init_F, clipped to ±10; needs fc_init_F)
+    # fc head input per grid cell: "paper" ([m, m', w]) or "prior_residual" (also w·r/cap: the match's
+    # distance in pixels from its epipolar line under fc_init_F, clipped to ±fc_residual_clip_px; needs fc_init_F)
     c.fc_input = "paper"
     # fc head passes (fc_input="prior_residual" only): 1 = the head once at fc_init_F; K > 1: the same layers
     # applied K times, each adding its correction to the last pass's parameters, the residuals taken under
