@@ -737,6 +737,14 @@ def test_w8pt_head_fields_declared_once():
     assert not np.allclose(np.asarray(F0), np.asarray(F1), atol=1e-6)
 
 
+def _np_residuals(F, p1, p2, clip=10.0):
+    """Float64 reference of e2e.epipolar_residuals for one pair: signed distance in pixels of ``p2`` ``(N, 2)``
+    from the lines ``F x1``, clipped to ``±clip``."""
+    line = np.concatenate([p1, np.ones((len(p1), 1))], 1) @ np.asarray(F, np.float64).T
+    r = np.sum(np.concatenate([p2, np.ones((len(p2), 1))], 1) * line, 1) / np.linalg.norm(line[:, :2], axis=1)
+    return np.clip(r, -clip, clip)
+
+
 def test_prior_residuals_against_numpy():
     """fc_input='prior_residual': signed point-line distances in pixels under F0, float64 reference."""
     from fmat_jax.models import e2e
@@ -748,10 +756,7 @@ def test_prior_residuals_against_numpy():
     p2[:, :5] += 40.0  # a few gross outliers: beyond the clip
     got = np.asarray(e2e.prior_residuals(tuple(F0.ravel()), jnp.asarray(p1, jnp.float32), jnp.asarray(p2, jnp.float32)))
     Fn = F0 / np.abs(F0).max()
-    x1 = np.concatenate([p1, np.ones_like(p1[..., :1])], -1)
-    x2 = np.concatenate([p2, np.ones_like(p2[..., :1])], -1)
-    line = np.einsum("ij,bnj->bni", Fn, x1)
-    want = np.clip(np.sum(x2 * line, -1) / np.linalg.norm(line[..., :2], axis=-1), -10, 10)
+    want = np.stack([_np_residuals(Fn, a, b) for a, b in zip(p1, p2)])
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
     assert np.any(np.abs(want) == 10) and np.any(np.abs(want) < 10)  # both sides of the clip exercised
     # scale and sign of F0 do not change the distances' magnitudes
@@ -761,8 +766,8 @@ def test_prior_residuals_against_numpy():
     # another cap (model.fc_residual_clip_px), and one F per pair (the later passes of fc_iterations)
     wide = np.asarray(e2e.prior_residuals(tuple(F0.ravel()), jnp.asarray(p1, jnp.float32), jnp.asarray(p2, jnp.float32),
                                           clip_px=25.0))
-    unclipped = np.sum(x2 * line, -1) / np.linalg.norm(line[..., :2], axis=-1)
-    np.testing.assert_allclose(wide, np.clip(unclipped, -25, 25), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(wide, np.stack([_np_residuals(Fn, a, b, 25.0) for a, b in zip(p1, p2)]),
+                               rtol=1e-4, atol=1e-4)
     per_pair = np.asarray(e2e.epipolar_residuals(jnp.asarray(np.stack([Fn, -2.0 * Fn]), jnp.float32),
                                                  jnp.asarray(p1, jnp.float32), jnp.asarray(p2, jnp.float32)))
     np.testing.assert_allclose(np.abs(per_pair), np.abs(want), rtol=1e-4, atol=1e-4)
@@ -809,11 +814,6 @@ def test_fc_iterations_reapply_the_head_under_the_last_passes_f():
             x = np.maximum(dense(x, k), 0)
         return dense(x, "params_out")
 
-    def residuals(F, p1, p2):  # signed point-line distance in pixels, clipped
-        line = np.concatenate([p1, np.ones((len(p1), 1))], 1) @ F.T
-        r = np.sum(np.concatenate([p2, np.ones((len(p2), 1))], 1) * line, 1) / np.linalg.norm(line[:, :2], axis=1)
-        return np.clip(r, -10, 10)
-
     p1, p2 = np.asarray(out3["pts1"], np.float64), np.asarray(out3["pts2"], np.float64)
     w = np.asarray(out3["weights"], np.float64)
     for i in range(B):
@@ -821,7 +821,7 @@ def test_fc_iterations_reapply_the_head_under_the_last_passes_f():
         n2 = np.asarray(coords.normalize_points(jnp.asarray(p2[i]), W, H), np.float64)
         F, theta, Fs = F_FORWARD, init, []
         for _ in range(3):
-            x = np.concatenate([n1, n2, w[i][:, None], (w[i] * residuals(F, p1[i], p2[i]) / 10)[:, None]], 1)
+            x = np.concatenate([n1, n2, w[i][:, None], (w[i] * _np_residuals(F, p1[i], p2[i]) / 10)[:, None]], 1)
             theta = theta + mlp(x.reshape(-1)) - init
             F = np.asarray(fc_head.fc_head_to_pixels(jnp.asarray(theta[None], jnp.float32), W, H)[0], np.float64)
             Fs.append(F)
