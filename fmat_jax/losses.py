@@ -36,6 +36,11 @@ matcher to match in a CPU budget (the ``e2e`` rows of docs/RESULTS.md):
   a robust pixel-space error that supervises the epipolar geometry over the whole image
   (a small F-entry error is a huge geometric error, which the entry losses do not see).
 
+``pass_gamma`` (**not in the paper**, 0 = off): with an fc head applied ``K`` times
+(``model.fc_iterations``) the F terms are also taken on every earlier pass ``k`` with weight
+``pass_gamma^(K−1−k)`` (the last pass has weight 1), as iterative flow networks train every
+update (RAFT, Teed & Deng 2020, eq. 7), so that each pass, not only the last, is pulled to F_gt.
+
 All functions are per pair (vmap at the call site); :func:`batch_loss` does that and
 returns the mean loss with every term for logging.
 """
@@ -81,6 +86,8 @@ LOSS_FIELDS = {
     "geometric_clamp_px": 10.0,
     "f_loss_start": 0.0,  # fraction of training before the F terms (l1, l2, epipolar, geometric) switch on
     "f_frame": "pixels",  # coordinates of the l1/l2 comparison: "pixels" or "normalized" ([-1, 1], see above)
+    # weight γ_p of the earlier passes of an iterated fc head (outputs["F_passes"]); see batch_loss
+    "pass_gamma": 0.0,
 }
 
 F_FRAMES = ("pixels", "normalized")
@@ -192,11 +199,10 @@ def inlier_bce(logits: jax.Array, labels: jax.Array, mask: jax.Array) -> jax.Arr
                   + jnp.sum(ln * neg) / jnp.maximum(jnp.sum(neg), 1.0))
 
 
-def _pair_terms(out: Mapping[str, jax.Array], ex: Mapping[str, jax.Array], cfg: Mapping[str, float], dense: bool,
-                image_hw: tuple[int, int] | None):
-    """All loss terms of one pair (unweighted)."""
+def _f_terms(F: jax.Array, ex: Mapping[str, jax.Array], cfg: Mapping[str, float],
+             image_hw: tuple[int, int] | None) -> dict[str, jax.Array]:
+    """The F terms (``l1``, ``l2``, ``epipolar``, ``geometric``, unweighted) of one ``(3, 3)`` F of one pair."""
     terms = {}
-    F = out["F"]
     if cfg["f_frame"] == "normalized":
         h, w = image_hw
         terms["l1"], terms["l2"] = fmatrix_l1_l2(to_normalized_frame(F, w, h), to_normalized_frame(ex["F"], w, h))
@@ -204,6 +210,24 @@ def _pair_terms(out: Mapping[str, jax.Array], ex: Mapping[str, jax.Array], cfg: 
         terms["l1"], terms["l2"] = fmatrix_l1_l2(F, ex["F"])
     terms["epipolar"] = epipolar_term(F, ex["points1"], ex["points2"], ex["points_mask"])
     terms["geometric"] = geometric_term(F, ex["points1"], ex["points2"], ex["points_mask"], cfg["geometric_clamp_px"])
+    return terms
+
+
+def _f_weighted(terms: Mapping[str, jax.Array], cfg: Mapping[str, float]) -> jax.Array:
+    """``α l1 + β l2 + γ l_e + w_g geometric``: the weighted F loss of :func:`_f_terms`' terms."""
+    return (cfg["l1"] * terms["l1"] + cfg["l2"] * terms["l2"] + cfg["epipolar"] * terms["epipolar"]
+            + cfg["geometric"] * terms["geometric"])
+
+
+def _pair_terms(out: Mapping[str, jax.Array], ex: Mapping[str, jax.Array], cfg: Mapping[str, float], dense: bool,
+                image_hw: tuple[int, int] | None):
+    """All loss terms of one pair (unweighted)."""
+    terms = _f_terms(out["F"], ex, cfg, image_hw)
+    if "F_passes" in out:  # (K, 3, 3): the weighted F loss of the earlier passes (pass_gamma > 0 only)
+        k = out["F_passes"].shape[0]
+        pass_w = cfg["pass_gamma"] ** jnp.arange(k - 1, 0, -1, dtype=out["F"].dtype)  # passes 0 … K-2
+        per_pass = jax.vmap(lambda f: _f_weighted(_f_terms(f, ex, cfg, image_hw), cfg))(out["F_passes"][:-1])
+        terms["earlier_passes"] = jnp.sum(pass_w * per_pass)
     if "logits" in out:
         if dense and "match_logits" in out:
             known = ex.get("query_known")
@@ -256,7 +280,10 @@ def batch_loss(
     # dense targets are used when the model was queried at the GT query points
     dense = ("query1" in batch and batch["query1"].shape[1] > 0 and "match_logits" in outputs
              and outputs["pts1"].shape[1] == batch["query1"].shape[1])
-    keys = [k for k in ("F", "pts1", "pts2", "logits", "match_logits") if k in outputs]
+    if not cfg["pass_gamma"] >= 0:
+        raise ValueError(f"loss.pass_gamma: expected a number >= 0, got {cfg['pass_gamma']!r}")
+    names = ("F", "pts1", "pts2", "logits", "match_logits") + (("F_passes",) if cfg["pass_gamma"] > 0 else ())
+    keys = [k for k in names if k in outputs]
     per_ex = {k: outputs[k] for k in keys}
     in_axes_out = {k: 0 for k in keys}
     if "cell_xy" in outputs:
@@ -271,8 +298,7 @@ def batch_loss(
     terms = jax.vmap(lambda o, e: _pair_terms(o, e, cfg, dense, image_hw), in_axes=(in_axes_out, 0))(per_ex, ex)
     terms = {k: jnp.mean(v) for k, v in terms.items()}
     f_on = (jnp.asarray(progress) >= cfg["f_loss_start"]).astype(terms["l1"].dtype)
-    loss = f_on * (cfg["l1"] * terms["l1"] + cfg["l2"] * terms["l2"] + cfg["epipolar"] * terms["epipolar"]
-                   + cfg["geometric"] * terms["geometric"])
+    loss = f_on * (_f_weighted(terms, cfg) + terms.get("earlier_passes", 0.0))
     for name in ("match_ce", "match_l1", "match_epipolar", "inlier_bce"):
         if name in terms and cfg[name]:
             loss = loss + cfg[name] * terms[name]

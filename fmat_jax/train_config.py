@@ -42,7 +42,7 @@ ADDED_FIELDS = {"train.init_from": "", "model.fc_parametrization": "paper", "mod
                 "train.trainable": [], "model.fc_input": "paper", "model.fc_iterations": 1,
                 "model.fc_residual_clip_px": 10.0, "model.fine_window": 0, "model.fine_dim": 16,
                 "model.fine_inv_temperature": 20.0, "loss.match_epipolar": 0.0, "loss.match_epipolar_clamp_px": 2.0,
-                "train.init_new": [], "loss.f_frame": "pixels"}
+                "train.init_new": [], "loss.f_frame": "pixels", "loss.pass_gamma": 0.0}
 
 
 def validation_metric_names() -> list[str]:

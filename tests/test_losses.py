@@ -162,6 +162,30 @@ class TestBatchLoss:
         _, b = L.batch_loss({"F": (F + dF)[None]}, batch, {"f_frame": "normalized"})
         assert float(b["l1"]) > 100 * float(a["l1"])
 
+    def test_pass_gamma_adds_the_earlier_passes_f_loss(self):
+        """loss.pass_gamma: each earlier pass k of K is weighted pass_gamma^(K-1-k), its F loss the same
+        weighted l1 + l2 + l_e (+ geometric) as the last pass's; 0 leaves F_passes unread."""
+        F, batch = self._batch()
+        rng = np.random.default_rng(2)
+        passes = np.stack([F + s * rng.normal(size=(3, 3)) * np.abs(F) for s in (3e-2, 1e-2, 3e-3)])  # (K=3, 3, 3)
+        out = {"F": passes[-1][None], "F_passes": passes[None]}
+        cfg = {"geometric": 0.5}
+        single = [float(L.batch_loss({"F": f[None]}, batch, cfg)[0]) for f in passes]
+        loss, terms = L.batch_loss(out, batch, {**cfg, "pass_gamma": 0.8})
+        np.testing.assert_allclose(float(loss), single[2] + 0.8 * single[1] + 0.64 * single[0], rtol=1e-10)
+        np.testing.assert_allclose(float(terms["earlier_passes"]), 0.8 * single[1] + 0.64 * single[0], rtol=1e-10)
+        off, off_terms = L.batch_loss(out, batch, cfg)
+        np.testing.assert_allclose(float(off), single[2], rtol=1e-12)
+        assert "earlier_passes" not in off_terms
+        # gated by f_loss_start with the other F terms
+        assert float(L.batch_loss(out, batch, {"pass_gamma": 0.8, "f_loss_start": 0.5}, progress=0.1)[0]) == 0.0
+        # the gradient reaches every pass
+        g = jax.grad(lambda fp: L.batch_loss({"F": fp[:, -1], "F_passes": fp}, batch, {"pass_gamma": 0.8})[0])(
+            jnp.asarray(passes[None]))
+        assert np.all(np.abs(np.asarray(g)).reshape(3, -1).max(1) > 0) and np.all(np.isfinite(np.asarray(g)))
+        with pytest.raises(ValueError, match=r"loss.pass_gamma: expected a number >= 0"):
+            L.batch_loss(out, batch, {"pass_gamma": -0.5})
+
     def test_normalized_frame_bad_input(self):
         F, batch = self._batch()
         with pytest.raises(ValueError, match="loss.f_frame: expected one of"):

@@ -828,6 +828,10 @@ def test_fc_iterations_reapply_the_head_under_the_last_passes_f():
         assert _same_F(Fs[0], np.asarray(out1["F"][i])) < 1e-4
         assert _same_F(Fs[2], np.asarray(out3["F"][i])) < 1e-3
         assert _same_F(Fs[0], Fs[2]) > 1e-3  # the passes do move the estimate
+        for k in range(3):  # every pass's F is an output (the loss's pass_gamma reads them)
+            assert _same_F(Fs[k], np.asarray(out3["F_passes"][i, k])) < 1e-3
+    assert out3["F_passes"].shape == (B, 3, 3, 3) and "F_passes" not in out1
+    np.testing.assert_array_equal(np.asarray(out3["F_passes"][:, -1]), np.asarray(out3["F"]))
     assert _finite_tree(jax.grad(lambda v: _scalar(three.apply(v, inputs)))(variables))
     with pytest.raises(ValueError, match=r"model.fc_iterations=2 needs model.fc_input='prior_residual'"):
         models.build_model(models.tiny_model_config("e2e", head="fc", fc_iterations=2)).init(_key(), inputs)

@@ -113,6 +113,8 @@ key                shape         meaning
                                  ``m'`` matched back to image 1
 ``guide_dist``     (B, N)        only with guided matching: pixels between ``m'`` and the
                                  epipolar line of ``m`` under ``guide_F``
+``F_passes``       (B, K, 3, 3)  only with ``fc_iterations = K > 1``: each pass's F (the last is
+                                 ``F``), for the loss's ``pass_gamma``
 =================  ============  ==========================================================
 """
 
@@ -393,7 +395,7 @@ class E2E(W8ptHeadFields):
         if self.head == "fc":
             init = fc_init_params(self.fc_init_F, self.fc_parametrization, w, h) if self.fc_init_F else None
             head = FCHead(tuple(self.fc_hidden), self.fc_parametrization, init, name="fc_head")
-            F, theta = None, None
+            F, theta, f_passes = None, None, []
             for k in range(self.fc_iterations):  # one pass unless fc_iterations > 1 (same layers each pass)
                 cols = [p1n, p2n, weights[..., None]]
                 if self.fc_input == "prior_residual":
@@ -405,6 +407,7 @@ class E2E(W8ptHeadFields):
                 # pass k adds its correction (its output less the start) to pass k-1's parameters
                 theta = out if k == 0 else theta + out - jnp.asarray(init, out.dtype)[None]
                 F = fc_head_to_pixels(theta, w, h, self.fc_parametrization)
+                f_passes.append(F)
             weights_final = weights
         else:
             F, weights_final = self.w8pt_head(pts1, pts2, weights, width=w, height=h)
@@ -422,6 +425,7 @@ class E2E(W8ptHeadFields):
             "cell_xy": grid,
             "cell_pos": cell_pos,
         } | ({} if cycle_err is None else {"cycle_err": cycle_err}) | (
+            {"F_passes": jnp.stack(f_passes, axis=1)} if self.head == "fc" and self.fc_iterations > 1 else {}) | (
             {} if guide is None else {"guide_dist": _matched_line_distance(guide, pts1, pts2)})
 
 
