@@ -16,6 +16,7 @@ Measured: worse on ``kitti_val`` than ``configs/e2e_kitti_real_fc.py`` (docs/NOT
 not tested. With the head applied three times (``--config.model.fc_iterations=3``, a workdir of its own) it
 is still worse on ``kitti_val`` than ``configs/e2e_kitti_real_fc_iter.py`` (6.88 vs 4.78 px²) but better on
 synthetic ``cross`` val pairs, and on ``kitti_test`` (55.5 vs 83.4; docs/RESULTS.md, "The paper's fc head").
+With the F loss on every pass and then PointCN trained with the head: ``configs/e2e_kitti_real_fc_cross_joint.py``.
 """
 
 from configs import e2e_kitti_real_cross, e2e_kitti_real_fc

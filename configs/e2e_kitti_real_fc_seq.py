@@ -5,7 +5,7 @@
 
 The three passes of ``e2e_kitti_real_fc_iter`` (the same fc layers and reconstruction layer, each pass
 reading the residuals under the last pass's F), with the F loss on every pass: weight 0.8² on the first,
-0.8 on the second and 1 on the last (the per-update loss of iterative flow networks, RAFT eq. 7).
+0.8 on the second and 1 on the last (as RAFT, Teed & Deng 2020, weights its flow updates).
 Same data, schedule and frozen ``kitti`` matcher. KITTI is CC BY-NC-SA 3.0: non-commercial use.
 
 Measured (docs/RESULTS.md, ``kitti_test`` footnote 9): ``kitti_val`` median 3.02 px² at step 400 (the best) against

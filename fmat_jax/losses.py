@@ -39,7 +39,8 @@ matcher to match in a CPU budget (the ``e2e`` rows of docs/RESULTS.md):
 ``pass_gamma`` (**not in the paper**, 0 = off): with an fc head applied ``K`` times
 (``model.fc_iterations``) the F terms are also taken on every earlier pass ``k`` with weight
 ``pass_gamma^(K−1−k)`` (the last pass has weight 1), as iterative flow networks train every
-update (RAFT, Teed & Deng 2020, eq. 7), so that each pass, not only the last, is pulled to F_gt.
+update (RAFT's loss over its update sequence, Teed & Deng 2020), so that each pass, not only
+the last, is pulled to F_gt.
 
 All functions are per pair (vmap at the call site); :func:`batch_loss` does that and
 returns the mean loss with every term for logging.
