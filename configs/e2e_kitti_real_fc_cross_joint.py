@@ -10,7 +10,7 @@
 The first run is ``configs/e2e_kitti_real_fc_cross.py`` (the paper's layer at the kitti_train prior, the
 prior-residual input, the [-1, 1] loss, only ``fc_head`` trained on the frozen ``kitti_cross`` matcher, half of
 the pairs synthetic ``kitti_odometry_cross``) with three passes and the F loss on every pass (weights 0.64, 0.8,
-1), 400 steps, 12 minutes on 2 cores. This config starts from it (``train.init_from``, a run folder: train that
+1), 400 steps, 10 minutes on 2 cores. This config starts from it (``train.init_from``, a run folder: train that
 first) and trains the head and PointCN together on the still frozen matcher and fine stage: 200 steps (20 of
 warmup) at 3e-5, about 7 minutes. KITTI is CC BY-NC-SA 3.0: non-commercial use.
 
