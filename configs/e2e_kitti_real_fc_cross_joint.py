@@ -20,17 +20,11 @@ with the loss on the last only) and on 40 synthetic ``kitti_odometry_cross`` val
 """
 
 from configs import e2e_kitti_real_fc_cross
+from configs.e2e_kitti_real_fc_joint import with_pointcn
 
 
 def get_config():
     c = e2e_kitti_real_fc_cross.get_config()
     c.model.fc_iterations = 3
     c.loss.pass_gamma = 0.8
-    c.train.init_from = "runs/e2e_kitti_real_fc_cross_seq"
-    c.train.trainable = ("fc_head", "pointcn")
-    c.optim.learning_rate = 3e-5
-    c.optim.warmup_steps = 20
-    c.train.num_steps = 200
-    c.train.eval_every = 50
-    c.train.checkpoint_every = 50
-    return c
+    return with_pointcn(c, "runs/e2e_kitti_real_fc_cross_seq")

@@ -17,9 +17,10 @@ Measured (docs/RESULTS.md, ``kitti_test`` footnote 9): ``kitti_val`` median 1.87
 from configs import e2e_kitti_real_fc_seq
 
 
-def get_config():
-    c = e2e_kitti_real_fc_seq.get_config()
-    c.train.init_from = "runs/e2e_kitti_real_fc_seq"
+def with_pointcn(c, init_from: str):
+    """The last stage of the fc recipe on ``c``: the fc head and PointCN trained together from the run at
+    ``init_from``, 200 steps (20 of warmup) at 3e-5, evaluated and saved every 50."""
+    c.train.init_from = init_from
     c.train.trainable = ("fc_head", "pointcn")
     c.optim.learning_rate = 3e-5
     c.optim.warmup_steps = 20
@@ -27,3 +28,7 @@ def get_config():
     c.train.eval_every = 50
     c.train.checkpoint_every = 50
     return c
+
+
+def get_config():
+    return with_pointcn(e2e_kitti_real_fc_seq.get_config(), "runs/e2e_kitti_real_fc_seq")
