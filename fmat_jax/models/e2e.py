@@ -392,6 +392,7 @@ class E2E(W8ptHeadFields):
             weights = weights * jax.lax.stop_gradient(cycle_err <= self.cycle_check_px).astype(weights.dtype)
 
         # 3. F head
+        extra = {}  # outputs only some configurations have
         if self.head == "fc":
             init = fc_init_params(self.fc_init_F, self.fc_parametrization, w, h) if self.fc_init_F else None
             head = FCHead(tuple(self.fc_hidden), self.fc_parametrization, init, name="fc_head")
@@ -409,6 +410,8 @@ class E2E(W8ptHeadFields):
                 F = fc_head_to_pixels(theta, w, h, self.fc_parametrization)
                 f_passes.append(F)
             weights_final = weights
+            if len(f_passes) > 1:
+                extra["F_passes"] = jnp.stack(f_passes, axis=1)
         else:
             F, weights_final = self.w8pt_head(pts1, pts2, weights, width=w, height=h)
         return {
@@ -424,8 +427,7 @@ class E2E(W8ptHeadFields):
             "match_logits": match_logits,
             "cell_xy": grid,
             "cell_pos": cell_pos,
-        } | ({} if cycle_err is None else {"cycle_err": cycle_err}) | (
-            {"F_passes": jnp.stack(f_passes, axis=1)} if self.head == "fc" and self.fc_iterations > 1 else {}) | (
+        } | extra | ({} if cycle_err is None else {"cycle_err": cycle_err}) | (
             {} if guide is None else {"guide_dist": _matched_line_distance(guide, pts1, pts2)})
 
 
